@@ -1,0 +1,197 @@
+"""Typed configuration: one frozen dataclass per stage, presets in ``geoalign/presets/*.yaml``.
+
+A preset file only lists what differs from the defaults below; unknown keys are an error so a
+typo never silently falls back to a default. Library code receives these objects explicitly and
+never reads global state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, TypeVar
+
+import yaml
+
+from geoalign.errors import GeoalignError
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The scene: a street grid plus a curved arterial, buildings, trees, poles, cars."""
+
+    blocks_x: int = 4  # street grid: number of blocks along each axis
+    blocks_y: int = 3
+    block_size_m: float = 110.0  # street-centre to street-centre spacing
+    street_width_m: float = 12.0  # kerb to kerb, parking lanes included
+    sidewalk_width_m: float = 3.0
+    curb_height_m: float = 0.15
+    arterial: bool = True  # a curved, feature-poor road around one side of the grid
+    arterial_width_m: float = 15.0
+    arterial_bulge_m: float = 160.0  # how far the arterial bows away from the grid
+    overpass: bool = True
+    building_height_m: tuple[float, float] = (4.0, 40.0)
+    building_fill: float = 0.8  # probability that a lot holds a building
+    park_fraction: float = 0.12  # lots that are parks with trees
+    street_tree_spacing_m: float = 14.0
+    pole_spacing_m: float = 30.0
+    parked_car_probability: float = 0.45  # per parking slot
+    grid_rotation_deg: float = 17.0  # the city is not axis-aligned with the map grid
+    # aerial-epoch changes against the drive epoch
+    moved_car_fraction: float = 0.35
+    changed_building_fraction: float = 0.04
+
+
+@dataclass(frozen=True)
+class AerialConfig:
+    """Airborne LiDAR DSM and orthophoto, captured at another epoch than the drives."""
+
+    dsm_resolution_m: float = 0.5
+    dsm_point_density_per_m2: float = 4.0
+    dsm_sigma_z_m: float = 0.10
+    rgb_gsd_m: float = 0.6
+    rgb_noise_sigma: float = 6.0  # digital numbers, 0-255 scale
+    sun_azimuth_deg: float = 135.0  # clockwise from north (map +y)
+    sun_elevation_deg: float = 45.0
+    shadow_darkening: float = 0.45  # fraction of direct light that remains in shadow
+    margin_m: float = 60.0  # raster extent beyond the road network
+
+
+@dataclass(frozen=True)
+class MisregistrationConfig:
+    """Smooth field that shifts the aerial products against the true world (DESIGN §4)."""
+
+    offset_m: tuple[float, float] = (0.6, -0.5)  # constant horizontal part (x east, y north)
+    field_sigma_m: float = 0.5  # std of the random smooth part, per horizontal axis
+    correlation_length_m: float = 300.0
+    rotation_deg: float = 0.03  # rigid rotation about the area centre
+    vertical_offset_m: float = 0.15
+    vertical_sigma_m: float = 0.05
+    rgb_extra_sigma_m: float = 0.35  # RGB's own extra field against the DSM
+    rgb_extra_offset_m: tuple[float, float] = (-0.25, 0.2)
+    grid_spacing_m: float = 8.0  # sampling of the stored field
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    runs: int = 3
+    run_length_m: float = 1500.0
+    street_speed_mps: float = 10.0
+    arterial_speed_mps: float = 15.0
+    max_lateral_accel_mps2: float = 2.0
+    max_accel_mps2: float = 1.5
+    stop_probability: float = 0.15  # per intersection: a stop at a traffic light
+    stop_duration_s: tuple[float, float] = (2.0, 8.0)
+    lane_offset_m: float = 2.0  # right of the centre line on streets
+    arterial_lane_offset_m: float = 2.0
+    pose_rate_hz: float = 10.0
+
+
+@dataclass(frozen=True)
+class GnssConfig:
+    """Post-processed GNSS: Gauss-Markov bias + white noise + multipath + dropouts."""
+
+    rate_hz: float = 10.0
+    bias_sigma_m: tuple[float, float, float] = (0.5, 0.5, 0.8)  # stationary std, east/north/up
+    bias_time_constant_s: float = 300.0
+    white_sigma_m: tuple[float, float, float] = (0.03, 0.03, 0.06)
+    multipath_sigma_m: float = 1.5  # extra error during a burst, horizontal
+    multipath_time_constant_s: float = 3.0
+    multipath_sky_block_threshold: float = 0.4  # fraction of the sky mask blocked
+    multipath_burst_rate_hz: float = 0.1  # bursts start at this rate where blocked
+    multipath_burst_duration_s: tuple[float, float] = (2.0, 10.0)
+    reported_sigma_factor: float = 0.5  # reported sigma = factor * true white+multipath sigma
+    reported_sigma_floor_m: float = 0.02
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Wheel/IMU odometry increments with scale and yaw-rate bias."""
+
+    scale_error_sigma: float = 0.005  # per-run scale factor = 1 + N(0, sigma)
+    yaw_rate_bias_sigma_dps: float = 0.02  # per-run constant yaw-rate bias, deg/s
+    translation_noise_m_per_sqrt_m: float = 0.002  # random walk per sqrt(distance)
+    yaw_noise_deg_per_sqrt_s: float = 0.005
+    roll_pitch_noise_deg: float = 0.01  # per step, white (tilt is observed by the IMU)
+    z_noise_m_per_sqrt_m: float = 0.002
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """A Hesai Pandar40P-like spinning LiDAR."""
+
+    rate_hz: float = 10.0
+    azimuth_resolution_deg: float = 0.2
+    max_range_m: float = 200.0
+    min_range_m: float = 0.3
+    range_noise_m: float = 0.02
+    mount_xyz_m: tuple[float, float, float] = (1.2, 0.0, 1.9)  # T_vehicle_lidar translation
+    mount_rpy_deg: tuple[float, float, float] = (0.4, -0.6, 1.0)  # small, known mounting rotation
+    spin_every: int = 1  # keep every n-th spin of the 10 Hz stream (1: all)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    name: str = "custom"
+    seed: int = 0
+    crs: str = "EPSG:32632"  # UTM 32N
+    origin_en: tuple[float, float] = (691000.0, 5334000.0)  # map coordinates of world (0, 0)
+    origin_height_m: float = 520.0
+    eval_fraction: float = 0.10  # geographic hold-out, one contiguous region
+    world: WorldConfig = field(default_factory=WorldConfig)
+    aerial: AerialConfig = field(default_factory=AerialConfig)
+    misregistration: MisregistrationConfig = field(default_factory=MisregistrationConfig)
+    drives: DriveConfig = field(default_factory=DriveConfig)
+    gnss: GnssConfig = field(default_factory=GnssConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+
+
+def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
+    """Build a (nested) frozen dataclass from a dict, rejecting unknown keys."""
+    data = dict(data or {})
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise GeoalignError(f"unknown config key(s) {unknown} in {where or cls.__name__}")
+    kwargs = {}
+    for name, value in data.items():
+        default = getattr(cls(), name)
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = from_dict(type(default), value, f"{where}.{name}".lstrip("."))
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """A plain, YAML-friendly dict of a config dataclass (tuples become lists)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, (tuple, list)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(obj))
+
+
+PRESETS = ("tiny", "demo", "city")
+
+
+def load_sim_preset(name: str, seed: int | None = None) -> SimConfig:
+    """The simulator preset ``name`` (tiny, demo, city), optionally with another seed."""
+    if name not in PRESETS:
+        raise GeoalignError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    text = resources.files("geoalign.presets").joinpath(f"sim_{name}.yaml").read_text()
+    data = yaml.safe_load(text) or {}
+    data["name"] = name
+    if seed is not None:
+        data["seed"] = int(seed)
+    return from_dict(SimConfig, data, f"preset {name}")
