@@ -7,6 +7,8 @@ float32 inside the ray caster (the world is kept within a few km of its origin).
 
 from __future__ import annotations
 
+import io
+import zipfile
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -61,15 +63,15 @@ class SceneMesh:
         )
 
     def save_npz(self, path) -> None:
-        np.savez_compressed(
-            path,
-            vertices=self.vertices,
-            triangles=self.triangles,
-            tri_class=self.tri_class,
-            tri_object=self.tri_object,
-            tri_albedo=self.tri_albedo,
-            tri_reflectivity=self.tri_reflectivity,
-        )
+        """A compressed .npz with fixed zip timestamps, so equal meshes give equal bytes."""
+        arrays = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, arr in arrays.items():
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(2026, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                zf.writestr(info, buf.getvalue())
 
     @staticmethod
     def load_npz(path) -> "SceneMesh":

@@ -1,0 +1,1 @@
+"""Vehicle-to-map and map-to-vehicle alignment (later issues)."""

@@ -1,0 +1,131 @@
+"""The ``geoalign`` command line: parse, load, call the library, save. No algorithm lives here.
+
+Heavy imports (rasterio, embree, torch) happen inside the commands, after argument parsing.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Callable
+
+import typer
+
+from geoalign.errors import GeoalignError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Global geo-alignment of vehicle drives and aerial data.")
+
+
+def _fail(message: str) -> None:
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=2)
+
+
+def friendly_errors(fn: Callable) -> Callable:
+    """Turn a GeoalignError (or an unwritable path) into one clear line and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except GeoalignError as exc:
+            _fail(str(exc))
+        except PermissionError as exc:
+            _fail(f"permission denied: {exc.filename or exc}")
+        except KeyboardInterrupt:
+            _fail("interrupted; nothing half-written was left behind")
+
+    return wrapper
+
+
+@app.command()
+@friendly_errors
+def simulate(
+    out: Path = typer.Option(..., "--out", help="Dataset store to create."),
+    preset: str = typer.Option("demo", "--preset", help="tiny, demo or city."),
+    seed: int = typer.Option(None, "--seed", help="Override the preset's seed."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing store."),
+) -> None:
+    """Simulate a synthetic world with exact ground truth into a dataset store."""
+    from rich.console import Console
+
+    from geoalign.config import load_sim_preset
+    from geoalign.progress import RichProgress
+    from geoalign.sim.world import simulate as run_simulation
+
+    cfg = load_sim_preset(preset, seed)
+    progress = RichProgress()
+    with progress.running():
+        summary = run_simulation(cfg, out, progress, overwrite=force)
+    Console().print(
+        f"[green]wrote[/] {summary.path}: {summary.runs} runs, {summary.length_km:.2f} km, {summary.spins} spins, "
+        f"{summary.triangles} triangles, DSM {summary.dsm_shape[1]}x{summary.dsm_shape[0]} px, {summary.dsm_points} DSM points"
+    )
+
+
+@app.command()
+@friendly_errors
+def info(dataset: Path = typer.Argument(..., help="Dataset store.")) -> None:
+    """Runs, kilometres, spins, extent, CRS and split of a dataset store."""
+    from rich.console import Console
+
+    from geoalign.io.store import DatasetStore
+    from geoalign.summary import dataset_summary, summary_table
+
+    Console().print(summary_table(dataset_summary(DatasetStore.open(dataset))))
+
+
+@app.command()
+@friendly_errors
+def show(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+) -> None:
+    """Draw the DSM, the orthophoto, the drives and (with truth) the GNSS error."""
+    from geoalign.io.store import DatasetStore
+    from geoalign.show import draw_dataset
+
+    draw_dataset(DatasetStore.open(dataset), out)
+    typer.echo(f"wrote {out}")
+
+
+@app.command()
+@friendly_errors
+def demo(
+    out: Path = typer.Option(Path("out/demo"), "--out", help="Working directory of the demo."),
+    preset: str = typer.Option("demo", "--preset", help="World preset (tiny for a quick look)."),
+) -> None:
+    """The README demo: simulate the demo world (reused if present), summarise it, draw it."""
+    from rich.console import Console
+
+    from geoalign.config import load_sim_preset
+    from geoalign.io.store import DatasetStore
+    from geoalign.progress import RichProgress
+    from geoalign.show import draw_dataset
+    from geoalign.sim.world import simulate as run_simulation
+    from geoalign.summary import dataset_summary, summary_table
+
+    console = Console()
+    store_path = out / "world"
+    if not (store_path / "dataset.yaml").exists():
+        progress = RichProgress()
+        with progress.running():
+            run_simulation(load_sim_preset(preset), store_path, progress)
+    else:
+        console.print(f"reusing {store_path} (delete it to simulate again)")
+    store = DatasetStore.open(store_path)
+    console.print(summary_table(dataset_summary(store)))
+    figure = out / "world.png"
+    draw_dataset(store, figure)
+    console.print(f"[green]figure:[/] {figure}")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

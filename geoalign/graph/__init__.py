@@ -1,0 +1,1 @@
+"""The self-consistent factor graph of every drive (next issue)."""

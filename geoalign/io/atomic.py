@@ -1,0 +1,118 @@
+"""Atomic file and directory writes: a reader never sees a half-written output.
+
+Everything is written under a temporary sibling name (``<name>.partial-<random>``) in the same
+directory, so the final ``os.replace``/``os.rename`` stays on one filesystem and is atomic.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from geoalign.errors import GeoalignError
+
+PARTIAL_MARK = ".partial-"
+
+
+def _partial_name(final: Path) -> Path:
+    """A fresh temporary sibling of ``final``."""
+    return final.with_name(f"{final.name}{PARTIAL_MARK}{secrets.token_hex(4)}")
+
+
+def _remove(path: Path) -> None:
+    """Remove a file or directory tree if it exists, ignoring races."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def check_writable(parent: str | os.PathLike) -> None:
+    """Raise GeoalignError unless files can be created in ``parent`` (created if missing)."""
+    parent = Path(parent)
+    probe = parent
+    # The nearest existing ancestor decides: missing folders below it will be created.
+    while not probe.exists():
+        if probe.parent == probe:
+            raise GeoalignError(f"cannot write to {parent}: no existing parent directory")
+        probe = probe.parent
+    if not probe.is_dir():
+        raise GeoalignError(f"cannot write to {parent}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise GeoalignError(f"cannot write to {parent}: permission denied on {probe}")
+
+
+def _ensure_parent(final: Path) -> None:
+    """Create the parent directory of ``final``, with a clear error on failure."""
+    check_writable(final.parent)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GeoalignError(f"cannot write to {final.parent}: {exc.strerror or exc}") from exc
+
+
+@contextmanager
+def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; move it into place on success, delete on error."""
+    final = Path(path)
+    _ensure_parent(final)
+    tmp = _partial_name(final)
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise GeoalignError(f"internal error: nothing was written to {tmp}")
+        os.replace(tmp, final)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_write(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> None:
+    """Write ``text`` to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode(encoding))
+
+
+@contextmanager
+def atomic_dir(final_dir: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary sibling directory that becomes ``final_dir`` only if the block succeeds."""
+    final = Path(final_dir)
+    if final.exists() and not overwrite:
+        raise GeoalignError(f"{final} already exists (use overwrite/--force to replace it)")
+    _ensure_parent(final)
+    tmp = _partial_name(final)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if final.exists():
+            if not overwrite:
+                raise GeoalignError(f"{final} appeared while writing; not replacing it")
+            # Move the old tree aside first so the swap is two renames, never a half-deleted dir.
+            old = final.with_name(f"{final.name}.old-{secrets.token_hex(4)}")
+            os.rename(final, old)
+            try:
+                os.rename(tmp, final)
+            except BaseException:
+                os.rename(old, final)
+                raise
+            _remove(old)
+        else:
+            os.rename(tmp, final)
+    except BaseException:
+        _remove(tmp)
+        raise

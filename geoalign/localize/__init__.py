@@ -1,0 +1,1 @@
+"""The learned localizer (later issue)."""

@@ -1,0 +1,1 @@
+"""The synthetic world: scene, aerial products, misregistration, drives, sensors (DESIGN §6)."""
