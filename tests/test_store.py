@@ -644,12 +644,12 @@ def test_open_lists_every_missing_file(tmp_path):
     (tmp_path / "ds" / "aerial" / "rgb.tif").unlink()
     with pytest.raises(GeoalignError) as e:
         DatasetStore.open(tmp_path / "ds")
-    lines = str(e.value).splitlines()
-    assert lines[0] == f"invalid dataset store {tmp_path / 'ds'}:"
-    assert sorted(lines[1:]) == [
-        "  - missing aerial/rgb.tif",
-        "  - missing runs/r0/spins/points.bin",
-        "  - missing runs/r1/odometry.parquet",
+    head, _, rest = str(e.value).partition(": ")
+    assert head == f"invalid dataset store {tmp_path / 'ds'}" and "\n" not in str(e.value)
+    assert sorted(rest.split("; ")) == [
+        "missing aerial/rgb.tif",
+        "missing runs/r0/spins/points.bin",
+        "missing runs/r1/odometry.parquet",
     ]
 
 

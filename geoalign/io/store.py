@@ -385,12 +385,13 @@ class DatasetStore:
         try:
             data = yaml.safe_load(yml.read_text())
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
-            raise GeoalignError(f"invalid dataset store {root}:\n  - dataset.yaml: invalid YAML ({exc})") from exc
+            raise GeoalignError(f"invalid dataset store {root}: dataset.yaml: invalid YAML ({exc})") from exc
         meta, problems = _parse_meta(data)
         if meta is not None:
             problems = _check_files(root, meta)
         if problems:
-            raise GeoalignError(f"invalid dataset store {root}:\n  - " + "\n  - ".join(problems))
+            # one line, so the CLI's single error line names every problem
+            raise GeoalignError(f"invalid dataset store {root}: " + "; ".join(problems))
         return cls(root, meta)
 
     @property

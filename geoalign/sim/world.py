@@ -103,10 +103,11 @@ def _sky_visibility(caster: RayCaster, drive: Drive, antenna_height: float = 1.8
     origins = np.repeat(pos, len(dirs), axis=0)
     hits = caster.cast(origins, np.tile(dirs, (len(pos), 1)), max_distance=300.0)
     blocked = hits.hit.reshape(len(pos), len(dirs)).mean(axis=1)
-    up = caster.cast(pos, np.tile([0.0, 0.0, 1.0], (len(pos), 1)), max_distance=50.0)
+    antenna = drive.T_world_vehicle[:, :3, 3] + np.array([0.0, 0.0, antenna_height])
+    up = caster.cast(antenna, np.tile([0.0, 0.0, 1.0], (len(antenna), 1)), max_distance=50.0)
     cover = up.hit & (caster.mesh.tri_class[np.maximum(up.triangle, 0)] == SurfaceClass.OVERPASS)
     idx = np.minimum(np.arange(len(drive.t)) // step, len(pos) - 1)
-    cover_t = drive.t[idx][cover[idx]]
+    cover_t = drive.t[cover]
     # dilate the outage forward in time: fixes come back a moment after leaving the cover
     under = np.zeros(len(drive.t), dtype=bool)
     for tc in cover_t:

@@ -1,0 +1,59 @@
+"""Reading the simulator's truth back from a store: only tests and evaluation do this."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from geoalign.io.raster import read_raster
+from geoalign.io.store import DatasetStore
+from geoalign.io.tables import read_table
+from geoalign.sim.mesh import SceneMesh
+from geoalign.sim.misregistration import MisregistrationField, field_from_raster
+from geoalign.sim.scene import KINDS
+
+
+@dataclass(frozen=True)
+class SimTruth:
+    store: DatasetStore
+
+    @staticmethod
+    def of(store: DatasetStore) -> "SimTruth":
+        if not store.has_truth:
+            from geoalign.errors import GeoalignError
+
+            raise GeoalignError(f"{store.root} has no truth/ (only simulated stores do)")
+        return SimTruth(store)
+
+    def _field(self, name: str) -> MisregistrationField:
+        r = read_raster(self.store.truth_path(f"misregistration_{name}.tif"))
+        return field_from_raster(r.data, r.transform, tuple(self.store.meta.origin[:2]))
+
+    @cached_property
+    def field_dsm(self) -> MisregistrationField:
+        return self._field("dsm")
+
+    @cached_property
+    def field_rgb(self) -> MisregistrationField:
+        return self._field("rgb")
+
+    def scene(self, epoch: str) -> SceneMesh:
+        """The scene mesh at ``epoch``: "drive" or "aerial"."""
+        return SceneMesh.load_npz(self.store.truth_path(f"scene_{epoch}.npz"))
+
+    @cached_property
+    def objects(self) -> dict[str, np.ndarray]:
+        cols = read_table(self.store.truth_path("objects.parquet"))
+        cols["kind_name"] = np.array([KINDS[k] for k in cols["kind"]])
+        return cols
+
+    def world_poses(self, run: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.store.read_truth_poses(run)
+
+    def map_poses(self, run: str, modality: str = "dsm") -> tuple[np.ndarray, np.ndarray]:
+        """T_map_vehicle_true (local map frame) against the DSM's or the RGB's misregistration."""
+        t, T = self.world_poses(run)
+        field = self.field_dsm if modality == "dsm" else self.field_rgb
+        return t, field.map_frame_truth(T)

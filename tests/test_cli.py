@@ -1,0 +1,95 @@
+"""The command line: bad input gives one clear error line, exit code 2, and no partial store."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+import geoalign.sim.world as world
+from geoalign.errors import GeoalignError
+from geoalign.cli import app
+
+runner = CliRunner()
+
+
+def _one_error_line(result) -> str:
+    """The single ``error:`` line (progress bars may stand above it); no traceback."""
+    errors = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert result.exit_code == 2, result.output
+    assert len(errors) == 1 and "Traceback" not in result.output, result.output
+    return errors[0]
+
+
+def _leftovers(parent) -> list[str]:
+    return sorted(p.name for p in parent.iterdir() if "partial" in p.name)
+
+
+def test_unknown_preset(tmp_path):
+    line = _one_error_line(runner.invoke(app, ["simulate", "--preset", "huge", "--out", str(tmp_path / "w")]))
+    assert "unknown preset 'huge'" in line and "tiny" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_output(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    line = _one_error_line(runner.invoke(app, ["simulate", "--preset", "tiny", "--out", str(blocker / "w")]))
+    assert "cannot write" in line
+
+
+def test_existing_store_is_not_overwritten_without_force(tmp_path):
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "keep.txt").write_text("mine")
+    line = _one_error_line(runner.invoke(app, ["simulate", "--preset", "tiny", "--out", str(tmp_path / "w")]))
+    assert "exists" in line
+    assert (tmp_path / "w" / "keep.txt").read_text() == "mine"
+
+
+def test_failure_midway_leaves_no_partial_store(tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise GeoalignError("simulated failure while writing the runs")
+
+    monkeypatch.setattr(world, "_write_run", broken)
+    line = _one_error_line(runner.invoke(app, ["simulate", "--preset", "tiny", "--out", str(tmp_path / "w")]))
+    assert "simulated failure" in line
+    assert not (tmp_path / "w").exists() and _leftovers(tmp_path) == []
+
+
+def test_missing_store(tmp_path):
+    for cmd in (["info", str(tmp_path / "nope")], ["show", str(tmp_path / "nope"), "--out", str(tmp_path / "x.png")]):
+        line = _one_error_line(runner.invoke(app, cmd))
+        assert "nope" in line
+
+
+def test_wrong_schema_version(tmp_path, tiny_store):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_store.root, copy, ignore=shutil.ignore_patterns("points.bin"))
+    for run in tiny_store.run_names:  # the points are big and irrelevant here: link them
+        (copy / "runs" / run / "spins" / "points.bin").symlink_to(tiny_store.root / "runs" / run / "spins" / "points.bin")
+    meta = yaml.safe_load((copy / "dataset.yaml").read_text())
+    meta["schema_version"] = 99
+    (copy / "dataset.yaml").write_text(yaml.safe_dump(meta))
+    line = _one_error_line(runner.invoke(app, ["info", str(copy)]))
+    assert "schema version 99" in line
+    meta["schema_version"] = 1
+    (copy / "dataset.yaml").write_text(yaml.safe_dump(meta))
+    (copy / "runs" / tiny_store.run_names[0] / "gnss.parquet").unlink()
+    line = _one_error_line(runner.invoke(app, ["info", str(copy)]))
+    assert "gnss.parquet" in line
+
+
+def test_info_and_show_on_tiny(tmp_path, tiny_store):
+    result = runner.invoke(app, ["info", str(tiny_store.root)])
+    assert result.exit_code == 0, result.output
+    assert "EPSG:32632" in result.output and "run_00" in result.output and "spins" in result.output
+    png = tmp_path / "world.png"
+    result = runner.invoke(app, ["show", str(tiny_store.root), "--out", str(png)])
+    assert result.exit_code == 0, result.output
+    from PIL import Image
+
+    img = np.asarray(Image.open(png))
+    assert img.shape[0] > 800 and img.shape[1] > 800 and img.std() > 20  # a real picture, not blank
