@@ -117,7 +117,7 @@ def _streets(b: _CityBuilder) -> None:
 
 
 def _street_segment(b: _CityBuilder, p: np.ndarray, q: np.ndarray, half: float, inner: float) -> None:
-    cfg, rng = b.cfg, b.rng
+    cfg = b.cfg
     d = (q - p) / np.linalg.norm(q - p)
     n = np.array([-d[1], d[0]])
     yaw = float(np.arctan2(d[1], d[0]))
