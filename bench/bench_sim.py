@@ -142,6 +142,21 @@ def bench_open3d(mesh: SceneMesh, poses: np.ndarray, cfg: LidarConfig, reps: int
     return {"median_s": t, "rays_per_s": n / t, "version": o3d.__version__}
 
 
+def bench_tiny_preset() -> dict[str, Any]:
+    """The whole simulator on the ``tiny`` preset: wall time and spins per second end to end."""
+    import tempfile
+
+    from geoalign.config import load_sim_preset
+    from geoalign.sim.world import simulate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        summary = simulate(load_sim_preset("tiny"), Path(tmp) / "tiny")
+        wall = time.perf_counter() - t0
+    return {"wall_s": wall, "spins": summary.spins, "spins_per_s": summary.spins / wall,
+            "km": summary.length_km}
+
+
 def _print_table(rows: list[tuple[str, str, str]]) -> None:
     try:
         from rich.console import Console
@@ -171,6 +186,7 @@ def main() -> None:
     caster_res = bench_caster(caster, poses, cfg)
     lidar_res = bench_lidar(sim, poses)
     o3d_res = bench_open3d(mesh, poses, cfg)
+    tiny_res = bench_tiny_preset()
 
     rows = [
         ("mesh triangles", f"{mesh.n_triangles:,}", f"RayCaster build {t_build * 1e3:.1f} ms"),
@@ -180,6 +196,8 @@ def main() -> None:
          "no wrapper conversions"),
         ("LidarSimulator.scan spins/s", f"{lidar_res['spins_per_s']:.1f}",
          f"{lidar_res['median_s'] * 1e3:.1f} ms/spin, {lidar_res['points_per_spin']:,.0f} pts"),
+        ("simulate --preset tiny", f"{tiny_res['wall_s']:.1f} s",
+         f"{tiny_res['spins']} spins ({tiny_res['spins_per_s']:.0f} spins/s end to end incl. aerial + writing)"),
     ]
     if o3d_res is None:
         rows.append(("Open3D RaycastingScene rays/s", "-", "open3d is not installed (peer skipped)"))
@@ -193,7 +211,7 @@ def main() -> None:
 
     record = {
         "bench": "sim", "cpu_count": os.cpu_count(), "triangles": mesh.n_triangles,
-        "caster": caster_res, "lidar": lidar_res, "open3d": o3d_res,
+        "caster": caster_res, "lidar": lidar_res, "open3d": o3d_res, "tiny_preset": tiny_res,
         "embreex_over_open3d": None if o3d_res is None else caster_res["rays_per_s"] / o3d_res["rays_per_s"],
         "total_s": time.perf_counter() - t_start,
     }
