@@ -94,6 +94,45 @@ def show(
 
 @app.command()
 @friendly_errors
+def graph(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    force: bool = typer.Option(False, "--force", help="Rebuild even if a current graph exists."),
+    node_every: int = typer.Option(1, "--node-every", help="One pose node per this many spins."),
+    no_loops: bool = typer.Option(False, "--no-loops", help="GNSS + odometry only."),
+) -> None:
+    """Build the self-consistent factor graph of every drive (GNSS + odometry + loop closures)."""
+    import dataclasses
+
+    from rich.console import Console
+
+    from geoalign.graph.config import GraphConfig
+    from geoalign.graph.stage import STAGE, run_graph_stage
+    from geoalign.io.store import DatasetStore
+    from geoalign.progress import RichProgress
+
+    store = DatasetStore.open(dataset)
+    cfg = GraphConfig(node_every=node_every)
+    if no_loops:
+        cfg = dataclasses.replace(cfg, loops=dataclasses.replace(cfg.loops, enabled=False))
+    progress = RichProgress()
+    with progress.running():
+        report = run_graph_stage(store, cfg, progress, force=force)
+    Console().print(_report_table("self-consistent graph", report))
+    Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
+
+
+def _report_table(title: str, report: dict):
+    from rich.table import Table
+
+    t = Table(title=title, show_header=False, title_justify="left")
+    for k, v in report.items():
+        if not isinstance(v, dict):
+            t.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
+    return t
+
+
+@app.command()
+@friendly_errors
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Working directory of the demo."),
     preset: str = typer.Option("demo", "--preset", help="World preset (tiny for a quick look)."),

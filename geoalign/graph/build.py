@@ -1,0 +1,130 @@
+"""``build_self_consistent_graph``: GNSS + odometry + LiDAR loop closures -> consistent poses.
+
+1. nodes per run (every n-th spin), initial estimate = odometry fitted onto the GNSS track;
+2. odometry between factors and decimated robust GNSS factors; first solve;
+3. loop-closure candidates by proximity of that estimate, verified by submap GICP;
+4. robust loop factors; solve; prune loops that disagree with the rest; solve again;
+5. marginal sigmas per node.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
+from geoalign.graph.nodes import RunNodes, run_nodes
+from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices
+from geoalign.io.store import DatasetStore
+from geoalign.progress import NullProgress, Progress
+
+
+@dataclass
+class GraphResult:
+    runs: list[RunNodes]
+    T: list[np.ndarray]  # per run (K,4,4) optimised T_local_vehicle
+    sigma: list[np.ndarray]  # per run (K,6) marginal 1-sigma [rx, ry, rz, tx, ty, tz]
+    loops: list[LoopClosure]
+    pruned: list[int]  # indices into loops dropped after the first loop solve
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def nodes(self) -> int:
+        return sum(len(r) for r in self.runs)
+
+
+def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """Odometry chains and GNSS factors of every run, with the initial estimate."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for r, run in enumerate(runs):
+        last_gnss = -np.inf
+        for k in range(len(run)):
+            key = node_key(r, k)
+            values.insert(key, gtsam.Pose3(run.T_init[k]))
+            if k > 0:
+                graph.add(odometry_factor(node_key(r, k - 1), key, run.T_odom[k - 1], run.T_odom[k],
+                                          float(run.t[k] - run.t[k - 1]), cfg.odometry))
+            if np.isfinite(run.gnss_xyz[k, 0]) and run.t[k] - last_gnss >= cfg.gnss.every_s - 1e-6:
+                graph.add(gnss_factor(key, run.gnss_xyz[k], run.gnss_sigma[k], cfg.gnss))
+                last_gnss = run.t[k]
+    return graph, values
+
+
+def _split(values: gtsam.Values, runs: list[RunNodes]) -> list[np.ndarray]:
+    return [pose_matrices(values, [node_key(r, k) for k in range(len(run))]) for r, run in enumerate(runs)]
+
+
+def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress: Progress | None = None) -> GraphResult:
+    progress = progress or NullProgress()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    runs = [run_nodes(store, run, cfg) for run in store.run_names]
+    graph, values = base_graph(runs, cfg)
+    estimate = optimize(graph, values, cfg.max_iterations, cfg.stack_mb)
+    T_est = _split(estimate, runs)
+    timings["gnss_odometry_solve_s"] = time.perf_counter() - t0
+    loops: list[LoopClosure] = []
+    if cfg.loops.enabled:
+        t1 = time.perf_counter()
+        loops = _verify_loops(store, runs, T_est, cfg, progress)
+        timings["loop_closures_s"] = time.perf_counter() - t1
+    accepted = [i for i, lc in enumerate(loops) if lc.accepted]
+    if cfg.loops.inject_false_fraction > 0:
+        rng = np.random.default_rng(cfg.seed)
+        fake = inject_false_loops(runs, T_est, max(1, int(round(cfg.loops.inject_false_fraction * len(accepted)))), rng)
+        loops += fake
+        accepted += list(range(len(loops) - len(fake), len(loops)))
+    t2 = time.perf_counter()
+    estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+    timings["final_solve_s"] = time.perf_counter() - t2
+    keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
+    full = _graph_with(graph, loops, [i for i in accepted if i not in pruned], cfg)
+    t3 = time.perf_counter()
+    sigma = [marginal_sigmas(full, estimate, k, cfg.marginal_every, cfg.stack_mb) for k in keys]
+    timings["marginals_s"] = time.perf_counter() - t3
+    timings["total_s"] = time.perf_counter() - t0
+    return GraphResult(runs, _split(estimate, runs), sigma, loops, pruned, timings)
+
+
+def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress) -> list[LoopClosure]:
+    reg = cfg.loops.registration
+    candidates = find_candidates(runs, T_est, cfg.loops)
+    cache = SubmapCache(store, runs, cfg.loops, reg)
+    out = []
+    with progress.stage("loop closures (GICP)", len(candidates)) as stage:
+        for cand in candidates:
+            out.append(verify_candidate(cache, cand, T_est, cfg.loops, reg))
+            stage.advance()
+    return out
+
+
+def _graph_with(base: gtsam.NonlinearFactorGraph, loops: list[LoopClosure], use: list[int], cfg: GraphConfig,
+                kernel: str = "cauchy"):
+    graph = gtsam.NonlinearFactorGraph(base)
+    k = cfg.loops.cauchy_k if kernel == "cauchy" else cfg.loops.huber_k
+    for i in use:
+        lc = loops[i]
+        graph.add(loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b,
+                              lc.covariance, kernel, k))
+    return graph
+
+
+def _solve_with_loops(base, estimate, runs, loops, accepted, cfg: GraphConfig) -> tuple[gtsam.Values, list[int]]:
+    """Huber solve (convex: the loops pull even from metres away), drop the loops that still
+    disagree with it, then a Cauchy solve from there (what is left of an outlier has no weight).
+    Starting a redescending kernel at the GNSS-only estimate would leave every loop at hundreds of
+    sigmas, weightless: the optimiser would ignore the loops."""
+    if not accepted:
+        return estimate, []
+    first = optimize(_graph_with(base, loops, accepted, cfg, "huber"), estimate, cfg.max_iterations, cfg.stack_mb)
+    T = _split(first, runs)
+    pruned = [i for i in accepted
+              if between_mahalanobis2(T[loops[i].run_a][loops[i].node_a], T[loops[i].run_b][loops[i].node_b],
+                                      loops[i].T_a_b, loops[i].covariance) > cfg.loops.prune_chi2]
+    kept = [i for i in accepted if i not in pruned]
+    return optimize(_graph_with(base, loops, kept, cfg), first, cfg.max_iterations, cfg.stack_mb), pruned

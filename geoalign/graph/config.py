@@ -1,0 +1,81 @@
+"""Settings of the self-consistent graph. Nothing here knows the simulator's true noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dataclasses import dataclass, field
+
+from geoalign.align.registration import RegistrationConfig
+
+
+def loop_registration() -> RegistrationConfig:
+    """Submap-to-submap GICP: finer voxels than against the DSM, and room for the relative GNSS
+    error between two runs (two biases of ~0.5 m each, up to ~3 m) in the jump gate."""
+    return RegistrationConfig(source_voxel_m=0.3, target_voxel_m=0.3, max_correspondence_distance_m=1.5,
+                              sigma_floor_trans_m=0.01, sigma_floor_rot_rad=float(np.deg2rad(0.02)),
+                              max_jump_m=4.0, max_jump_deg=5.0, covariance_scale=50.0)
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Sigmas of one odometry increment: a floor plus parts growing with distance and time."""
+
+    translation_per_m: float = 0.01  # along-track scale error + random walk, fraction of distance
+    lateral_per_m: float = 0.002
+    vertical_per_m: float = 0.003
+    yaw_deg_per_s: float = 0.03  # yaw-rate bias + noise
+    tilt_deg: float = 0.02  # roll and pitch per increment
+    floor_m: float = 0.002
+    floor_deg: float = 0.005
+
+
+@dataclass(frozen=True)
+class GnssNoise:
+    """How far the graph trusts the receiver: its reported sigma is optimistic, and the
+    Gauss-Markov bias makes 10 Hz fixes far from independent, so fixes are decimated and the
+    sigma is inflated to cover the bias; a robust kernel cuts multipath bursts."""
+
+    every_s: float = 1.0
+    sigma_scale: float = 2.0  # times the reported sigma ...
+    sigma_floor_m: tuple[float, float, float] = (0.5, 0.5, 0.8)  # ... but at least this (bias size)
+    huber_k: float = 1.5  # in sigmas
+    max_interp_gap_s: float = 0.25  # a node gets a fix only if fixes exist this close on both sides
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop-closure candidates, submaps and verification."""
+
+    enabled: bool = True
+    candidate_every_m: float = 8.0  # one candidate node per this much driving
+    radius_m: float = 10.0  # current-estimate distance to look for a partner (submaps see ~60 m)
+    max_heading_diff_deg: float = 180.0  # a 360-degree LiDAR matches passes in both directions
+    min_separation_s: float = 30.0  # same-run partners must be this far apart in time
+    submap_half_window_s: float = 0.3  # spins within +-this of the node form its submap
+    submap_voxel_m: float = 0.3
+    submap_max_range_m: float = 60.0
+    max_correspondence_m: float = 1.5
+    min_inlier_ratio: float = 0.5
+    max_jump_m: float = 4.0  # from the GNSS-based initial guess
+    max_jump_deg: float = 5.0
+    huber_k: float = 3.0  # first loop solve: convex, so loops far from the GNSS-only estimate still pull
+    prune_chi2: float = 30.0  # after it, drop loops whose Mahalanobis^2 exceeds this
+    cauchy_k: float = 2.0  # final solve from there: redescending, outliers left have ~no weight
+    sigma_floor_m: float = 0.01
+    sigma_floor_deg: float = 0.02
+    inject_false_fraction: float = 0.0  # robustness tests only: add wrong loops that "passed"
+    registration: RegistrationConfig = field(default_factory=loop_registration)
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    node_every: int = 1  # one node per this many spins
+    odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    gnss: GnssNoise = field(default_factory=GnssNoise)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    max_iterations: int = 100
+    marginal_every: int = 10  # marginals at every n-th node, interpolated between
+    gnss_outage: tuple[str, float, float] | None = None  # (run, start offset s, duration s): tests
+    stack_mb: int = 512  # gtsam recursion on large graphs overflows the default 8 MB stack
+    seed: int = 0

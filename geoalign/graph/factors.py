@@ -1,0 +1,55 @@
+"""gtsam factors of the self-consistent graph: odometry, GNSS, loop closures, and their noise."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from geoalign.geometry import invert
+from geoalign.graph.config import GnssNoise, OdometryNoise
+
+
+def node_key(run_index: int, node: int) -> int:
+    """One gtsam key per node; runs get their own symbol character range (a, b, c, ...)."""
+    return gtsam.symbol(chr(ord("a") + run_index), node) if run_index < 26 else gtsam.symbol("z", run_index * 10_000_000 + node)
+
+
+def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise) -> np.ndarray:
+    """[rx, ry, rz, tx, ty, tz] sigmas of the increment from odometry pose a to b."""
+    dist = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+    tilt = np.deg2rad(noise.tilt_deg)
+    yaw = np.deg2rad(noise.floor_deg + noise.yaw_deg_per_s * dt)
+    return np.array([tilt, tilt, yaw,
+                     noise.floor_m + noise.translation_per_m * dist,
+                     noise.floor_m + noise.lateral_per_m * dist,
+                     noise.floor_m + noise.vertical_per_m * dist])
+
+
+def odometry_factor(k_a: int, k_b: int, T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise):
+    model = gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(T_a, T_b, dt, noise))
+    return gtsam.BetweenFactorPose3(k_a, k_b, gtsam.Pose3(invert(T_a) @ T_b), model)
+
+
+def gnss_sigma(reported: np.ndarray, noise: GnssNoise) -> np.ndarray:
+    return np.maximum(np.asarray(noise.sigma_floor_m), noise.sigma_scale * reported)
+
+
+def gnss_factor(k: int, xyz: np.ndarray, reported_sigma: np.ndarray, noise: GnssNoise):
+    base = gtsam.noiseModel.Diagonal.Sigmas(gnss_sigma(reported_sigma, noise))
+    robust = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(noise.huber_k), base)
+    return gtsam.GPSFactor(k, np.asarray(xyz, dtype=float), robust)
+
+
+def loop_factor(k_a: int, k_b: int, T_a_b: np.ndarray, covariance: np.ndarray, kernel: str, k: float):
+    """Between factor from a registration (covariance in gtsam's [rotation, translation] order) with
+    a Huber (convex: safe from a far initial guess) or Cauchy (redescending: ignores outliers) kernel."""
+    base = gtsam.noiseModel.Gaussian.Covariance(covariance)
+    estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[kernel]
+    robust = gtsam.noiseModel.Robust.Create(estimator.Create(k), base)
+    return gtsam.BetweenFactorPose3(k_a, k_b, gtsam.Pose3(T_a_b), robust)
+
+
+def between_mahalanobis2(T_a: np.ndarray, T_b: np.ndarray, T_a_b: np.ndarray, covariance: np.ndarray) -> float:
+    """Squared Mahalanobis distance of a between measurement at the given estimates."""
+    err = gtsam.Pose3.Logmap(gtsam.Pose3(T_a_b).between(gtsam.Pose3(invert(T_a) @ T_b)))
+    return float(err @ np.linalg.solve(covariance, err))

@@ -1,0 +1,86 @@
+"""Graph nodes of one run: times, odometry and GNSS at the nodes, and an initial estimate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoalign.errors import GeoalignError
+from geoalign.geometry import interpolate_poses
+from geoalign.graph.config import GraphConfig
+from geoalign.io.store import DatasetStore
+
+
+@dataclass(frozen=True)
+class RunNodes:
+    run: str
+    spin: np.ndarray  # (K,) spin index of each node
+    t: np.ndarray  # (K,) node times (the spin timestamps)
+    T_odom: np.ndarray  # (K,4,4) integrated odometry at the nodes
+    gnss_xyz: np.ndarray  # (K,3) local-frame fix interpolated to the node, NaN where none
+    gnss_sigma: np.ndarray  # (K,3) reported sigma, NaN where none
+    T_init: np.ndarray  # (K,4,4) initial T_local_vehicle: odometry placed onto the GNSS track
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def gnss_at(t_nodes: np.ndarray, t: np.ndarray, xyz: np.ndarray, sigma: np.ndarray, max_gap: float):
+    """Fixes linearly interpolated to ``t_nodes``; NaN where no fix lies within ``max_gap`` on both sides."""
+    out_xyz = np.full((len(t_nodes), 3), np.nan)
+    out_sigma = np.full((len(t_nodes), 3), np.nan)
+    if len(t) < 2:
+        return out_xyz, out_sigma
+    i = np.clip(np.searchsorted(t, t_nodes), 1, len(t) - 1)
+    ok = (t_nodes - t[i - 1] <= max_gap) & (t[i] - t_nodes <= max_gap) & (t_nodes >= t[0]) & (t_nodes <= t[-1])
+    w = np.clip((t_nodes - t[i - 1]) / np.maximum(t[i] - t[i - 1], 1e-9), 0, 1)[:, None]
+    out_xyz[ok] = ((1 - w) * xyz[i - 1] + w * xyz[i])[ok]
+    out_sigma[ok] = np.maximum(sigma[i - 1], sigma[i])[ok]
+    return out_xyz, out_sigma
+
+
+def rigid_2d_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The yaw + translation (and z offset) T (4,4) minimising |T src - dst|² (Umeyama, no scale)."""
+    a, b = src[:, :2] - src[:, :2].mean(0), dst[:, :2] - dst[:, :2].mean(0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    R = (u @ vt).T
+    if np.linalg.det(R) < 0:
+        R = (u @ np.diag([1.0, -1.0]) @ vt).T
+    T = np.eye(4)
+    T[:2, :2] = R
+    T[:2, 3] = dst[:, :2].mean(0) - R @ src[:, :2].mean(0)
+    T[2, 3] = float(np.mean(dst[:, 2] - src[:, 2]))
+    return T
+
+
+def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
+    """Nodes at every ``cfg.node_every``-th spin within the odometry's time span."""
+    spins = store.spins(run)
+    odo = store.read_odometry(run)
+    gnss = store.read_gnss(run)
+    t_spins = spins.timestamps
+    keep = np.arange(0, len(t_spins), cfg.node_every)
+    keep = keep[(t_spins[keep] >= odo.t[0]) & (t_spins[keep] <= odo.t[-1])]
+    if len(keep) < 2:
+        raise GeoalignError(f"run {run}: fewer than 2 spins inside the odometry's time span; cannot build a graph")
+    t = t_spins[keep]
+    T_odom = interpolate_poses(t, odo.t, odo.T_odom_vehicle)
+    g_t, g_xyz, g_sigma = _apply_outage(run, gnss.t, gnss.xyz_local, gnss.sigma, cfg)
+    xyz, sigma = gnss_at(t, g_t, g_xyz, g_sigma, cfg.gnss.max_interp_gap_s)
+    fixed = np.isfinite(xyz[:, 0])
+    if fixed.sum() < 10:
+        raise GeoalignError(
+            f"run {run}: only {int(fixed.sum())} nodes have a GNSS fix; the self-consistent graph needs GNSS "
+            "in every run to place it (drop the run or supply its GNSS)")
+    T_init = rigid_2d_fit(T_odom[fixed, :3, 3], xyz[fixed]) @ T_odom
+    return RunNodes(run, keep, t, T_odom, xyz, sigma, T_init)
+
+
+def _apply_outage(run: str, t, xyz, sigma, cfg: GraphConfig):
+    """Drop fixes in the configured outage window (robustness experiments)."""
+    if cfg.gnss_outage is None or cfg.gnss_outage[0] != run:
+        return t, xyz, sigma
+    start = t[0] + cfg.gnss_outage[1]
+    keep = (t < start) | (t > start + cfg.gnss_outage[2])
+    return t[keep], xyz[keep], sigma[keep]

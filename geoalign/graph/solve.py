@@ -1,0 +1,69 @@
+"""Solving with gtsam: Levenberg-Marquardt in a thread with a large stack, marginal sigmas."""
+
+from __future__ import annotations
+
+import threading
+from typing import Callable, TypeVar
+
+import gtsam
+import numpy as np
+
+from geoalign.errors import GeoalignError
+
+R = TypeVar("R")
+
+
+def with_large_stack(fn: Callable[[], R], stack_mb: int) -> R:
+    """Run ``fn`` in a thread with a ``stack_mb`` stack: gtsam's elimination recurses deeply and a
+    ~10^5-pose graph overflows the default 8 MB main-thread stack (a segfault, not an exception)."""
+    box: dict[str, object] = {}
+
+    def target() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # re-raised in the caller's thread
+            box["error"] = exc
+
+    old = threading.stack_size()
+    threading.stack_size(stack_mb * 1024 * 1024)
+    try:
+        t = threading.Thread(target=target, name="gtsam-solve")
+        t.start()
+        t.join()
+    finally:
+        threading.stack_size(old)
+    if "error" in box:
+        raise box["error"]  # type: ignore[misc]
+    return box["value"]  # type: ignore[return-value]
+
+
+def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, stack_mb: int) -> gtsam.Values:
+    def solve() -> gtsam.Values:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(1e-7)
+        params.setAbsoluteErrorTol(1e-7)
+        return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+    result = with_large_stack(solve, stack_mb)
+    if not np.isfinite(graph.error(result)):
+        raise GeoalignError("the graph optimisation diverged (non-finite error)")
+    return result
+
+
+def marginal_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], every: int,
+                    stack_mb: int) -> np.ndarray:
+    """(K,6) 1-sigma [rx, ry, rz, tx, ty, tz] (body frame) of ``keys``, queried at every ``every``-th
+    key of each run and linearly interpolated between (each query costs a Bayes-tree pass)."""
+
+    def compute() -> np.ndarray:
+        marginals = gtsam.Marginals(graph, values)
+        idx = sorted(set(list(range(0, len(keys), every)) + [len(keys) - 1]))
+        sig = np.array([np.sqrt(np.diag(marginals.marginalCovariance(keys[i]))) for i in idx])
+        return np.column_stack([np.interp(np.arange(len(keys)), idx, sig[:, d]) for d in range(6)])
+
+    return with_large_stack(compute, stack_mb)
+
+
+def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
+    return np.array([values.atPose3(k).matrix() for k in keys])
