@@ -19,7 +19,7 @@ from geoalign.graph.config import GraphConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
 from geoalign.graph.nodes import RunNodes, run_nodes
-from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices
+from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
 
@@ -83,7 +83,7 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
     estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
     timings["final_solve_s"] = time.perf_counter() - t2
     keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
-    full = _graph_with(graph, loops, [i for i in accepted if i not in pruned], cfg)
+    full = _loop_graph(graph, loops, [i for i in accepted if i not in pruned], cfg)
     t3 = time.perf_counter()
     sigma = [marginal_sigmas(full, estimate, k, cfg.marginal_every, cfg.stack_mb) for k in keys]
     timings["marginals_s"] = time.perf_counter() - t3
@@ -103,28 +103,26 @@ def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress) -> list[LoopCl
     return out
 
 
-def _graph_with(base: gtsam.NonlinearFactorGraph, loops: list[LoopClosure], use: list[int], cfg: GraphConfig,
-                kernel: str = "cauchy"):
+def _loop_graph(base: gtsam.NonlinearFactorGraph, loops: list[LoopClosure], use: list[int], cfg: GraphConfig):
+    """``base`` plus the (Cauchy-robust) loop factors ``use``: the final graph, for marginals."""
     graph = gtsam.NonlinearFactorGraph(base)
-    k = cfg.loops.cauchy_k if kernel == "cauchy" else cfg.loops.huber_k
     for i in use:
-        lc = loops[i]
-        graph.add(loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b,
-                              lc.covariance, kernel, k))
+        graph.add(_loop_factor(loops[i], "cauchy", cfg))
     return graph
 
 
+def _loop_factor(lc: LoopClosure, kernel: str, cfg: GraphConfig):
+    k = cfg.loops.cauchy_k if kernel == "cauchy" else cfg.loops.huber_k
+    return loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b, lc.covariance, kernel, k)
+
+
 def _solve_with_loops(base, estimate, runs, loops, accepted, cfg: GraphConfig) -> tuple[gtsam.Values, list[int]]:
-    """Huber solve (convex: the loops pull even from metres away), drop the loops that still
-    disagree with it, then a Cauchy solve from there (what is left of an outlier has no weight).
-    Starting a redescending kernel at the GNSS-only estimate would leave every loop at hundreds of
-    sigmas, weightless: the optimiser would ignore the loops."""
-    if not accepted:
-        return estimate, []
-    first = optimize(_graph_with(base, loops, accepted, cfg, "huber"), estimate, cfg.max_iterations, cfg.stack_mb)
-    T = _split(first, runs)
-    pruned = [i for i in accepted
-              if between_mahalanobis2(T[loops[i].run_a][loops[i].node_a], T[loops[i].run_b][loops[i].node_b],
-                                      loops[i].T_a_b, loops[i].covariance) > cfg.loops.prune_chi2]
-    kept = [i for i in accepted if i not in pruned]
-    return optimize(_graph_with(base, loops, kept, cfg), first, cfg.max_iterations, cfg.stack_mb), pruned
+    def residual2(i: int, values: gtsam.Values) -> float:
+        lc = loops[accepted[i]]
+        T_a = values.atPose3(node_key(lc.run_a, lc.node_a)).matrix()
+        T_b = values.atPose3(node_key(lc.run_b, lc.node_b)).matrix()
+        return between_mahalanobis2(T_a, T_b, lc.T_a_b, lc.covariance)
+
+    values, pruned = robust_two_stage(base, estimate, len(accepted), lambda i, kern: _loop_factor(loops[accepted[i]], kern, cfg),
+                                      residual2, cfg.loops.prune_chi2, cfg.max_iterations, cfg.stack_mb)
+    return values, [accepted[i] for i in pruned]

@@ -67,3 +67,27 @@ def marginal_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, key
 
 def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
     return np.array([values.atPose3(k).matrix() for k in keys])
+
+
+def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n: int,
+                     make_factor: Callable[[int, str], object], residual2: Callable[[int, gtsam.Values], float],
+                     prune_chi2: float, max_iterations: int, stack_mb: int) -> tuple[gtsam.Values, list[int]]:
+    """Add ``n`` robust measurements to ``base`` and solve in two stages: Huber first (convex, so
+    measurements far from ``initial`` still pull), drop those whose squared Mahalanobis residual
+    then exceeds ``prune_chi2``, and solve again with Cauchy from there (what is left of an
+    outlier has ~no weight). A redescending kernel started where every measurement sits at
+    hundreds of sigmas would make them all weightless. Returns (values, pruned indices)."""
+    if n == 0:
+        return initial, []
+
+    def graph_with(kept: list[int], kernel: str) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph(base)
+        for i in kept:
+            g.add(make_factor(i, kernel))
+        return g
+
+    everything = list(range(n))
+    first = optimize(graph_with(everything, "huber"), initial, max_iterations, stack_mb)
+    pruned = [i for i in everything if residual2(i, first) > prune_chi2]
+    kept = [i for i in everything if i not in set(pruned)]
+    return optimize(graph_with(kept, "cauchy"), first, max_iterations, stack_mb), pruned

@@ -11,6 +11,7 @@ import numpy as np
 
 from geoalign.geometry import interpolate_poses
 from geoalign.graph.build import GraphResult, build_self_consistent_graph
+from geoalign.graph.loops import LoopClosure
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.export import write_trajectories
 from geoalign.graph.metrics import absolute_errors, consistency, pass_pairs, rms
@@ -71,7 +72,28 @@ def loop_columns(store: DatasetStore, result: GraphResult) -> dict[str, np.ndarr
         "status": np.array(status, dtype=object), "reason": np.array([lc.reason for lc in L], dtype=object),
         "inlier_ratio": np.array([lc.inlier_ratio for lc in L]), "jump_m": np.array([lc.jump_m for lc in L]),
         "degenerate": np.array([lc.degenerate for lc in L]), "injected": np.array([lc.injected for lc in L]),
+        **{f"T_{c}": v for c, v in poses_to_columns(np.zeros(len(L)), np.array([lc.T_a_b for lc in L]).reshape(-1, 4, 4)).items() if c != "t"},
+        **{f"cov_{i}{j}": np.array([lc.covariance[i, j] for lc in L]) for i, j in zip(*np.triu_indices(6))},
     }
+
+
+def read_loop_closures(store: DatasetStore, name: str = STAGE[1]) -> list[LoopClosure]:
+    """The accepted (not pruned) loop closures of a saved graph, ready to go back into a graph."""
+    from geoalign.io.tables import columns_to_poses
+
+    cols = read_table(Path(store.stage_dir(STAGE[0], name)) / "loop_closures.parquet")
+    keep = cols["status"] == "accepted"
+    runs = store.run_names
+    _, T = columns_to_poses({"t": np.zeros(int(keep.sum())), **{c: cols[f"T_{c}"][keep] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
+    out = []
+    for n, i in enumerate(np.flatnonzero(keep)):
+        cov = np.zeros((6, 6))
+        for a, b in zip(*np.triu_indices(6)):
+            cov[a, b] = cov[b, a] = cols[f"cov_{a}{b}"][i]
+        out.append(LoopClosure(runs.index(cols["run_a"][i]), int(cols["node_a"][i]), runs.index(cols["run_b"][i]),
+                               int(cols["node_b"][i]), T[n], cov, True, "", float(cols["inlier_ratio"][i]),
+                               float(cols["jump_m"][i]), bool(cols["degenerate"][i])))
+    return out
 
 
 def graph_report(store: DatasetStore, result: GraphResult) -> dict[str, Any]:
