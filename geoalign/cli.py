@@ -121,6 +121,33 @@ def graph(
     Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
 
 
+@app.command()
+@friendly_errors
+def align(
+    dataset: Path = typer.Argument(..., help="Dataset store with a self-consistent graph."),
+    method: str = typer.Option("vehicle-to-map", "--method", help="vehicle-to-map (map-to-vehicle: next issue)."),
+    force: bool = typer.Option(False, "--force", help="Recompute even if current."),
+    every: int = typer.Option(10, "--every", help="Register every n-th graph node against the DSM."),
+) -> None:
+    """Align the vehicle data and the aerial map."""
+    from rich.console import Console
+
+    from geoalign.align.vehicle_to_map import VehicleToMapConfig
+    from geoalign.align.vehicle_to_map_stage import STAGE, run_vehicle_to_map_stage
+    from geoalign.graph.config import GraphConfig
+    from geoalign.io.store import DatasetStore
+    from geoalign.progress import RichProgress
+
+    if method != "vehicle-to-map":
+        raise GeoalignError(f"unknown or not yet available method {method!r}; available: vehicle-to-map")
+    store = DatasetStore.open(dataset)
+    progress = RichProgress()
+    with progress.running():
+        report = run_vehicle_to_map_stage(store, GraphConfig(), VehicleToMapConfig(every=every), progress, force=force)
+    Console().print(_report_table("vehicle-to-map (map-consistent graph)", report))
+    Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
+
+
 def _report_table(title: str, report: dict):
     from rich.table import Table
 

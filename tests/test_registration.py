@@ -240,8 +240,8 @@ def test_corridor_is_degenerate_along_x_and_box_is_not(with_features):
     else:
         assert res.degenerate and res.weak_axes == ("tx",)
         assert abs(res.weak_directions[0][3]) > 0.99
-        assert res.sigmas[3] > 0.9 * cfg.weak_sigma_m  # inflated along the corridor
-        assert res.sigmas[4] < 0.1 and res.sigmas[5] < 0.1  # not across it
+        assert res.sigmas[3] > 5 * res.sigmas[4]  # inflated along the corridor ...
+        assert res.sigmas[4] < 0.1 and res.sigmas[5] < 0.1  # ... not across it
 
 
 # --- covariance model -------------------------------------------------------------------------
@@ -261,7 +261,11 @@ def test_covariance_scale_floor_and_inflation():
     Hw[4, 4] = 1.0  # no information along y
     cw, _, weak = covariance_from_hessian(Hw, np.zeros(3), 1.0, base)
     assert len(weak) == 1 and abs(weak[0][4]) > 0.999
-    assert math.isclose(math.sqrt(cw[4, 4]), base.weak_sigma_m, rel_tol=1e-6)
+    # a weak direction is trusted weak_inflation times less than H says ...
+    assert math.isclose(cw[4, 4], base.weak_inflation * 1.0, rel_tol=1e-6)
+    Hw[4, 4] = 0.0  # ... and one with no information at all gets the weak sigma, not infinity
+    cs, _, _ = covariance_from_hessian(Hw, np.zeros(3), 1.0, base)
+    assert math.isclose(math.sqrt(cs[4, 4]), base.weak_sigma_m, rel_tol=1e-6)
 
 
 def test_covariance_about_a_far_centre_maps_back_to_the_origin():

@@ -43,7 +43,8 @@ class RegistrationConfig:
     sigma_floor_rot_rad: float = np.deg2rad(0.05)  # H⁻¹ ignores correlated errors: never trust less
     sigma_floor_trans_m: float = 0.03
     degeneracy_ratio: float = 5e-3  # eigenvalue / largest below this (scaled, centred H): weak
-    weak_sigma_m: float = 10.0  # sigma along weak directions: "this registration says nothing"
+    weak_sigma_m: float = 10.0  # cap of the sigma along weak directions: "this registration says nothing"
+    weak_inflation: float = 4.0  # variance factor along weak directions (sigma x2); tiny world: v2m RMS 8.2 -> 7.4 cm vs a flat 10 m
     min_inlier_ratio: float = 0.3
     min_inliers: int = 50
     max_plane_rmse_m: float = 0.3  # aligned: ≈ noise + clutter; a wrong basin: ≈ 0.5-0.8 m
@@ -315,8 +316,10 @@ def covariance_from_hessian(
     Hu = S @ (Ad.T @ H @ Ad) @ S
     lam, V = np.linalg.eigh(0.5 * (Hu + Hu.T))
     weak_mask = lam < cfg.degeneracy_ratio * max(float(lam[-1]), 1e-300)
-    # weak (or singular) directions carry no information: the weak sigma, not s/λ → ∞
-    var = np.where(weak_mask, cfg.weak_sigma_m**2, cfg.covariance_scale / np.maximum(lam, 1e-300))
+    # weak directions: trusted `weak_inflation` times less than H says (their little information is
+    # the most easily biased), and a singular one carries none: capped at the weak sigma, not s/λ → ∞
+    var = cfg.covariance_scale / np.maximum(lam, 1e-300)
+    var = np.where(weak_mask, np.minimum(cfg.weak_inflation * var, cfg.weak_sigma_m**2), var)
     cov_c = _apply_floors(S @ (V * var) @ V.T @ S, cfg)
     return 0.5 * (cov_c + cov_c.T), lam, [V[:, i].copy() for i in np.flatnonzero(weak_mask)]
 

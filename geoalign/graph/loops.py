@@ -3,6 +3,7 @@ verification, and (for robustness experiments only) injected false loops."""
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,11 +83,17 @@ class SubmapCache:
         self.store, self.runs, self.cfg, self.reg = store, runs, cfg, reg
         self._odo = {r.run: store.read_odometry(r.run) for r in runs}
         self._spins = {r.run: store.spins(r.run) for r in runs}
-        self._cache: dict[tuple[int, int], object] = {}
+        self._cache: OrderedDict[tuple[int, int], object] = OrderedDict()
 
-    def get(self, r: int, n: int):
-        if (r, n) not in self._cache:
+    def get(self, r: int, n: int, capacity: int = 64):
+        """The prepared submap of node n of run r; least recently used ones are dropped (each
+        holds ~5 MB of points, covariances and a KdTree: all of them would not fit)."""
+        if (r, n) in self._cache:
+            self._cache.move_to_end((r, n))
+        else:
             self._cache[(r, n)] = prepare(self.points(r, n), self.reg)
+            while len(self._cache) > capacity:
+                self._cache.popitem(last=False)
         return self._cache[(r, n)]
 
     def points(self, r: int, n: int) -> np.ndarray:

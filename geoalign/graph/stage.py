@@ -12,6 +12,7 @@ import numpy as np
 from geoalign.geometry import interpolate_poses
 from geoalign.graph.build import GraphResult, build_self_consistent_graph
 from geoalign.graph.loops import LoopClosure
+from geoalign.graph.nodes import RunNodes
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.export import write_trajectories
 from geoalign.graph.metrics import absolute_errors, consistency, pass_pairs, rms
@@ -52,10 +53,15 @@ def run_graph_stage(store: DatasetStore, cfg: GraphConfig, progress: Progress,
 
 
 def poses_columns(store: DatasetStore, result: GraphResult) -> dict[str, np.ndarray]:
+    return pose_table(result.runs, result.T, result.sigma)
+
+
+def pose_table(runs: list[RunNodes], T: list[np.ndarray], sigma: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """The poses.parquet schema of every graph-like stage: run, node, spin, t, pose, sigmas."""
     cols: dict[str, list] = {}
-    for run, T, sig in zip(result.runs, result.T, result.sigma):
+    for run, T_run, sig in zip(runs, T, sigma):
         part = {"run": np.full(len(run), run.run), "node": np.arange(len(run)), "spin": run.spin,
-                **poses_to_columns(run.t, T), **{c: sig[:, i] for i, c in enumerate(SIGMA_COLUMNS)}}
+                **poses_to_columns(run.t, T_run), **{c: sig[:, i] for i, c in enumerate(SIGMA_COLUMNS)}}
         for k, v in part.items():
             cols.setdefault(k, []).append(np.asarray(v))
     return {k: np.concatenate(v) for k, v in cols.items()}
@@ -126,11 +132,15 @@ def truth_report(store: DatasetStore, t: list[np.ndarray], T: list[np.ndarray]) 
             "abs_error_rms_m": rms(err_w), "abs_error_map_rms_m": rms(err_m), "abs_yaw_error_map_rms_deg": rms(yaw_m)}
 
 
-def read_graph_poses(store: DatasetStore, name: str = STAGE[1]) -> dict[str, dict[str, np.ndarray]]:
-    """Per run: t, T (K,4,4), sigma (K,6), spin — the saved graph, for the later stages."""
+def read_graph_poses(store: DatasetStore, name: str = STAGE[1], kind: str = STAGE[0]) -> dict[str, dict[str, np.ndarray]]:
+    """Per run: t, T (K,4,4), sigma (K,6), spin — a saved graph-like stage, for the later stages."""
+    from geoalign.errors import GeoalignError
     from geoalign.io.tables import columns_to_poses
 
-    path = Path(store.stage_dir(STAGE[0], name)) / "poses.parquet"
+    path = Path(store.stage_dir(kind, name)) / "poses.parquet"
+    if not path.is_file():
+        hint = "run `geoalign graph DIR` first" if kind == "graphs" else f"run the {name} stage first"
+        raise GeoalignError(f"{path} not found: {hint}")
     cols = read_table(path, ["run", "node", "spin", *SIGMA_COLUMNS])
     out = {}
     for run in store.run_names:

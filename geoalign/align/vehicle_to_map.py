@@ -1,0 +1,160 @@
+"""Vehicle-to-map alignment: per-node LiDAR submaps registered to the DSM become unary factors
+in the self-consistent graph, which re-optimised gives the map-consistent graph (DESIGN §7).
+
+For every ``every``-th node k of every run: the spins in [t_k, t_k + τ] placed with the
+self-consistent poses, in the vehicle frame of node k; GICP against the DSM target (built once
+for the whole area) from the self-consistent pose. The result *is* a measurement of
+T_map_vehicle_k with a covariance in its body frame — exactly a gtsam PriorFactorPose3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from geoalign.align.dsm_target import build_dsm_target
+from geoalign.align.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
+from geoalign.align.submaps import accumulate_spins
+from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
+from geoalign.graph.build import base_graph
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key
+from geoalign.graph.loops import LoopClosure
+from geoalign.graph.nodes import RunNodes
+from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
+from geoalign.io.store import DatasetStore
+from geoalign.progress import NullProgress, Progress
+
+
+@dataclass(frozen=True)
+class VehicleToMapConfig:
+    tau_s: float = 1.0  # submap: spins in [t_k, t_k + tau]
+    every: int = 10  # a unary factor at every n-th node (10 = about one per second of driving)
+    submap_max_range_m: float = 60.0
+    with_walls: bool = True  # the DSM target gets vertical faces at height steps (docs/registration.md)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    huber_k: float = 3.0
+    cauchy_k: float = 2.0
+    prune_chi2: float = 30.0
+    target_margin_m: float = 80.0  # DSM target extent beyond the drives
+    # GNSS measures the world, not the (misregistered) map: in the map-consistent graph it is only
+    # a weak anchor, or it would pull degenerate stretches (along-track on a bare road) off the map
+    gnss_sigma_floor_m: tuple[float, float, float] = (2.0, 2.0, 2.0)
+
+
+@dataclass(frozen=True)
+class NodeResult:
+    """What the map-consistent graph and the per-node report need of one node's registration."""
+
+    run: int
+    node: int
+    T_map_vehicle: np.ndarray  # (4,4) the registration's estimate of the node pose
+    covariance: np.ndarray  # (6,6) body frame, [rx ry rz tx ty tz]
+    accepted: bool
+    reason: str
+    degenerate: bool
+    weak_axes: str  # e.g. "tx" or "tx,rz"; "" when well constrained
+    inlier_ratio: float
+    plane_rmse_m: float
+    jump_m: float
+    sigma_xy_m: float  # sqrt of the larger horizontal variance about the submap centre
+
+    @staticmethod
+    def of(run: int, node: int, r: RegistrationResult) -> "NodeResult":
+        return NodeResult(run, node, r.T_target_source, r.covariance, r.accepted, r.reason, r.degenerate,
+                          ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), float(r.jump_m),
+                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))))
+
+
+def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
+    """The DSM (with walls) over the drives' extent, prepared once for every node."""
+    xy = np.vstack([T[:, :2, 3] for T in poses])
+    lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
+    return build_dsm_target(store.read_dsm(), store.meta.origin, (lo[0], lo[1], hi[0], hi[1]),
+                            cfg.registration, with_walls=cfg.with_walls)
+
+
+def node_submap(store: DatasetStore, run: str, t_nodes: np.ndarray, T_nodes: np.ndarray, k: int,
+                cfg: VehicleToMapConfig) -> np.ndarray:
+    """Spins in [t_k, t_k + tau] in the vehicle frame of node k, placed with the graph's poses."""
+    reader = store.spins(run)
+    ts = reader.timestamps
+    idx = np.flatnonzero((ts >= t_nodes[k]) & (ts <= min(t_nodes[k] + cfg.tau_s, t_nodes[-1])))
+    T_k_spin = invert(T_nodes[k]) @ interpolate_poses(ts[idx], t_nodes, T_nodes)
+    return accumulate_spins(reader, idx, T_k_spin, store.meta.T_vehicle_lidar, voxel=cfg.registration.source_voxel_m / 2,
+                            max_range=cfg.submap_max_range_m)
+
+
+def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], r: int, k: int,
+                  target: PreparedCloud, cfg: VehicleToMapConfig) -> NodeResult:
+    source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg), cfg.registration)
+    return NodeResult.of(r, k, register(source, target, T_sc[r][k], cfg.registration))
+
+
+def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
+                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+    """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM unaries, solved
+    from the self-consistent poses. Returns (poses per run, sigmas per run, pruned unaries)."""
+    weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
+    graph, _ = base_graph(runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
+    for lc in loops:
+        graph.add(loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b,
+                              lc.covariance, "cauchy", graph_cfg.loops.cauchy_k))
+    initial = gtsam.Values()
+    for r, T in enumerate(T_sc):
+        for k in range(len(T)):
+            initial.insert(node_key(r, k), gtsam.Pose3(T[k]))
+    use = [u for u in unaries if u.accepted]
+
+    def factor(i: int, kernel: str):
+        u = use[i]
+        est = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[kernel]
+        k = cfg.huber_k if kernel == "huber" else cfg.cauchy_k
+        model = gtsam.noiseModel.Robust.Create(est.Create(k), gtsam.noiseModel.Gaussian.Covariance(u.covariance))
+        return gtsam.PriorFactorPose3(node_key(u.run, u.node), gtsam.Pose3(u.T_map_vehicle), model)
+
+    def residual2(i: int, values: gtsam.Values) -> float:
+        u = use[i]
+        X = values.atPose3(node_key(u.run, u.node)).matrix()
+        return between_mahalanobis2(np.eye(4), X, u.T_map_vehicle, u.covariance)
+
+    values, pruned = robust_two_stage(graph, initial, len(use), factor, residual2, cfg.prune_chi2,
+                                      graph_cfg.max_iterations, graph_cfg.stack_mb)
+    final = gtsam.NonlinearFactorGraph(graph)
+    for i in range(len(use)):
+        if i not in set(pruned):
+            final.add(factor(i, "cauchy"))
+    keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
+    poses = [pose_matrices(values, k) for k in keys]
+    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
+    return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+
+
+def correction(T_sc: np.ndarray, T_mc: np.ndarray) -> np.ndarray:
+    """(N,3) dx, dy (m, local frame) and dyaw (rad) from self-consistent to map-consistent."""
+    return np.column_stack([T_mc[:, 0, 3] - T_sc[:, 0, 3], T_mc[:, 1, 3] - T_sc[:, 1, 3],
+                            wrap_angle(yaw_of(T_mc) - yaw_of(T_sc))])
+
+
+def register_all(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], cfg: VehicleToMapConfig,
+                 done: dict[tuple[int, int], NodeResult] | None = None, progress: Progress | None = None,
+                 on_result: Callable[[NodeResult], None] | None = None) -> list[NodeResult]:
+    """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
+    (an interrupted run resumes); small_gicp runs each alignment on all cores."""
+    progress = progress or NullProgress()
+    done = dict(done or {})
+    todo = [(r, k) for r, run in enumerate(runs) for k in range(0, len(run), cfg.every)]
+    target = None
+    with progress.stage("vehicle-to-map GICP", len(todo)) as stage:
+        for r, k in todo:
+            if (r, k) not in done:
+                target = target or dsm_target_for(store, T_sc, cfg)
+                done[(r, k)] = register_node(store, runs, T_sc, r, k, target, cfg)
+                if on_result is not None:
+                    on_result(done[(r, k)])
+            stage.advance()
+    return [done[rk] for rk in todo]

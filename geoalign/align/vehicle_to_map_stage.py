@@ -1,0 +1,156 @@
+"""The vehicle-to-map stage: register nodes (resumable), solve the map-consistent graph, report,
+and write ``aligned/vehicle_to_map/`` (poses with sigmas, per-node report, report.json, meta.json,
+figures)."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, correction, map_consistent_graph, register_all
+from geoalign.errors import GeoalignError
+from geoalign.geometry import quat_of
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.metrics import absolute_errors, rms
+from geoalign.graph.nodes import RunNodes, run_nodes
+from geoalign.graph.stage import STAGE as GRAPH_STAGE
+from geoalign.graph.stage import pose_table, read_graph_poses, read_loop_closures
+from geoalign.io.stage import digest_config, digest_files, is_current, read_stage_meta, stage_meta, stage_output, write_json
+from geoalign.io.store import DatasetStore
+from geoalign.io.tables import columns_to_poses, read_table, write_table
+from geoalign.progress import Progress
+
+STAGE = ("aligned", "vehicle_to_map")
+_FLUSH_EVERY = 25
+
+
+def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: VehicleToMapConfig, progress: Progress,
+                             force: bool = False) -> dict[str, Any]:
+    out = store.stage_dir(*STAGE)
+    sc_dir = store.stage_dir(*GRAPH_STAGE)
+    sc = read_graph_poses(store)
+    inputs = {"self_consistent": digest_files([sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"]),
+              "config": digest_config(dataclasses.asdict(cfg))}
+    if not force and is_current(out, inputs):
+        return read_stage_meta(out)["report"]
+    runs = _nodes_like_saved(store, graph_cfg, sc)
+    T_sc = [sc[r.run]["T"] for r in runs]
+    work = out.parent / f".{STAGE[1]}.work"
+    results = register_all(store, runs, T_sc, cfg, _load_work(work, inputs), progress, _Flusher(work, inputs))
+    poses, sigmas, pruned = map_consistent_graph(runs, T_sc, read_loop_closures(store), results, graph_cfg, cfg)
+    report = v2m_report(store, runs, T_sc, poses, results, pruned)
+    with stage_output(out) as tmp:
+        write_table(tmp / "poses.parquet", pose_table(runs, poses, sigmas))
+        write_table(tmp / "nodes.parquet", node_table(runs, T_sc, poses, results, pruned))
+        write_json(tmp / "report.json", report)
+        write_json(tmp / "meta.json", {**stage_meta(dataclasses.asdict(cfg), inputs, {}), "report": report})
+        if store.has_truth:
+            from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
+
+            draw_vehicle_to_map(store, runs, T_sc, poses, results, cfg, tmp)
+    shutil.rmtree(work, ignore_errors=True)
+    return report
+
+
+def _nodes_like_saved(store: DatasetStore, graph_cfg: GraphConfig, sc: dict) -> list[RunNodes]:
+    runs = [run_nodes(store, r, graph_cfg) for r in store.run_names]
+    for r in runs:
+        if len(r) != len(sc[r.run]["t"]) or not np.allclose(r.t, sc[r.run]["t"]):
+            raise GeoalignError(f"run {r.run}: the saved self-consistent graph has other nodes than this graph "
+                                "config gives; rebuild it with `geoalign graph DIR --force` and the same settings")
+    return runs
+
+
+class _Flusher:
+    """Writes finished node results to the work folder in small atomic chunks (for resuming)."""
+
+    def __init__(self, work: Path, inputs: dict[str, str]) -> None:
+        self.work, self.inputs, self.buffer = work, inputs, []
+        work.mkdir(parents=True, exist_ok=True)
+        write_json(work / "inputs.json", inputs)
+
+    def __call__(self, result: NodeResult) -> None:
+        self.buffer.append(result)
+        if len(self.buffer) >= _FLUSH_EVERY:
+            n = len(list(self.work.glob("chunk_*.parquet")))
+            write_table(self.work / f"chunk_{n:05d}.parquet", _result_columns(self.buffer))
+            self.buffer = []
+
+
+def _result_columns(results: list[NodeResult]) -> dict[str, np.ndarray]:
+    T = np.array([r.T_map_vehicle for r in results])
+    cols = {f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
+            for f in dataclasses.fields(NodeResult) if f.name not in ("T_map_vehicle", "covariance")}
+    cols.update({"x": T[:, 0, 3], "y": T[:, 1, 3], "z": T[:, 2, 3]})
+    cols.update(dict(zip(("qx", "qy", "qz", "qw"), quat_of(T).T)))
+    cols.update({f"cov_{i}{j}": np.array([r.covariance[i, j] for r in results]) for i in range(6) for j in range(6)})
+    return cols
+
+
+def _load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], NodeResult]:
+    """Results of an interrupted run with the same inputs (anything else is discarded)."""
+    import json
+
+    if not (work / "inputs.json").is_file() or json.loads((work / "inputs.json").read_text()) != inputs:
+        shutil.rmtree(work, ignore_errors=True)
+        return {}
+    done = {}
+    for chunk in sorted(work.glob("chunk_*.parquet")):
+        c = read_table(chunk)
+        _, T = columns_to_poses({"t": np.zeros(len(c["run"])), **{k: c[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
+        for i in range(len(T)):
+            cov = np.array([[c[f"cov_{a}{b}"][i] for b in range(6)] for a in range(6)])
+            r = NodeResult(int(c["run"][i]), int(c["node"][i]), T[i], cov, bool(c["accepted"][i]), str(c["reason"][i]),
+                           bool(c["degenerate"][i]), str(c["weak_axes"][i]), float(c["inlier_ratio"][i]),
+                           float(c["plane_rmse_m"][i]), float(c["jump_m"][i]), float(c["sigma_xy_m"][i]))
+            done[(r.run, r.node)] = r
+    return done
+
+
+def node_table(runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str, np.ndarray]:
+    pr = set(pruned)
+    corr = np.array([correction(T_sc[u.run][u.node][None], poses[u.run][u.node][None])[0] for u in results])
+    status = ["pruned" if (u.run, u.node) in pr else ("accepted" if u.accepted else "rejected") for u in results]
+    return {"run": np.array([runs[u.run].run for u in results], dtype=object),
+            "node": np.array([u.node for u in results]), "t": np.array([runs[u.run].t[u.node] for u in results]),
+            "status": np.array(status, dtype=object), "reason": np.array([u.reason for u in results], dtype=object),
+            "degenerate": np.array([u.degenerate for u in results]),
+            "weak_axes": np.array([u.weak_axes for u in results], dtype=object),
+            "inlier_ratio": np.array([u.inlier_ratio for u in results]),
+            "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
+            "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
+            "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}
+
+
+def v2m_report(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str, Any]:
+    accepted = sum(1 for u in results if u.accepted) - len(pruned)
+    report: dict[str, Any] = {"nodes": int(sum(len(r) for r in runs)), "registered": len(results),
+                              "accepted": accepted, "rejected": len(results) - accepted,
+                              "pruned": len(pruned), "degenerate": sum(1 for u in results if u.degenerate)}
+    if store.has_truth:
+        report.update(_truth(store, runs, T_sc, poses, results))
+    return report
+
+
+def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult]) -> dict[str, float]:
+    from geoalign.geometry import interpolate_poses
+    from geoalign.sim.truth import SimTruth
+
+    truth = SimTruth.of(store)
+    T_map = [truth.field_dsm.map_frame_truth(interpolate_poses(r.t, *truth.world_poses(r.run))) for r in runs]
+    mc = [absolute_errors(P, Tm) for P, Tm in zip(poses, T_map)]
+    sc = [absolute_errors(P, Tm) for P, Tm in zip(T_sc, T_map)]
+    degenerate = [np.zeros(len(r), dtype=bool) for r in runs]
+    for u in results:  # a degenerate registration speaks for the nodes of its submap window
+        if u.degenerate:
+            degenerate[u.run][u.node:u.node + 10] = True
+    err = np.concatenate([e for e, _ in mc])
+    deg = np.concatenate(degenerate)
+    return {"map_consistent_rms_m": rms(err), "map_consistent_rms_deg": rms(np.concatenate([y for _, y in mc])),
+            "self_consistent_rms_m": rms(np.concatenate([e for e, _ in sc])),
+            "self_consistent_rms_deg": rms(np.concatenate([y for _, y in sc])),
+            "map_consistent_rms_m_at_degenerate": rms(err[deg]), "map_consistent_rms_m_elsewhere": rms(err[~deg])}

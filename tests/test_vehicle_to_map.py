@@ -1,0 +1,100 @@
+"""Vehicle-to-map alignment on the tiny world, against the truth in the map frame."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+import geoalign.align.vehicle_to_map as v2m
+from geoalign.align.vehicle_to_map import VehicleToMapConfig
+from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
+from geoalign.errors import GeoalignError
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.stage import read_graph_poses, run_graph_stage
+from geoalign.io.store import DatasetStore
+from geoalign.io.tables import read_table
+from geoalign.progress import NullProgress
+
+GRAPH = GraphConfig(node_every=2)
+CFG = VehicleToMapConfig(every=10)
+
+
+def _copy_store(store: DatasetStore, dest) -> DatasetStore:
+    shutil.copytree(store.root, dest, ignore=shutil.ignore_patterns("points.bin", "graphs", "aligned"))
+    for run in store.run_names:
+        (dest / "runs" / run / "spins" / "points.bin").symlink_to(store.root / "runs" / run / "spins" / "points.bin")
+    return DatasetStore.open(dest)
+
+
+@pytest.fixture(scope="module")
+def aligned(tiny_store, tmp_path_factory):
+    store = _copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
+    run_graph_stage(store, GRAPH, NullProgress())
+    return store, run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())
+
+
+def test_map_consistent_poses_agree_with_the_map(aligned):
+    store, report = aligned
+    assert report["self_consistent_rms_m"] > 0.4  # the misregistration the alignment must remove
+    assert report["map_consistent_rms_m"] < 0.12
+    assert report["map_consistent_rms_m"] < report["self_consistent_rms_m"] / 4
+    assert report["map_consistent_rms_deg"] < 0.06
+    assert report["accepted"] > 0.8 * report["registered"]
+
+
+def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligned):
+    store, report = aligned
+    nodes = read_table(store.stage_dir("aligned", "vehicle_to_map") / "nodes.parquet")
+    assert report["degenerate"] >= 3 and nodes["degenerate"].sum() == report["degenerate"]
+    assert any("tx" in w for w in nodes["weak_axes"][nodes["degenerate"]])  # along-track on the arterial
+    rejected = nodes["status"] == "rejected"
+    assert rejected.any() and all(nodes["reason"][rejected])  # e.g. under the overpass: the DSM shows the deck
+    # held by their neighbours: not far worse than the well-constrained places
+    assert report["map_consistent_rms_m_at_degenerate"] < 4 * report["map_consistent_rms_m_elsewhere"]
+
+
+def test_outputs_and_sigmas(aligned):
+    store, report = aligned
+    out = store.stage_dir("aligned", "vehicle_to_map")
+    for name in ("poses.parquet", "nodes.parquet", "report.json", "meta.json", "overlay.png", "corrections_and_error.png"):
+        assert (out / name).is_file(), name
+    mc = read_graph_poses(store, "vehicle_to_map", kind="aligned")
+    sc = read_graph_poses(store)
+    for run in store.run_names:
+        assert len(mc[run]["t"]) == len(sc[run]["t"])
+        # the DSM unaries make the poses far more certain than GNSS alone
+        assert np.median(mc[run]["sigma"][:, 3:5]) < np.median(sc[run]["sigma"][:, 3:5])
+
+
+def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
+    store, report = aligned
+    cfg = dataclasses.replace(CFG, every=18)  # ~36 registrations: one chunk of 25 is flushed before the stop
+    calls = {"n": 0}
+    real = v2m.register_node
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 27:
+            raise KeyboardInterrupt  # the user pressed Ctrl-C
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(v2m, "register_node", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True)
+    # the finished stage from before is untouched, and 25 results were kept for resuming
+    assert (store.stage_dir("aligned", "vehicle_to_map") / "poses.parquet").is_file()
+    calls["n"] = 0
+    monkeypatch.setattr(v2m, "register_node", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1])
+    resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True)
+    total = resumed["registered"]
+    assert calls["n"] == total - 25
+    assert not (store.root / "aligned" / ".vehicle_to_map.work").exists()
+
+
+def test_missing_graph_is_a_clear_error(tiny_store, tmp_path):
+    store = _copy_store(tiny_store, tmp_path / "copy")
+    with pytest.raises(GeoalignError, match="geoalign graph"):
+        run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())
