@@ -164,10 +164,17 @@ def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Working directory of the demo."),
     preset: str = typer.Option("demo", "--preset", help="World preset (tiny for a quick look)."),
 ) -> None:
-    """The README demo: simulate the demo world (reused if present), summarise it, draw it."""
+    """The README demo: simulate the world (reused if present), draw it, build the self-consistent
+    graph, align vehicle-to-map, and report each stage against the simulator's truth."""
     from rich.console import Console
 
+    from geoalign.align.vehicle_to_map import VehicleToMapConfig
+    from geoalign.align.vehicle_to_map_stage import STAGE as V2M
+    from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
     from geoalign.config import load_sim_preset
+    from geoalign.graph.config import GraphConfig
+    from geoalign.graph.stage import STAGE as GRAPH
+    from geoalign.graph.stage import run_graph_stage
     from geoalign.io.store import DatasetStore
     from geoalign.progress import RichProgress
     from geoalign.show import draw_dataset
@@ -176,17 +183,19 @@ def demo(
 
     console = Console()
     store_path = out / "world"
-    if not (store_path / "dataset.yaml").exists():
-        progress = RichProgress()
-        with progress.running():
+    progress = RichProgress()
+    with progress.running():
+        if not (store_path / "dataset.yaml").exists():
             run_simulation(load_sim_preset(preset), store_path, progress)
-    else:
-        console.print(f"reusing {store_path} (delete it to simulate again)")
-    store = DatasetStore.open(store_path)
+        store = DatasetStore.open(store_path)
+        draw_dataset(store, out / "world.png")
+        graph_report = run_graph_stage(store, GraphConfig(), progress)
+        v2m_report = run_vehicle_to_map_stage(store, GraphConfig(), VehicleToMapConfig(), progress)
     console.print(summary_table(dataset_summary(store)))
-    figure = out / "world.png"
-    draw_dataset(store, figure)
-    console.print(f"[green]figure:[/] {figure}")
+    console.print(_report_table("self-consistent graph (the 'no alignment' labels)", graph_report))
+    console.print(_report_table("vehicle-to-map (map-consistent labels)", v2m_report))
+    console.print(f"[green]figures:[/] {out / 'world.png'}, {store.stage_dir(*GRAPH) / 'graph.png'}, "
+                  f"{store.stage_dir(*V2M)}/*.png")
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -20,6 +20,22 @@ def tiny_store(tmp_path_factory) -> DatasetStore:
     return DatasetStore.open(path)
 
 
+def copy_of_store(store: DatasetStore, dest: Path) -> DatasetStore:
+    """A private copy of ``store`` (small files copied, the big spin files linked) that a test may
+    modify or write stages into without touching the shared one."""
+    import shutil
+
+    shutil.copytree(store.root, dest, ignore=shutil.ignore_patterns("points.bin", "graphs", "aligned", "models"))
+    for run in store.run_names:
+        (dest / "runs" / run / "spins" / "points.bin").symlink_to(store.root / "runs" / run / "spins" / "points.bin")
+    return DatasetStore.open(dest)
+
+
+@pytest.fixture(scope="session")
+def copy_store():
+    return copy_of_store
+
+
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     if not REAL_DATA.is_dir():

@@ -62,13 +62,8 @@ def test_missing_store(tmp_path):
         assert "nope" in line
 
 
-def test_wrong_schema_version(tmp_path, tiny_store):
-    import shutil
-
-    copy = tmp_path / "copy"
-    shutil.copytree(tiny_store.root, copy, ignore=shutil.ignore_patterns("points.bin"))
-    for run in tiny_store.run_names:  # the points are big and irrelevant here: link them
-        (copy / "runs" / run / "spins" / "points.bin").symlink_to(tiny_store.root / "runs" / run / "spins" / "points.bin")
+def test_wrong_schema_version(tmp_path, tiny_store, copy_store):
+    copy = copy_store(tiny_store, tmp_path / "copy").root
     meta = yaml.safe_load((copy / "dataset.yaml").read_text())
     meta["schema_version"] = 99
     (copy / "dataset.yaml").write_text(yaml.safe_dump(meta))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import shutil
 
 import numpy as np
 import pytest
@@ -64,8 +63,8 @@ def test_false_loops_and_a_gnss_outage_do_not_wreck_the_graph(tiny_store, clean)
     assert np.median(sigma[outage, 3:5]) > 1.1 * np.median(sigma[~outage & (t > 45), 3:5])
 
 
-def test_stage_writes_poses_loops_reports_and_trajectories(tiny_store, tmp_path, monkeypatch):
-    store = _copy_store(tiny_store, tmp_path / "copy")
+def test_stage_writes_poses_loops_reports_and_trajectories(tiny_store, tmp_path, monkeypatch, copy_store):
+    store = copy_store(tiny_store, tmp_path / "copy")
     cfg = dataclasses.replace(CFG, node_every=4)
     report = run_graph_stage(store, cfg, NullProgress())
     out = store.stage_dir("graphs", "self_consistent")
@@ -98,16 +97,8 @@ def test_tum_and_kitti_text_round_trip():
     np.testing.assert_allclose(kitti.reshape(2, 3, 4), T[:, :3, :], atol=1e-8)
 
 
-def _copy_store(store: DatasetStore, dest) -> DatasetStore:
-    """A copy of the store's small files, with the big spin files linked."""
-    shutil.copytree(store.root, dest, ignore=shutil.ignore_patterns("points.bin", "graphs", "aligned"))
-    for run in store.run_names:
-        (dest / "runs" / run / "spins" / "points.bin").symlink_to(store.root / "runs" / run / "spins" / "points.bin")
-    return DatasetStore.open(dest)
-
-
-def test_a_run_without_gnss_is_a_clear_error(tiny_store, tmp_path):
-    store = _copy_store(tiny_store, tmp_path / "copy")
+def test_a_run_without_gnss_is_a_clear_error(tiny_store, tmp_path, copy_store):
+    store = copy_store(tiny_store, tmp_path / "copy")
     path = store.root / "runs" / store.run_names[1] / "gnss.parquet"
     cols = read_table(path)
     write_table(path, {k: v[:3] for k, v in cols.items()})
@@ -115,8 +106,8 @@ def test_a_run_without_gnss_is_a_clear_error(tiny_store, tmp_path):
         build_self_consistent_graph(DatasetStore.open(store.root), CFG)
 
 
-def test_nan_odometry_is_a_clear_error(tiny_store, tmp_path):
-    store = _copy_store(tiny_store, tmp_path / "copy")
+def test_nan_odometry_is_a_clear_error(tiny_store, tmp_path, copy_store):
+    store = copy_store(tiny_store, tmp_path / "copy")
     path = store.root / "runs" / store.run_names[0] / "odometry.parquet"
     cols = read_table(path)
     cols["x"][100] = np.nan
@@ -125,10 +116,10 @@ def test_nan_odometry_is_a_clear_error(tiny_store, tmp_path):
         build_self_consistent_graph(DatasetStore.open(store.root), CFG)
 
 
-def test_empty_spins_give_rejected_loops_not_a_crash(tiny_store, tmp_path):
+def test_empty_spins_give_rejected_loops_not_a_crash(tiny_store, tmp_path, copy_store):
     from geoalign.io.spins import SpinWriter
 
-    store = _copy_store(tiny_store, tmp_path / "copy")
+    store = copy_store(tiny_store, tmp_path / "copy")
     run = store.run_names[0]
     spins_dir = store.root / "runs" / run / "spins"
     ts = store.spins(run).timestamps

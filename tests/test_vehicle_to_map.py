@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import shutil
 
 import numpy as np
 import pytest
@@ -22,16 +21,9 @@ GRAPH = GraphConfig(node_every=2)
 CFG = VehicleToMapConfig(every=10)
 
 
-def _copy_store(store: DatasetStore, dest) -> DatasetStore:
-    shutil.copytree(store.root, dest, ignore=shutil.ignore_patterns("points.bin", "graphs", "aligned"))
-    for run in store.run_names:
-        (dest / "runs" / run / "spins" / "points.bin").symlink_to(store.root / "runs" / run / "spins" / "points.bin")
-    return DatasetStore.open(dest)
-
-
 @pytest.fixture(scope="module")
-def aligned(tiny_store, tmp_path_factory):
-    store = _copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
+def aligned(tiny_store, tmp_path_factory, copy_store):
+    store = copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
     run_graph_stage(store, GRAPH, NullProgress())
     return store, run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())
 
@@ -94,7 +86,7 @@ def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
     assert not (store.root / "aligned" / ".vehicle_to_map.work").exists()
 
 
-def test_missing_graph_is_a_clear_error(tiny_store, tmp_path):
-    store = _copy_store(tiny_store, tmp_path / "copy")
+def test_missing_graph_is_a_clear_error(tiny_store, tmp_path, copy_store):
+    store = copy_store(tiny_store, tmp_path / "copy")
     with pytest.raises(GeoalignError, match="geoalign graph"):
         run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())

@@ -87,7 +87,13 @@ def read_loop_closures(store: DatasetStore, name: str = STAGE[1]) -> list[LoopCl
     """The accepted (not pruned) loop closures of a saved graph, ready to go back into a graph."""
     from geoalign.io.tables import columns_to_poses
 
-    cols = read_table(Path(store.stage_dir(STAGE[0], name)) / "loop_closures.parquet")
+    from geoalign.errors import GeoalignError
+
+    path = Path(store.stage_dir(STAGE[0], name)) / "loop_closures.parquet"
+    cols = read_table(path, ["status", "run_a", "node_a", "run_b", "node_b"])
+    if "T_x" not in cols:
+        raise GeoalignError(f"{path} was written by an older geoalign without the loop measurements; "
+                            "rebuild the graph with `geoalign graph DIR --force`")
     keep = cols["status"] == "accepted"
     runs = store.run_names
     _, T = columns_to_poses({"t": np.zeros(int(keep.sum())), **{c: cols[f"T_{c}"][keep] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
