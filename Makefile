@@ -21,7 +21,7 @@ demo: setup
 	$(VENV)/bin/geoalign demo --out $(DEMO_OUT)
 
 test: setup
-	$(PY) -m pytest -n 2 tests
+	$(PY) -m pytest -n 2 --dist loadfile tests
 
 bench: setup
 	$(PY) bench/bench_sim.py

@@ -36,7 +36,9 @@ class VehicleToMapConfig:
     every: int = 10  # a unary factor at every n-th node (10 = about one per second of driving)
     submap_max_range_m: float = 60.0
     with_walls: bool = True  # the DSM target gets vertical faces at height steps (docs/registration.md)
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    # the jump gate must pass misregistration (up to ~1.5 m) plus the GNSS bias left in the
+    # self-consistent poses (~0.5 m), seen at the submap centroid: 2 m rejected whole streets on demo
+    registration: RegistrationConfig = field(default_factory=lambda: RegistrationConfig(max_jump_m=3.0))
     huber_k: float = 3.0
     cauchy_k: float = 2.0
     prune_chi2: float = 30.0

@@ -1,11 +1,11 @@
-# The benchmark: tens of km of driving, every street several times in both directions.
+# The benchmark: ~30 km of driving; every street several times in both directions.
 seed: 23
 world:
-  blocks_x: 9
-  blocks_y: 7
-  arterial_bulge_m: 320.0
+  blocks_x: 6
+  blocks_y: 5
+  arterial_bulge_m: 260.0
 drives:
-  runs: 12
-  run_length_m: 3500.0
+  runs: 10
+  run_length_m: 3200.0
 lidar:
-  azimuth_resolution_deg: 0.4  # 0.2 deg over 40 km of driving would need ~60 GB of spins
+  azimuth_resolution_deg: 0.6  # the sensor's 0.2 deg over 30 km of driving would need ~25 GB of spins

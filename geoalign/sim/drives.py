@@ -40,7 +40,8 @@ def plan_routes(roads: RoadNetwork, cfg: DriveConfig, rng: np.random.Generator) 
         prev_edge, length, route = -1, 0.0, []
         while length < cfg.run_length_m:
             options = [(e, o) for e, o in roads.incident(node) if e != prev_edge] or roads.incident(node)
-            weights = np.array([1.0 / (1.0 + visits.get((e, node), 0)) ** 2 for e, _ in options])
+            # strongly prefer the directed edge driven least so far: every street, both ways, often
+            weights = np.array([1.0 / (1.0 + visits.get((e, node), 0)) ** 6 for e, _ in options])
             e, other = options[int(rng.choice(len(options), p=weights / weights.sum()))]
             visits[(e, node)] = visits.get((e, node), 0) + 1
             route.append((e, node))
