@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import typer
 
 from geoalign.errors import GeoalignError
@@ -146,6 +147,71 @@ def align(
         report = run_vehicle_to_map_stage(store, GraphConfig(), VehicleToMapConfig(every=every), progress, force=force)
     Console().print(_report_table("vehicle-to-map (map-consistent graph)", report))
     Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
+
+
+@app.command()
+@friendly_errors
+def train(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    labels: str = typer.Option("vehicle-to-map", "--labels", help="none | vehicle-to-map | truth | world | a poses.parquet."),
+    modality: str = typer.Option("dsm", "--modality", help="rgb | dsm | rgb+dsm."),
+    out: Path = typer.Option(None, "--out", help="Model folder (default models/<labels>-<modality>)."),
+    steps: int = typer.Option(None, "--steps", help="Training steps (default from the preset)."),
+    preset: str = typer.Option("demo", "--preset", help="Localizer preset: tiny | demo | city."),
+    device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda if available)."),
+    force: bool = typer.Option(False, "--force", help="Retrain even if a finished model exists."),
+) -> None:
+    """Train the learned localizer on a label source and aerial modality (resumes if interrupted)."""
+    from geoalign.localize.commands import train_command
+    from geoalign.progress import RichProgress
+
+    progress = RichProgress()
+    with progress.running():
+        result = train_command(dataset, labels, modality, out, steps, preset, None, device, force, progress)
+    typer.echo(f"wrote {result.model_path} ({result.steps} steps, {result.seconds:.0f} s)")
+
+
+@app.command()
+@friendly_errors
+def evaluate(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    model: str = typer.Option(..., "--model", help="A model folder, or 'baseline' (NCC, no learning)."),
+    labels: str = typer.Option("vehicle-to-map", "--labels", help="Label source of the priors (as for train)."),
+    modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
+    preset: str = typer.Option("demo", "--preset"),
+    max_samples: int = typer.Option(None, "--max-samples"),
+) -> None:
+    """RMS / P50 / P99 lateral, longitudinal, yaw error on the held-out region, vs map-frame truth."""
+    from geoalign.localize.commands import evaluate_command
+    from geoalign.progress import RichProgress
+
+    progress = RichProgress()
+    with progress.running():
+        result = evaluate_command(dataset, model, labels, modality, None, None, preset, max_samples, 0, None, progress)
+    from geoalign.evaluate.metrics import markdown_table
+
+    typer.echo(markdown_table({str(model): result.metrics}))
+
+
+@app.command()
+@friendly_errors
+def localize(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    model: str = typer.Option(..., "--model", help="A model folder, or 'baseline'."),
+    run: str = typer.Option(..., "--run"),
+    spin: int = typer.Option(..., "--spin"),
+    labels: str = typer.Option("vehicle-to-map", "--labels"),
+    offset: tuple[float, float, float] = typer.Option((0.5, -0.4, 1.5), "--offset", help="Prior offset: m, m, deg."),
+    figure: Path = typer.Option(None, "--figure", help="Write the Fig. 5-style picture here."),
+) -> None:
+    """Localize one spin window from a perturbed prior: x, y, theta and their sigmas."""
+    from geoalign.localize.commands import localize_command
+
+    est, prior, pose, _ = localize_command(dataset, model, run, spin, labels, None, offset, figure)
+    typer.echo(f"estimate in the prior frame: x {est[0]:+.3f} m, y {est[1]:+.3f} m, theta {np.degrees(est[2]):+.3f} deg "
+               f"(sigma {est[3]:.3f} m, {est[4]:.3f} m, {np.degrees(est[5]):.3f} deg)")
+    if figure is not None:
+        typer.echo(f"wrote {figure}")
 
 
 def _report_table(title: str, report: dict):

@@ -87,3 +87,23 @@ def test_info_and_show_on_tiny(tmp_path, tiny_store):
 
     img = np.asarray(Image.open(png))
     assert img.shape[0] > 800 and img.shape[1] > 800 and img.std() > 20  # a real picture, not blank
+
+
+def test_train_evaluate_localize_from_the_command_line(tmp_path, tiny_store, copy_store):
+    store = copy_store(tiny_store, tmp_path / "copy")
+    model = tmp_path / "model"
+    result = runner.invoke(app, ["train", str(store.root), "--labels", "truth", "--modality", "dsm", "--preset", "tiny",
+                                 "--steps", "3", "--out", str(model)])
+    assert result.exit_code == 0, result.output
+    assert (model / "model.pt").is_file()
+    result = runner.invoke(app, ["evaluate", str(store.root), "--model", str(model), "--labels", "truth",
+                                 "--preset", "tiny", "--max-samples", "6"])
+    assert result.exit_code == 0, result.output
+    assert "RMS lat" in result.output and "| 6 |" in result.output
+    png = tmp_path / "loc.png"
+    result = runner.invoke(app, ["localize", str(store.root), "--model", str(model), "--run", store.run_names[0],
+                                 "--spin", "200", "--labels", "truth", "--figure", str(png)])
+    assert result.exit_code == 0, result.output
+    assert "estimate in the prior frame" in result.output and png.stat().st_size > 10_000
+    line = _one_error_line(runner.invoke(app, ["train", str(store.root), "--labels", "vehicle-to-map", "--preset", "tiny"]))
+    assert "vehicle_to_map" in line or "unknown labels" in line  # no alignment stage in this copy yet

@@ -1,1 +1,4 @@
-"""The learned localizer (later issue)."""
+"""The learned localizer: samples, model, matching, training, inference, baseline, evaluation.
+
+See docs/localizer.md. Submodules import torch; this package file imports nothing heavy.
+"""

@@ -1,0 +1,127 @@
+"""Matching: rotated templates, the (yaw, x, y) cost volume, the Gaussian fit and the loss.
+
+Conventions (see raster.py): rows are x, columns y, both at ``grid_m``. The aerial embedding
+(B, D, P, P) has P = n + 2s; the online embedding (B, D, n, n). For yaw candidate θ_k the online
+embedding is rotated by θ_k about the vehicle, and the cost volume is
+
+    C[b, k, i, j] = mean_q <A[b, :, q + (i, j)], O_k[b, :, q]>,
+
+so C peaks at the vehicle pose in the prior frame: x = (i - s)·grid, y = (j - s)·grid, yaw = θ_k.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+def good_fft_size(n: int) -> int:
+    """Smallest m >= n whose prime factors are 2, 3 and 5 (fast for pocketfft and cuFFT)."""
+    m = n
+    while True:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            return m
+        m += 1
+
+
+def rotate_templates(emb: torch.Tensor, yaws: torch.Tensor) -> torch.Tensor:
+    """(B, K, D, n, n): ``emb`` (B, D, n, n) rotated by each yaw (K,) about its centre.
+
+    Output pixel q samples the input at R(-θ) q, so content turns by +θ (counter-clockwise in
+    the x-y plane). In affine_grid's (col, row) = (y, x) order that is [[c, -s], [s, c]].
+    """
+    b, d, h, w = emb.shape
+    k = yaws.shape[0]
+    c, s = torch.cos(yaws), torch.sin(yaws)
+    zero = torch.zeros_like(c)
+    theta = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], -2)  # (K, 2, 3)
+    theta = theta.to(emb.dtype).repeat(b, 1, 1)
+    grid = F.affine_grid(theta, [b * k, d, h, w], align_corners=False)
+    src = emb.unsqueeze(1).expand(b, k, d, h, w).reshape(b * k, d, h, w)
+    out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.view(b, k, d, h, w)
+
+
+def correlate_fft(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
+    """Valid cross-correlation by FFT: (B, D, P, P) x (B, K, D, n, n) -> (B, K, P-n+1, P-n+1)."""
+    p, n = aerial.shape[-1], templates.shape[-1]
+    size = good_fft_size(p)  # p >= n + 2s, so circular wrap-around never reaches the valid part
+    with torch.autocast(device_type=aerial.device.type, enabled=False):
+        fa = torch.fft.rfft2(aerial.float(), s=(size, size))  # (B, D, m, m/2+1)
+        ft = torch.fft.rfft2(templates.float(), s=(size, size))  # (B, K, D, m, m/2+1)
+        spec = (fa.unsqueeze(1) * ft.conj()).sum(dim=2)  # channel sum in the frequency domain
+        corr = torch.fft.irfft2(spec, s=(size, size))
+    out = p - n + 1
+    return corr[..., :out, :out]
+
+
+def correlate_conv(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
+    """Valid cross-correlation by one grouped conv2d (one group per batch item)."""
+    b, k, d, n, _ = templates.shape
+    p = aerial.shape[-1]
+    out = F.conv2d(aerial.reshape(1, b * d, p, p), templates.reshape(b * k, d, n, n), groups=b)
+    return out.view(b, k, p - n + 1, p - n + 1)
+
+
+def pick_correlation(method: str, *tensors: torch.Tensor) -> str:
+    """"auto": FFT when gradients flow (training), direct conv2d otherwise (inference).
+
+    Measured by bench/bench_localize.py at the demo grid on CPU: with backward, FFT is ~3x
+    faster than conv2d (whose weight gradient is a huge correlation); forward only, conv2d
+    is ~2x faster than FFT (no padding to the FFT size, no complex products over D channels).
+    """
+    if method != "auto":
+        return method
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+    return "fft" if grad else "conv"
+
+
+def cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.Tensor,
+                method: str = "auto") -> torch.Tensor:
+    """(B, K, S, S) mean per-pixel correlation of the rotated online templates over the patch."""
+    templates = rotate_templates(online_emb, yaws)
+    method = pick_correlation(method, aerial_emb, online_emb)
+    corr = correlate_fft(aerial_emb, templates) if method == "fft" else correlate_conv(aerial_emb, templates)
+    n = online_emb.shape[-1]
+    return corr / float(n * n)
+
+
+def fit_gaussian(scores: torch.Tensor, grid_m: float, yaws: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Softmax over the volume, then per axis the mean and the second moment around it.
+
+    Returns mu (B, 3) and sigma (B, 3) as (x m, y m, yaw rad), and the probabilities (B, K, S, S).
+    Sub-pixel: the mean is a probability-weighted average of cell positions.
+    """
+    b, k, sx, sy = scores.shape
+    prob = torch.softmax(scores.float().reshape(b, -1), dim=1).view(b, k, sx, sy)
+    axes = [
+        ((torch.arange(sx, device=scores.device) - (sx - 1) / 2) * grid_m, prob.sum(dim=(1, 3))),
+        ((torch.arange(sy, device=scores.device) - (sy - 1) / 2) * grid_m, prob.sum(dim=(1, 2))),
+        (yaws.to(scores.device).float(), prob.sum(dim=(2, 3))),
+    ]
+    mus, sigmas = [], []
+    for pos, p in axes:
+        mu = (p * pos).sum(dim=1)
+        var = (p * (pos[None] - mu[:, None]) ** 2).sum(dim=1)
+        mus.append(mu)
+        sigmas.append(torch.sqrt(var + 1e-12))
+    return torch.stack(mus, 1), torch.stack(sigmas, 1), prob
+
+
+def localization_loss(mu: torch.Tensor, sigma: torch.Tensor, target: torch.Tensor, sigma_hat: torch.Tensor,
+                      alpha_xy: float, alpha_yaw: float) -> torch.Tensor:
+    """Mean over the batch of Σ|μ - μ̂| + α|σ - σ̂|; x, y in metres, yaw in degrees.
+
+    Yaw enters in degrees so that 1° weighs like 1 m (radians would make yaw ~60x too cheap).
+    """
+    scale = torch.tensor([1.0, 1.0, 180.0 / math.pi], device=mu.device)
+    alpha = torch.tensor([alpha_xy, alpha_xy, alpha_yaw], device=mu.device)
+    err = (mu - target).abs() * scale
+    sig = (sigma - sigma_hat).abs() * scale * alpha
+    return (err + sig).sum(dim=1).mean()

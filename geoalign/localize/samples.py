@@ -1,0 +1,278 @@
+"""Training and evaluation samples: which spins, their online rasters (cached) and a torch Dataset.
+
+A sample is spin ``k`` of a run with its label pose. Its online raster (spins k-4..k placed with
+the label source's relative poses) does not depend on the perturbation, so it is built once and
+cached (in memory, or as a memory-mapped ``.npy`` keyed by run set + labels + config). The aerial
+patch depends on the perturbed prior and is cut per item. An item is addressed by the key
+``(sample, dx, dy, dyaw)``: the data order and the perturbations are a pure function of the seed
+and the step, so resuming a run reproduces it exactly, with any number of loader workers.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from geoalign.errors import GeoalignError
+from geoalign.io.atomic import PARTIAL_MARK, check_writable
+from geoalign.io.store import DatasetStore
+from geoalign.localize import se2
+from geoalign.localize.config import LocalizerConfig
+from geoalign.localize.labels import LabelSource
+from geoalign.localize.raster import (
+    AerialMaps,
+    accumulate_points,
+    aerial_patch,
+    rasterize,
+)
+from geoalign.progress import NullProgress, Progress
+
+VAL_BLOCK_SPINS = 100  # validation takes whole blocks of a run (~100 m), not interleaved spins
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    """Selected samples: run, spin, time, label pose (local map frame) and label sigma."""
+
+    run: np.ndarray  # (N,) str
+    spin: np.ndarray  # (N,) int64
+    t: np.ndarray  # (N,) float64
+    pose: np.ndarray  # (N,4,4) label T_map_vehicle at the spin time
+    sigma: np.ndarray  # (N,3) x m, y m, yaw rad
+
+    def __len__(self) -> int:
+        return len(self.spin)
+
+    def subset(self, mask: np.ndarray) -> SampleIndex:
+        return SampleIndex(self.run[mask], self.spin[mask], self.t[mask], self.pose[mask], self.sigma[mask])
+
+
+def _window(t_spins: np.ndarray, k: int, cfg: LocalizerConfig) -> np.ndarray:
+    """Spin indices k-(spins-1)..k that lie within the last window_s seconds (ascending)."""
+    j = np.arange(max(k - cfg.spins + 1, 0), k + 1)
+    return j[t_spins[j] > t_spins[k] - cfg.window_s - 1e-6]
+
+
+def select_samples(store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig, region: str) -> SampleIndex:
+    """Every ``sample_stride``-th spin with labels and a full window, in ``region``.
+
+    ``region``: "train" (outside the held-out region and its buffer), "eval" (inside it) or "all".
+    """
+    if region not in ("train", "eval", "all"):
+        raise GeoalignError(f"region must be train, eval or all, got {region!r}")
+    parts = []
+    for run in store.run_names:
+        if run not in labels.runs:
+            continue
+        t_spins = store.spins(run).timestamps
+        k = np.arange(cfg.spins - 1, len(t_spins), cfg.sample_stride)
+        if not len(k):
+            continue
+        first = np.array([_window(t_spins, int(i), cfg)[0] for i in k])
+        T, sigma, inside = labels.run(run).at(t_spins[k])
+        _, _, inside_first = labels.run(run).at(t_spins[first])
+        keep = inside & inside_first
+        xy = T[:, :2, 3]
+        if region == "train":
+            keep &= store.in_train_region(xy)
+        elif region == "eval":
+            keep &= store.in_eval_region(xy)
+        parts.append(SampleIndex(np.full(keep.sum(), run), k[keep], t_spins[k][keep], T[keep], sigma[keep]))
+    if not parts or sum(len(p) for p in parts) == 0:
+        raise GeoalignError(f"no {region} samples: no labelled spins in the {region} region")
+    return SampleIndex(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("run", "spin", "t", "pose", "sigma")))
+
+
+def validation_mask(index: SampleIndex, fraction: float) -> np.ndarray:
+    """Bool (N,): whole blocks of VAL_BLOCK_SPINS spins per run held out for the validation curve."""
+    if fraction <= 0:
+        return np.zeros(len(index), dtype=bool)
+    period = max(round(1 / fraction), 2)
+    run_id = np.unique(index.run, return_inverse=True)[1]
+    return ((index.spin // VAL_BLOCK_SPINS) + run_id) % period == period // 2
+
+
+class OnlineRasterBuilder:
+    """Online rasters from a store's spins, placed with a label source's poses."""
+
+    def __init__(self, store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig) -> None:
+        self.store, self.labels, self.cfg = store, labels, cfg
+        self._readers: dict[str, object] = {}
+        self._spins: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _spin(self, run: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+        key = (run, k)
+        if key not in self._spins:
+            if run not in self._readers:
+                self._readers[run] = self.store.spins(run)
+            s = self._readers[run][k]
+            if len(self._spins) > 4 * self.cfg.spins:  # a sliding window: samples come in order
+                self._spins.pop(next(iter(self._spins)))
+            self._spins[key] = (s.xyz, s.intensity)
+        return self._spins[key]
+
+    def build(self, run: str, k: int) -> np.ndarray:
+        """(4, n, n) float32 online raster of spin ``k`` of ``run`` (heights in metres)."""
+        reader = self._readers.get(run) or self.store.spins(run)
+        self._readers[run] = reader
+        t_spins = reader.timestamps
+        window = _window(t_spins, int(k), self.cfg)
+        spins = [self._spin(run, int(j)) for j in window]
+        if sum(len(p) for p, _ in spins) == 0:
+            raise GeoalignError(f"run {run}: spins {window[0]}..{window[-1]} hold no LiDAR points")
+        T, _, _ = self.labels.run(run).at(t_spins[window])
+        xyz, inten = accumulate_points(spins, T, T[-1], self.store.meta.T_vehicle_lidar)
+        return rasterize(xyz, inten, self.cfg)
+
+
+def _usable(maps: AerialMaps, index: SampleIndex, modality: str, cfg: LocalizerConfig, i: int) -> bool:
+    """Whether every prior the perturbation can produce keeps its patch on the aerial data."""
+    reach = cfg.patch_px * np.sqrt(2) + 2 * np.sqrt(2) * cfg.perturb_xy_m / cfg.grid_m
+    pose = se2.from_se3(index.pose[i])
+    try:
+        aerial_patch(maps, pose, float(index.pose[i][2, 3]), modality, cfg, size_px=int(np.ceil(reach)) + 2)
+    except GeoalignError:
+        return False
+    return True
+
+
+@dataclass
+class SampleSet:
+    """Samples with their cached online rasters (float16, heights in metres)."""
+
+    index: SampleIndex
+    online: np.ndarray  # (N, 4, n, n) float16, possibly a read-only memory map
+    usable: np.ndarray  # (N,) bool: False where the spins held no points
+    dropped: dict[str, int]
+
+    def pool(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Indices of usable samples (within ``mask``)."""
+        keep = self.usable if mask is None else self.usable & mask
+        return np.flatnonzero(keep)
+
+
+def build_sample_set(store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, region: str,
+                     cache_dir: str | os.PathLike | None = None, progress: Progress | None = None,
+                     index: SampleIndex | None = None) -> SampleSet:
+    """Select samples in ``region`` whose aerial patches are usable and build their online rasters."""
+    progress = progress or NullProgress()
+    maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
+    maps.channels_available(modality)
+    index = index if index is not None else select_samples(store, labels, cfg, region)
+    ok = np.array([_usable(maps, index, modality, cfg, i) for i in range(len(index))], dtype=bool)
+    dropped = {"aerial": int((~ok).sum())}
+    index = index.subset(ok)
+    if not len(index):
+        raise GeoalignError(f"no {region} sample has a usable aerial patch (off the map or missing DSM)")
+    path = None
+    if cache_dir is not None:
+        key = f"{labels.digest()}-{cfg.sample_key()}-{_index_digest(index)}"
+        path = Path(cache_dir) / f"online-{region}-{key}.npy"
+        if path.is_file():
+            online = np.load(path, mmap_mode="r")
+            usable = online[:, 3].reshape(len(index), -1).max(axis=1) > 0
+            return SampleSet(index, online, usable, dict(dropped, empty=int((~usable).sum())))
+    online, empty = _build_online(store, labels, cfg, index, path, progress, region)
+    if empty.all():
+        raise GeoalignError(f"no {region} sample has LiDAR points in its spins")
+    dropped["empty"] = int(empty.sum())
+    # rows of empty spins stay (all zeros) and are left out of the pools: no copy of the cache
+    return SampleSet(index, online, ~empty, dropped)
+
+
+def _index_digest(index: SampleIndex) -> str:
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(index.spin).tobytes())
+    h.update("|".join(index.run.tolist()).encode())
+    return h.hexdigest()[:8]
+
+
+def _build_online(store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig, index: SampleIndex,
+                  path: Path | None, progress: Progress, region: str) -> tuple[np.ndarray, np.ndarray]:
+    """All online rasters of ``index`` (into a memory-mapped file when ``path``), empty flags."""
+    n = cfg.raster_px
+    shape = (len(index), 4, n, n)
+    tmp = None
+    if path is not None:
+        check_writable(path.parent)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + PARTIAL_MARK + os.urandom(4).hex() + ".npy")
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
+    else:
+        out = np.zeros(shape, dtype=np.float16)
+    builder = OnlineRasterBuilder(store, labels, cfg)
+    empty = np.zeros(len(index), dtype=bool)
+    try:
+        with progress.stage(f"online rasters ({region})", total=len(index)) as bar:
+            for i in range(len(index)):
+                try:
+                    out[i] = builder.build(str(index.run[i]), int(index.spin[i]))
+                except GeoalignError:
+                    empty[i] = True
+                bar.advance()
+        if tmp is not None:
+            out.flush()
+            del out
+            os.replace(tmp, path)
+            out = np.load(path, mmap_mode="r")
+    except BaseException:
+        if tmp is not None and tmp.exists():
+            tmp.unlink()
+        raise
+    return out, empty
+
+
+def batch_keys(pool: np.ndarray, step: int, batch: int, cfg: LocalizerConfig, seed: int) -> np.ndarray:
+    """(batch, 4) keys [sample, dx, dy, dyaw] of training step ``step``: a function of (seed, step)."""
+    rng = np.random.default_rng([seed, step])
+    idx = pool[rng.integers(0, len(pool), size=batch)]
+    d = se2.uniform_perturbations(rng, batch, cfg.perturb_xy_m, np.radians(cfg.perturb_yaw_deg))
+    return np.column_stack([idx, d])
+
+
+def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: int) -> np.ndarray:
+    """Keys for evaluation/validation: evenly spread samples of ``pool``, one fixed perturbation each."""
+    count = len(pool) if count is None else min(count, len(pool))
+    idx = pool[np.unique(np.linspace(0, len(pool) - 1, count).round().astype(int))]
+    rng = np.random.default_rng([seed, 7919])
+    d = se2.uniform_perturbations(rng, len(idx), cfg.perturb_xy_m, np.radians(cfg.perturb_yaw_deg))
+    return np.column_stack([idx, d])
+
+
+class LocalizerDataset(Dataset):
+    """Items by key (sample, dx, dy, dyaw): online raster, aerial patch at the prior, target."""
+
+    def __init__(self, samples: SampleSet, labels: LabelSource, modality: str, cfg: LocalizerConfig) -> None:
+        self.samples, self.modality, self.cfg = samples, modality, cfg
+        self.maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
+        self.floor = cfg.sigma_floor()
+
+    def __len__(self) -> int:
+        return len(self.samples.index)
+
+    def prior(self, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(prior, target): prior = label ∘ perturbation; target = perturbation⁻¹ (vehicle in prior)."""
+        i, delta = int(key[0]), np.asarray(key[1:4], dtype=np.float64)
+        label = se2.from_se3(self.samples.index.pose[i])
+        return se2.compose(label, delta), se2.inverse(delta)
+
+    def __getitem__(self, key) -> dict[str, torch.Tensor]:
+        key = np.asarray(key, dtype=np.float64)
+        i = int(key[0])
+        prior, target = self.prior(key)
+        z = float(self.samples.index.pose[i][2, 3])
+        patch = aerial_patch(self.maps, prior, z, self.modality, self.cfg, strict=False)
+        sigma = np.maximum(self.samples.index.sigma[i], self.floor)
+        return {
+            "online": torch.from_numpy(np.asarray(self.samples.online[i], dtype=np.float32)),
+            "aerial": torch.from_numpy(patch.data),
+            "target": torch.from_numpy(target.astype(np.float32)),
+            "sigma": torch.from_numpy(sigma.astype(np.float32)),
+            "key": torch.from_numpy(key),
+        }

@@ -1,0 +1,169 @@
+"""Samples, training, resume and evaluation on the tiny simulated store."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from geoalign.errors import GeoalignError
+from geoalign.io.spins import Spin, SpinReader
+from geoalign.io.tables import poses_to_columns, write_table
+from geoalign.localize import se2
+from geoalign.localize.baseline import NCCBaseline
+from geoalign.localize.config import localizer_preset
+from geoalign.localize.evaluate import evaluate
+from geoalign.localize.infer import load_localizer, localization_figure
+from geoalign.localize.labels import (
+    labels_from_poses_parquet,
+    truth_labels,
+    world_truth_labels,
+)
+from geoalign.localize.matching import localization_loss
+from geoalign.localize.model import Localizer
+from geoalign.localize.samples import (
+    LocalizerDataset,
+    OnlineRasterBuilder,
+    build_sample_set,
+    fixed_keys,
+)
+from geoalign.localize.train import train
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: tests run two processes side by side on two cores."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+@pytest.fixture(scope="module")
+def cfg():
+    return localizer_preset("tiny", sample_stride=25)
+
+
+@pytest.fixture(scope="module")
+def labels(tiny_store):
+    return truth_labels(tiny_store, "rgb+dsm")
+
+
+@pytest.fixture(scope="module")
+def train_set(tiny_store, labels, cfg):
+    return build_sample_set(tiny_store, labels, "rgb+dsm", cfg, "train")
+
+
+def test_samples_respect_the_split_and_the_target(tiny_store, labels, cfg, train_set) -> None:
+    assert len(train_set.index) > 10 and train_set.usable.all()
+    assert tiny_store.in_train_region(train_set.index.pose[:, :2, 3]).all()
+    ev = build_sample_set(tiny_store, labels, "rgb+dsm", cfg, "eval")
+    assert tiny_store.in_eval_region(ev.index.pose[:, :2, 3]).all()
+    occupancy = np.asarray(train_set.online[:, 3], dtype=np.float32).mean()
+    assert 0.05 < occupancy < 0.9  # a real LiDAR raster: neither empty nor full
+    ds = LocalizerDataset(train_set, labels, "rgb+dsm", cfg)
+    key = np.array([3, 0.4, -0.7, math.radians(2.0)])
+    item = ds[key]
+    assert item["online"].shape == (4, cfg.raster_px, cfg.raster_px)
+    assert item["aerial"].shape == (4, cfg.patch_px, cfg.patch_px)
+    prior, target = ds.prior(key)
+    label = se2.from_se3(train_set.index.pose[3])
+    # the target is the vehicle in the prior frame: prior ∘ target = label
+    assert np.allclose(se2.compose(prior, target), label, atol=1e-9)
+    assert np.allclose(item["target"].numpy(), se2.inverse(key[1:]), atol=1e-6)
+
+
+def test_a_few_steps_lower_the_loss(train_set, labels, cfg) -> None:
+    torch.manual_seed(0)
+    ds = LocalizerDataset(train_set, labels, "rgb+dsm", cfg)
+    batch = [ds[k] for k in fixed_keys(train_set.pool(), 4, cfg, seed=1)]
+    b = {k: torch.stack([x[k] for x in batch]) for k in batch[0]}
+    model = Localizer(cfg, "rgb+dsm")
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def loss() -> torch.Tensor:
+        out = model(b["online"], b["aerial"])
+        return localization_loss(out["mu"], out["sigma"], b["target"], b["sigma"], cfg.alpha_xy, cfg.alpha_yaw)
+
+    with torch.no_grad():
+        first = float(loss())
+    for _ in range(12):
+        opt.zero_grad()
+        value = loss()
+        value.backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(loss()) < 0.8 * first
+
+
+def test_resume_gives_the_same_next_step_loss(tiny_store, tmp_path) -> None:
+    cfg = localizer_preset("tiny", sample_stride=25, steps=4, checkpoint_every=1, val_every=2)
+    labels = truth_labels(tiny_store, "dsm")
+    full = train(tiny_store, labels, "dsm", cfg, tmp_path / "full")
+    assert len(full.losses) == 4 and full.model_path.is_file() and len(full.validation) == 2
+    part = train(tiny_store, labels, "dsm", cfg, tmp_path / "part", stop_at=2)
+    assert part.steps == 2 and not part.model_path.is_file()
+    rest = train(tiny_store, labels, "dsm", cfg, tmp_path / "part")
+    assert rest.resumed_from == 2 and rest.steps == 4
+    assert rest.losses[:2] == part.losses[:2]
+    assert rest.losses[2] == pytest.approx(full.losses[2], rel=1e-6, abs=1e-6)
+    assert rest.losses[3] == pytest.approx(full.losses[3], rel=1e-5, abs=1e-5)
+    again = train(tiny_store, labels, "dsm", cfg, tmp_path / "part")  # finished: nothing to do
+    assert again.steps == 4 and again.seconds == 0.0
+    with pytest.raises(GeoalignError, match="another config"):
+        train(tiny_store, labels, "dsm", localizer_preset("tiny", sample_stride=25, lr=1e-2), tmp_path / "part")
+    model = load_localizer(tmp_path / "full")
+    item = LocalizerDataset(build_sample_set(tiny_store, labels, "dsm", cfg, "train"), labels, "dsm", cfg)[
+        np.array([0, 0.3, 0.2, 0.01])]
+    png = localization_figure(model, item["online"], item["aerial"], tmp_path / "fig.png")
+    assert png.stat().st_size > 10_000
+
+
+def test_evaluate_baseline_against_truth(tiny_store, cfg) -> None:
+    labels = truth_labels(tiny_store, "dsm")
+    res = evaluate(tiny_store, NCCBaseline(cfg, "dsm"), labels, "dsm", cfg, max_samples=12)
+    assert res.metrics["n"] == len(res.errors) > 0
+    # the prior is ~1 m off; the baseline must do clearly better than the prior on this easy world
+    assert res.metrics["horizontal"]["rms_m"] < res.info["prior_error"]["rms_m"]
+    world = world_truth_labels(tiny_store, "dsm")
+    assert world.digest() != labels.digest()
+
+
+def test_labels_from_a_pose_table(tiny_store, tmp_path) -> None:
+    truth = truth_labels(tiny_store, "dsm")
+    cols, runs = [], []
+    for run, lab in truth.runs.items():
+        cols.append(poses_to_columns(lab.t, lab.T_map_vehicle))
+        runs.append(np.full(len(lab.t), run))
+    table = {k: np.concatenate([c[k] for c in cols]) for k in cols[0]}
+    write_table(tmp_path / "poses.parquet", table)  # no run column: assigned by time span
+    loaded = labels_from_poses_parquet(tiny_store, tmp_path / "poses.parquet", "dsm")
+    for run in truth.runs:
+        assert np.allclose(loaded.run(run).T_map_vehicle, truth.run(run).T_map_vehicle, atol=1e-9)
+
+
+def test_empty_spins_are_a_clear_error(tiny_store, labels, cfg, monkeypatch) -> None:
+    def empty(self, k):
+        return Spin(float(self.timestamps[k]), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
+                    np.zeros(0, np.uint8), np.zeros(0, np.float32))
+
+    monkeypatch.setattr(SpinReader, "__getitem__", empty)
+    with pytest.raises(GeoalignError, match="no LiDAR points"):
+        OnlineRasterBuilder(tiny_store, labels, cfg).build(tiny_store.run_names[0], 20)
+    with pytest.raises(GeoalignError, match="LiDAR points"):
+        build_sample_set(tiny_store, labels, "dsm", cfg, "train")  # every spin empty
+
+
+def test_commands_write_reports_and_reject_bad_names(tiny_store, tmp_path) -> None:
+    from geoalign.localize.commands import evaluate_command, resolve_labels
+
+    res = evaluate_command(tiny_store.root, "baseline", preset="tiny", max_samples=4, out=tmp_path, name="ncc")
+    assert (tmp_path / "ncc.json").is_file() and "| ncc |" in (tmp_path / "ncc.md").read_text()
+    assert res.metrics["n"] == 4
+    with pytest.raises(GeoalignError, match="unknown labels"):
+        resolve_labels(tiny_store, "no-such-stage", "dsm")
+    with pytest.raises(GeoalignError, match="modality"):
+        resolve_labels(tiny_store, "truth", "lidar")
+    with pytest.raises(GeoalignError, match="no trained model"):
+        evaluate_command(tiny_store.root, str(tmp_path / "missing"), preset="tiny")
