@@ -42,7 +42,7 @@ def synthetic_graph(n: int, seed: int = 0):
         j = k - int(round(lap))
         if k % 20 == 0 and j >= 0:
             cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
-            graph.add(loop_factor(node_key(0, j), node_key(0, k), np.linalg.inv(T[j]) @ T[k], cov, 1.0))
+            graph.add(loop_factor(node_key(0, j), node_key(0, k), np.linalg.inv(T[j]) @ T[k], cov, "cauchy", 2.0))
     return graph, values
 
 
