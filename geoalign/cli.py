@@ -104,22 +104,16 @@ def graph(
     """Build the self-consistent factor graph of every drive (GNSS + odometry + loop closures)."""
     import dataclasses
 
-    from rich.console import Console
 
     from geoalign.graph.config import GraphConfig
     from geoalign.graph.stage import STAGE, run_graph_stage
     from geoalign.io.store import DatasetStore
-    from geoalign.progress import RichProgress
 
     store = DatasetStore.open(dataset)
     cfg = GraphConfig(node_every=node_every)
     if no_loops:
         cfg = dataclasses.replace(cfg, loops=dataclasses.replace(cfg.loops, enabled=False))
-    progress = RichProgress()
-    with progress.running():
-        report = run_graph_stage(store, cfg, progress, force=force)
-    Console().print(_report_table("self-consistent graph", report))
-    Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
+    _run_stage("self-consistent graph", store.stage_dir(*STAGE), lambda p: run_graph_stage(store, cfg, p, force=force))
 
 
 @app.command()
@@ -131,22 +125,18 @@ def align(
     every: int = typer.Option(10, "--every", help="Register every n-th graph node against the DSM."),
 ) -> None:
     """Align the vehicle data and the aerial map."""
-    from rich.console import Console
 
     from geoalign.align.vehicle_to_map import VehicleToMapConfig
     from geoalign.align.vehicle_to_map_stage import STAGE, run_vehicle_to_map_stage
     from geoalign.graph.config import GraphConfig
     from geoalign.io.store import DatasetStore
-    from geoalign.progress import RichProgress
 
     if method != "vehicle-to-map":
         raise GeoalignError(f"unknown or not yet available method {method!r}; available: vehicle-to-map")
     store = DatasetStore.open(dataset)
-    progress = RichProgress()
-    with progress.running():
-        report = run_vehicle_to_map_stage(store, GraphConfig(), VehicleToMapConfig(every=every), progress, force=force)
-    Console().print(_report_table("vehicle-to-map (map-consistent graph)", report))
-    Console().print(f"[green]wrote[/] {store.stage_dir(*STAGE)}")
+    cfg = VehicleToMapConfig(every=every)
+    _run_stage("vehicle-to-map (map-consistent graph)", store.stage_dir(*STAGE),
+               lambda p: run_vehicle_to_map_stage(store, GraphConfig(), cfg, p, force=force))
 
 
 @app.command()
@@ -212,6 +202,19 @@ def localize(
                f"(sigma {est[3]:.3f} m, {est[4]:.3f} m, {np.degrees(est[5]):.3f} deg)")
     if figure is not None:
         typer.echo(f"wrote {figure}")
+
+
+def _run_stage(title: str, out: Path, run: Callable) -> None:
+    """Run ``run(progress)`` under a progress bar, then print its report and where it went."""
+    from rich.console import Console
+
+    from geoalign.progress import RichProgress
+
+    progress = RichProgress()
+    with progress.running():
+        report = run(progress)
+    Console().print(_report_table(title, report))
+    Console().print(f"[green]wrote[/] {out}")
 
 
 def _report_table(title: str, report: dict):

@@ -13,6 +13,18 @@ from geoalign.sim.world import simulate
 REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """One torch thread per test process: the suite runs two processes on two cores, and two torch
+    threads each would stall one another (docs/localizer.md)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 @pytest.fixture(scope="session")
 def tiny_store(tmp_path_factory) -> DatasetStore:
     path = tmp_path_factory.mktemp("tiny") / "world"

@@ -25,14 +25,6 @@ from geoalign.localize.model import Localizer
 from geoalign.localize.raster import AerialMaps, aerial_patch, grid_offsets
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: tests run two processes side by side on two cores."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
 def test_gaussian_fit_recovers_a_subpixel_peak() -> None:
     k, s = 13, 12
     yaws = torch.linspace(-6, 6, k) * 0.01  # 0.01 rad steps

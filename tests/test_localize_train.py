@@ -32,14 +32,6 @@ from geoalign.localize.samples import (
 from geoalign.localize.train import train
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: tests run two processes side by side on two cores."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
 @pytest.fixture(scope="module")
 def cfg():
     return localizer_preset("tiny", sample_stride=25)

@@ -13,7 +13,6 @@ from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import read_graph_poses, run_graph_stage
-from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
 
