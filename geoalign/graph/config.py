@@ -71,6 +71,7 @@ class LoopConfig:
 @dataclass(frozen=True)
 class GraphConfig:
     node_every: int = 1  # one node per this many spins
+    estimate_odometry_scale: bool = True  # per run, from the whole GNSS track (nodes.odometry_scale)
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
     gnss: GnssNoise = field(default_factory=GnssNoise)
     loops: LoopConfig = field(default_factory=LoopConfig)

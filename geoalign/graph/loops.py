@@ -13,7 +13,7 @@ from geoalign.align.registration import RegistrationConfig, prepare, register
 from geoalign.align.submaps import accumulate_spins
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.config import LoopConfig
-from geoalign.graph.nodes import RunNodes
+from geoalign.graph.nodes import RunNodes, scale_odometry
 from geoalign.io.store import DatasetStore
 
 
@@ -102,7 +102,7 @@ class SubmapCache:
         t0, t1 = run.t[n] - self.cfg.submap_half_window_s, run.t[n] + self.cfg.submap_half_window_s
         ts = reader.timestamps
         idx = np.flatnonzero((ts >= max(t0, odo.t[0])) & (ts <= min(t1, odo.t[-1])))
-        T_odom_k = interpolate_poses(ts[idx], odo.t, odo.T_odom_vehicle)
+        T_odom_k = scale_odometry(interpolate_poses(ts[idx], odo.t, odo.T_odom_vehicle), run.scale)
         T_node_k = invert(run.T_odom[n]) @ T_odom_k
         return accumulate_spins(reader, idx, T_node_k, self.store.meta.T_vehicle_lidar,
                                 voxel=self.cfg.submap_voxel_m, max_range=self.cfg.submap_max_range_m)

@@ -21,6 +21,7 @@ class RunNodes:
     gnss_xyz: np.ndarray  # (K,3) local-frame fix interpolated to the node, NaN where none
     gnss_sigma: np.ndarray  # (K,3) reported sigma, NaN where none
     T_init: np.ndarray  # (K,4,4) initial T_local_vehicle: odometry placed onto the GNSS track
+    scale: float = 1.0  # applied to the odometry's translations (T_odom is already scaled)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -54,6 +55,18 @@ def rigid_2d_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return T
 
 
+def odometry_scale(src: np.ndarray, dst: np.ndarray) -> float:
+    """The horizontal scale of the odometry track against the GNSS track (Umeyama similarity).
+
+    The wheel odometry's scale error is constant per run (tyre radius); GNSS over a whole run pins
+    it far better (bias difference / run length: ~0.03 % over 1 km) than the graph can at each
+    increment, where it would be modelled as independent noise."""
+    a, b = src[:, :2] - src[:, :2].mean(0), dst[:, :2] - dst[:, :2].mean(0)
+    u, sv, vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(u @ vt))
+    return float((sv[0] + d * sv[1]) / max(float((a**2).sum()), 1e-12))
+
+
 def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
     """Nodes at every ``cfg.node_every``-th spin within the odometry's time span."""
     spins = store.spins(run)
@@ -73,8 +86,17 @@ def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
         raise GeoalignError(
             f"run {run}: only {int(fixed.sum())} nodes have a GNSS fix; the self-consistent graph needs GNSS "
             "in every run to place it (drop the run or supply its GNSS)")
+    scale = odometry_scale(T_odom[fixed, :3, 3], xyz[fixed]) if cfg.estimate_odometry_scale else 1.0
+    T_odom = scale_odometry(T_odom, scale)
     T_init = rigid_2d_fit(T_odom[fixed, :3, 3], xyz[fixed]) @ T_odom
-    return RunNodes(run, keep, t, T_odom, xyz, sigma, T_init)
+    return RunNodes(run, keep, t, T_odom, xyz, sigma, T_init, scale)
+
+
+def scale_odometry(T_odom: np.ndarray, scale: float) -> np.ndarray:
+    """Odometry poses with every increment's translation scaled (the odom frame starts at the run)."""
+    out = np.array(T_odom, dtype=np.float64, copy=True)
+    out[:, :3, 3] *= scale
+    return out
 
 
 def _apply_outage(run: str, t, xyz, sigma, cfg: GraphConfig):
