@@ -71,7 +71,7 @@ class LoopConfig:
 @dataclass(frozen=True)
 class GraphConfig:
     node_every: int = 1  # one node per this many spins
-    estimate_odometry_scale: bool = True  # per run, from the whole GNSS track (nodes.odometry_scale)
+    estimate_odometry_scale: bool = False  # per run, from the whole GNSS track: mixed results (docs/graph.md)
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
     gnss: GnssNoise = field(default_factory=GnssNoise)
     loops: LoopConfig = field(default_factory=LoopConfig)
