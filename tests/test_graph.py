@@ -131,3 +131,20 @@ def test_empty_spins_give_rejected_loops_not_a_crash(tiny_store, tmp_path, copy_
     with_run0 = [lc for lc in result.loops if 0 in (lc.run_a, lc.run_b)]
     assert with_run0 and not any(lc.accepted for lc in with_run0)
     assert all(lc.reason for lc in with_run0)
+
+
+def test_odometry_scale_is_recovered_from_a_track():
+    from geoalign.graph.nodes import odometry_scale, rigid_2d_fit
+
+    rng = np.random.default_rng(1)
+    s = np.linspace(0, 800, 400)
+    track = np.column_stack([s, 40 * np.sin(s / 90.0), np.zeros_like(s)])  # a wiggly 800 m drive
+    c, si = np.cos(0.7), np.sin(0.7)
+    odo = (track @ np.array([[c, si, 0], [-si, c, 0], [0, 0, 1]])) / 1.006 + [5.0, -3.0, 0.0]
+    gnss = track + rng.normal(0, 0.3, track.shape)
+    scale = odometry_scale(odo, gnss)
+    assert scale == pytest.approx(1.006, abs=3e-4)
+    odo[:, :2] *= scale
+    T = rigid_2d_fit(odo, gnss)
+    placed = odo @ T[:3, :3].T + T[:3, 3]
+    assert np.sqrt(np.mean(np.sum((placed[:, :2] - track[:, :2]) ** 2, axis=1))) < 0.1
