@@ -702,3 +702,15 @@ def test_gnss_nan_rows_rejected(tmp_path):
     with pytest.raises(GeoalignError, match="finite with positive sigma"):
         StoreWriter(tmp_path / "w").write_gnss("r0", [0.0], [np.nan], [0.0], [0.0], np.ones((1, 3)))
     assert not (tmp_path / "w" / "runs").exists()
+
+
+def test_covariance_columns_round_trip(tmp_path):
+    from geoalign.io.tables import columns_to_covariances, covariances_to_columns
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(5, 6, 6))
+    cov = A @ np.swapaxes(A, 1, 2)
+    write_table(tmp_path / "c.parquet", covariances_to_columns(cov))
+    cols = read_table(tmp_path / "c.parquet")
+    assert len(cols) == 21  # the upper triangle only
+    np.testing.assert_array_equal(columns_to_covariances(cols), cov)

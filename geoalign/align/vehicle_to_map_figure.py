@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, node_submap
-from geoalign.geometry import interpolate_poses, transform_points
+from geoalign.geometry import transform_points
 from geoalign.io.atomic import atomic_write
 from geoalign.io.store import DatasetStore
 
@@ -33,7 +33,7 @@ def draw_vehicle_to_map(store: DatasetStore, runs, T_sc, poses, results: list[No
     fig, (ax_q, ax_e) = plt.subplots(1, 2, figsize=(17, 7.5))
     for r, run in enumerate(runs):
         ax_q.plot(poses[r][:, 0, 3], poses[r][:, 1, 3], color=f"C{r}", lw=0.8)
-        T_map = truth.field_dsm.map_frame_truth(interpolate_poses(run.t, *truth.world_poses(run.run)))
+        T_map = truth.map_poses_at(run.run, run.t)
         ts = run.t - run.t[0]
         ax_e.plot(ts, np.linalg.norm(T_sc[r][:, :2, 3] - T_map[:, :2, 3], axis=1), color=f"C{r}", lw=0.8, ls=":",
                   label=f"{run.run} self-consistent")

@@ -13,7 +13,6 @@ import numpy as np
 
 from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, correction, map_consistent_graph, register_all
 from geoalign.errors import GeoalignError
-from geoalign.geometry import quat_of
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.metrics import absolute_errors, rms
 from geoalign.graph.nodes import RunNodes, run_nodes
@@ -21,7 +20,7 @@ from geoalign.graph.stage import STAGE as GRAPH_STAGE
 from geoalign.graph.stage import pose_table, read_graph_poses, read_loop_closures
 from geoalign.io.stage import digest_config, digest_files, is_current, read_stage_meta, stage_meta, stage_output, write_json
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import columns_to_poses, read_table, write_table
+from geoalign.io.tables import columns_to_covariances, columns_to_poses, covariances_to_columns, poses_to_columns, read_table, write_table
 from geoalign.progress import Progress
 
 STAGE = ("aligned", "vehicle_to_map")
@@ -82,12 +81,10 @@ class _Flusher:
 
 
 def _result_columns(results: list[NodeResult]) -> dict[str, np.ndarray]:
-    T = np.array([r.T_map_vehicle for r in results])
     cols = {f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
             for f in dataclasses.fields(NodeResult) if f.name not in ("T_map_vehicle", "covariance")}
-    cols.update({"x": T[:, 0, 3], "y": T[:, 1, 3], "z": T[:, 2, 3]})
-    cols.update(dict(zip(("qx", "qy", "qz", "qw"), quat_of(T).T)))
-    cols.update({f"cov_{i}{j}": np.array([r.covariance[i, j] for r in results]) for i in range(6) for j in range(6)})
+    cols.update(poses_to_columns(np.zeros(len(results)), np.array([r.T_map_vehicle for r in results])))
+    cols.update(covariances_to_columns(np.array([r.covariance for r in results])))
     return cols
 
 
@@ -101,10 +98,10 @@ def _load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], Node
     done = {}
     for chunk in sorted(work.glob("chunk_*.parquet")):
         c = read_table(chunk)
-        _, T = columns_to_poses({"t": np.zeros(len(c["run"])), **{k: c[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
+        _, T = columns_to_poses(c)
+        cov = columns_to_covariances(c)
         for i in range(len(T)):
-            cov = np.array([[c[f"cov_{a}{b}"][i] for b in range(6)] for a in range(6)])
-            r = NodeResult(int(c["run"][i]), int(c["node"][i]), T[i], cov, bool(c["accepted"][i]), str(c["reason"][i]),
+            r = NodeResult(int(c["run"][i]), int(c["node"][i]), T[i], cov[i], bool(c["accepted"][i]), str(c["reason"][i]),
                            bool(c["degenerate"][i]), str(c["weak_axes"][i]), float(c["inlier_ratio"][i]),
                            float(c["plane_rmse_m"][i]), float(c["jump_m"][i]), float(c["sigma_xy_m"][i]))
             done[(r.run, r.node)] = r
@@ -137,11 +134,10 @@ def v2m_report(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult]
 
 
 def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult]) -> dict[str, float]:
-    from geoalign.geometry import interpolate_poses
     from geoalign.sim.truth import SimTruth
 
     truth = SimTruth.of(store)
-    T_map = [truth.field_dsm.map_frame_truth(interpolate_poses(r.t, *truth.world_poses(r.run))) for r in runs]
+    T_map = [truth.map_poses_at(r.run, r.t) for r in runs]
     mc = [absolute_errors(P, Tm) for P, Tm in zip(poses, T_map)]
     sc = [absolute_errors(P, Tm) for P, Tm in zip(T_sc, T_map)]
     degenerate = [np.zeros(len(r), dtype=bool) for r in runs]

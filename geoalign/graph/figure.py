@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 
-from geoalign.geometry import interpolate_poses
 from geoalign.graph.build import GraphResult
 from geoalign.io.atomic import atomic_write
 from geoalign.io.store import DatasetStore
@@ -30,9 +29,8 @@ def draw_graph(store: DatasetStore, result: GraphResult, out: Path) -> None:
         ax_map.plot([a[0], b[0]], [a[1], b[1]], **style)
     for r, (run, T) in enumerate(zip(result.runs, result.T)):
         ax_map.plot(T[:, 0, 3], T[:, 1, 3], lw=1, color=f"C{r}", label=run.run)
-        t_true, T_true = truth.world_poses(run.run)
-        T_w = interpolate_poses(run.t, t_true, T_true)
-        T_m = truth.field_dsm.map_frame_truth(T_w)
+        T_w = truth.world_poses_at(run.run, run.t)
+        T_m = truth.map_poses_at(run.run, run.t)
         ax_err.plot(run.t - run.t[0], np.linalg.norm(T[:, :2, 3] - T_w[:, :2, 3], axis=1), color=f"C{r}", lw=1,
                     label=f"{run.run} vs world truth")
         ax_err.plot(run.t - run.t[0], np.linalg.norm(T[:, :2, 3] - T_m[:, :2, 3], axis=1), color=f"C{r}", lw=1,

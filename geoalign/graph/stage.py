@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from geoalign.geometry import interpolate_poses
 from geoalign.graph.build import GraphResult, build_self_consistent_graph
 from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes
@@ -18,7 +17,7 @@ from geoalign.graph.export import write_trajectories
 from geoalign.graph.metrics import absolute_errors, consistency, pass_pairs, rms
 from geoalign.io.stage import digest_config, digest_files, is_current, read_stage_meta, stage_meta, stage_output, write_json
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import poses_to_columns, read_table, write_table
+from geoalign.io.tables import columns_to_covariances, covariances_to_columns, poses_to_columns, read_table, write_table
 from geoalign.progress import Progress
 
 STAGE = ("graphs", "self_consistent")
@@ -79,7 +78,7 @@ def loop_columns(store: DatasetStore, result: GraphResult) -> dict[str, np.ndarr
         "inlier_ratio": np.array([lc.inlier_ratio for lc in L]), "jump_m": np.array([lc.jump_m for lc in L]),
         "degenerate": np.array([lc.degenerate for lc in L]), "injected": np.array([lc.injected for lc in L]),
         **{f"T_{c}": v for c, v in poses_to_columns(np.zeros(len(L)), np.array([lc.T_a_b for lc in L]).reshape(-1, 4, 4)).items() if c != "t"},
-        **{f"cov_{i}{j}": np.array([lc.covariance[i, j] for lc in L]) for i, j in zip(*np.triu_indices(6))},
+        **covariances_to_columns(np.array([lc.covariance for lc in L])),
     }
 
 
@@ -97,13 +96,11 @@ def read_loop_closures(store: DatasetStore, name: str = STAGE[1]) -> list[LoopCl
     keep = cols["status"] == "accepted"
     runs = store.run_names
     _, T = columns_to_poses({"t": np.zeros(int(keep.sum())), **{c: cols[f"T_{c}"][keep] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
+    cov = columns_to_covariances({k: v[keep] for k, v in cols.items()})
     out = []
     for n, i in enumerate(np.flatnonzero(keep)):
-        cov = np.zeros((6, 6))
-        for a, b in zip(*np.triu_indices(6)):
-            cov[a, b] = cov[b, a] = cols[f"cov_{a}{b}"][i]
         out.append(LoopClosure(runs.index(cols["run_a"][i]), int(cols["node_a"][i]), runs.index(cols["run_b"][i]),
-                               int(cols["node_b"][i]), T[n], cov, True, "", float(cols["inlier_ratio"][i]),
+                               int(cols["node_b"][i]), T[n], cov[n], True, "", float(cols["inlier_ratio"][i]),
                                float(cols["jump_m"][i]), bool(cols["degenerate"][i])))
     return out
 
@@ -128,8 +125,8 @@ def truth_report(store: DatasetStore, t: list[np.ndarray], T: list[np.ndarray]) 
     from geoalign.sim.truth import SimTruth
 
     truth = SimTruth.of(store)
-    T_world = [interpolate_poses(ti, *truth.world_poses(r)) for r, ti in zip(store.run_names, t)]
-    T_map = [truth.field_dsm.map_frame_truth(Tw) for Tw in T_world]
+    T_world = [truth.world_poses_at(r, ti) for r, ti in zip(store.run_names, t)]
+    T_map = [truth.map_poses_at(r, ti) for r, ti in zip(store.run_names, t)]
     pairs = pass_pairs(t, T_world)
     c_m, c_deg = consistency(T, T_world, pairs)
     err_w = np.concatenate([absolute_errors(Te, Tw)[0] for Te, Tw in zip(T, T_world)])

@@ -126,3 +126,18 @@ def write_poses(path: str | os.PathLike, t: np.ndarray, T: np.ndarray, metadata:
 def read_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a pose table written by ``write_poses``: times (N,) and poses (N,4,4)."""
     return columns_to_poses(read_table(path, list(POSE_COLUMNS)), where=str(path))
+
+
+def covariances_to_columns(cov: np.ndarray, prefix: str = "cov_") -> dict[str, np.ndarray]:
+    """The upper triangle of (N,6,6) symmetric covariances as columns ``cov_ij`` (i <= j)."""
+    cov = np.asarray(cov, dtype=np.float64).reshape(-1, 6, 6)
+    return {f"{prefix}{i}{j}": cov[:, i, j].copy() for i, j in zip(*np.triu_indices(6))}
+
+
+def columns_to_covariances(cols: dict[str, np.ndarray], prefix: str = "cov_") -> np.ndarray:
+    """(N,6,6) symmetric covariances back from ``covariances_to_columns``' columns."""
+    n = len(cols[f"{prefix}00"])
+    out = np.zeros((n, 6, 6))
+    for i, j in zip(*np.triu_indices(6)):
+        out[:, i, j] = out[:, j, i] = cols[f"{prefix}{i}{j}"]
+    return out

@@ -7,6 +7,7 @@ from functools import cached_property
 
 import numpy as np
 
+from geoalign.geometry import interpolate_poses
 from geoalign.io.raster import read_raster
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table
@@ -51,6 +52,14 @@ class SimTruth:
 
     def world_poses(self, run: str) -> tuple[np.ndarray, np.ndarray]:
         return self.store.read_truth_poses(run)
+
+    def world_poses_at(self, run: str, t: np.ndarray) -> np.ndarray:
+        """T_world_vehicle (N,4,4) at times ``t`` (interpolated between the 10 Hz truth)."""
+        return interpolate_poses(t, *self.world_poses(run))
+
+    def map_poses_at(self, run: str, t: np.ndarray) -> np.ndarray:
+        """T_map_vehicle_true (N,4,4, local map frame, DSM's misregistration) at times ``t``."""
+        return self.field_dsm.map_frame_truth(self.world_poses_at(run, t))
 
     def map_poses(self, run: str, modality: str = "dsm") -> tuple[np.ndarray, np.ndarray]:
         """T_map_vehicle_true (local map frame) against the DSM's or the RGB's misregistration."""
