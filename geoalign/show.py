@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoalign.io.atomic import atomic_write
+from geoalign.figures import save_png
 from geoalign.io.store import DatasetStore
 
 
@@ -64,11 +64,7 @@ def draw_dataset(store: DatasetStore, out: Path) -> None:
     _gnss_panel(ax_err, store)
     fig.suptitle(f"{store.meta.name}: {len(tracks)} runs, CRS {store.meta.crs}")
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(out) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_png(fig, out)
 
 
 def _zoom(ax, store: DatasetStore, rgb, origin, tracks) -> None:

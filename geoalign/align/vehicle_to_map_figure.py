@@ -8,16 +8,8 @@ import numpy as np
 
 from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, node_submap
 from geoalign.geometry import transform_points
-from geoalign.io.atomic import atomic_write
+from geoalign.figures import save_png
 from geoalign.io.store import DatasetStore
-
-
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
 
 
 def draw_vehicle_to_map(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], cfg: VehicleToMapConfig,
@@ -58,7 +50,7 @@ def draw_vehicle_to_map(store: DatasetStore, runs, T_sc, poses, results: list[No
     ax_e.set_yscale("log")
     ax_e.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    _save(fig, Path(out) / "corrections_and_error.png")
+    save_png(fig, Path(out) / "corrections_and_error.png")
     _overlay(store, runs, T_sc, poses, results, cfg, Path(out) / "overlay.png")
 
 
@@ -85,4 +77,4 @@ def _overlay(store, runs, T_sc, poses, results: list[NodeResult], cfg, path: Pat
         ax.set_ylim(c[1] - 35, c[1] + 35)
         ax.set_title(f"{title} ({run.run} node {u.node})")
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from geoalign.graph.build import GraphResult
-from geoalign.io.atomic import atomic_write
+from geoalign.figures import save_png
 from geoalign.io.store import DatasetStore
 
 
@@ -50,6 +50,4 @@ def draw_graph(store: DatasetStore, result: GraphResult, out: Path) -> None:
     ax_err.set_ylabel("m")
     ax_err.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    with atomic_write(out) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_png(fig, out)

@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 import torch
 
 from geoalign.errors import GeoalignError
-from geoalign.io.atomic import atomic_write_bytes
+from geoalign.figures import save_png
 from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.model import Localizer
 from geoalign.localize.raster import ONLINE_CHANNELS, AerialPatch, aerial_channels
@@ -119,11 +118,7 @@ def localization_figure(model: torch.nn.Module, online_raster, aerial_patch, pat
     mu = out["mu"][0].numpy()
     fig.suptitle(title or f"x {mu[0]:+.2f} m, y {mu[1]:+.2f} m, yaw {math.degrees(mu[2]):+.2f}°", fontsize=10)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return save_png(fig, path, dpi=110)
 
 
 def _panels(model, on: np.ndarray, ae: np.ndarray, chans: tuple[str, ...], out: dict) -> list:
