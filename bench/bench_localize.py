@@ -1,4 +1,5 @@
-"""Localizer speed: latency per frame at the demo grid, FFT vs direct correlation (ratios).
+"""Localizer speed: latency per frame at the demo grid, FFT vs direct correlation, rotated
+templates vs the polar yaw representation (ratios).
 
     .venv/bin/python bench/bench_localize.py [--threads 1] [--store PATH]
 
@@ -80,6 +81,32 @@ def bench_correlation(cfg, device: str, repeats: int) -> None:
               f"conv/fft = {t_conv / t_fft:4.2f}")
 
 
+def bench_yaw_representation(device: str, repeats: int) -> None:
+    """Rotated templates vs the polar representation: a training step (batch 8, fwd+bwd, the
+    whole model) and one frame of inference, same model widths, same run."""
+    online, aerial = frame_inputs(localizer_preset("demo"), 1)
+    times = {}
+    for rep in ("rotated", "polar"):
+        c = localizer_preset("demo", yaw_representation=rep)
+        model = Localizer(c, "dsm").to(device)
+        on = torch.tensor(np.repeat(online[None], c.batch, 0), device=device)
+        ae = torch.tensor(np.repeat(aerial[None], c.batch, 0), device=device)
+
+        def step(model=model, on=on, ae=ae) -> None:
+            model.zero_grad()
+            out = model(on, ae)
+            (out["mu"].abs().sum() + out["sigma"].sum()).backward()
+
+        t_step = median_time(step, repeats, device == "cuda")
+        t_frame = median_time(lambda m=model.eval(): localize(m, online, aerial), repeats, device == "cuda")
+        model.train()
+        times[rep] = (t_step, t_frame)
+        print(f"  {device} yaw {rep:7s}: train step (batch {c.batch}) {1000 * t_step:7.1f} ms, "
+              f"inference {1000 * t_frame:6.1f} ms/frame")
+    (rs, rf), (ps, pf) = times["rotated"], times["polar"]
+    print(f"  {device} rotated / polar: train step {rs / ps:4.2f}x, inference {rf / pf:4.2f}x")
+
+
 def bench_samples(path: str, cfg) -> None:
     """Online raster (5 spins) and aerial patch from a store, per sample."""
     from geoalign.io.store import DatasetStore
@@ -117,6 +144,7 @@ def main() -> None:
     for dev in devices:
         bench_latency(cfg, dev, args.repeats)
         bench_correlation(cfg, dev, args.repeats)
+        bench_yaw_representation(dev, args.repeats)
     if args.store:
         bench_samples(args.store, cfg)
 

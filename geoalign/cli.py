@@ -160,6 +160,7 @@ def train(
     preset: str = typer.Option("demo", "--preset", help="Localizer preset: tiny | demo | city."),
     device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda if available)."),
     force: bool = typer.Option(False, "--force", help="Retrain even if a finished model exists."),
+    yaw: str = typer.Option(None, "--yaw", help="Yaw candidates by 'rotated' templates or the 'polar' representation (default from the preset)."),
 ) -> None:
     """Train the learned localizer on a label source and aerial modality (resumes if interrupted)."""
     from geoalign.localize.commands import train_command
@@ -167,7 +168,7 @@ def train(
 
     progress = RichProgress()
     with progress.running():
-        result = train_command(dataset, labels, modality, out, steps, preset, None, device, force, progress)
+        result = train_command(dataset, labels, modality, out, steps, preset, None, device, force, progress, yaw)
     typer.echo(f"wrote {result.model_path} ({result.steps} steps, {result.seconds:.0f} s)")
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -66,12 +67,13 @@ def test_samples_respect_the_split_and_the_target(tiny_store, labels, cfg, train
     assert np.allclose(item["target"].numpy(), se2.inverse(key[1:]), atol=1e-6)
 
 
-def test_a_few_steps_lower_the_loss(train_set, labels, cfg) -> None:
+@pytest.mark.parametrize("yaw_representation", ["rotated", "polar"])
+def test_a_few_steps_lower_the_loss(train_set, labels, cfg, yaw_representation: str) -> None:
     torch.manual_seed(0)
     ds = LocalizerDataset(train_set, labels, "rgb+dsm", cfg)
     batch = [ds[k] for k in fixed_keys(train_set.pool(), 4, cfg, seed=1)]
     b = {k: torch.stack([x[k] for x in batch]) for k in batch[0]}
-    model = Localizer(cfg, "rgb+dsm")
+    model = Localizer(dataclasses.replace(cfg, yaw_representation=yaw_representation), "rgb+dsm")
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
 
     def loss() -> torch.Tensor:

@@ -83,13 +83,14 @@ def default_model_dir(store: DatasetStore, labels: str, modality: str) -> Path:
 def train_command(dataset: str | os.PathLike, labels: str = "truth", modality: str = "dsm",
                   out: str | os.PathLike | None = None, steps: int | None = None, preset: str = "demo",
                   seed: int | None = None, device: str | None = None, force: bool = False,
-                  progress: Progress | None = None):
-    """Train a localizer; returns the ``TrainResult`` (model in ``out`` or models/<labels>-<modality>)."""
+                  progress: Progress | None = None, yaw: str | None = None):
+    """Train a localizer; returns the ``TrainResult`` (model in ``out`` or models/<labels>-<modality>).
+    ``yaw`` overrides the preset's yaw representation ("rotated" or "polar")."""
     from geoalign.localize.train import train
 
     store = DatasetStore.open(dataset)
     source = resolve_labels(store, labels, modality)
-    overrides = {k: v for k, v in (("steps", steps), ("seed", seed)) if v is not None}
+    overrides = {k: v for k, v in (("steps", steps), ("seed", seed), ("yaw_representation", yaw)) if v is not None}
     if steps is not None and steps < 1:
         raise GeoalignError(f"steps must be >= 1, got {steps}")
     cfg = localizer_preset(preset, **overrides)

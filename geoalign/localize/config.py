@@ -42,6 +42,10 @@ class LocalizerConfig:
     widths: tuple[int, ...] = (8, 16, 32)  # U-Net widths per level (len - 1 downsamplings)
     embed_dim: int = 8  # D: channels of both embeddings
     correlation: str = "auto"  # "fft", "conv" or "auto": FFT to train, conv2d to infer (bench measures)
+    # yaw candidates by "rotated" templates (one x-y correlation each) or by the "polar"
+    # representation (one circular correlation on rings; polar.py); docs/localizer.md compares them
+    yaw_representation: str = "rotated"
+    polar_min_radius_m: float = 2.0  # rings start here: the innermost few cells say nothing about yaw
     # --- loss ----------------------------------------------------------------------------------
     alpha_xy: float = 0.04  # weight of |sigma - sigma_hat| for x and y (loss in metres)
     alpha_yaw: float = 0.2  # weight of |sigma - sigma_hat| for yaw (loss in degrees)
@@ -131,6 +135,10 @@ def _problems(c: LocalizerConfig) -> list[str]:
         p.append(f"perturb_yaw_deg ({c.perturb_yaw_deg}) exceeds yaw_range_deg ({c.yaw_range_deg})")
     if c.correlation not in ("auto", "fft", "conv"):
         p.append(f"correlation must be 'auto', 'fft' or 'conv', got {c.correlation!r}")
+    if c.yaw_representation not in ("rotated", "polar"):
+        p.append(f"yaw_representation must be 'rotated' or 'polar', got {c.yaw_representation!r}")
+    elif c.yaw_representation == "polar":
+        p += _polar_problems(c)
     if not c.widths or min(c.widths) < 1 or c.embed_dim < 1:
         p.append("widths and embed_dim must be positive")
     if c.spins < 1 or c.window_s <= 0 or c.sample_stride < 1:
@@ -138,6 +146,18 @@ def _problems(c: LocalizerConfig) -> list[str]:
     if c.steps < 0 or c.batch < 1 or c.lr <= 0:
         p.append("steps >= 0, batch >= 1 and lr > 0 required")
     return p
+
+
+def _polar_problems(c: LocalizerConfig) -> list[str]:
+    if c.yaw_candidates < 2 or c.yaw_range_deg <= 0:
+        return ["the polar yaw representation needs yaw_candidates >= 2 and yaw_range_deg > 0"]
+    bins = 360.0 / math.degrees(c.yaw_step_rad)
+    if abs(bins - round(bins)) > 1e-6 * bins:
+        return [f"polar yaw: the yaw step {math.degrees(c.yaw_step_rad):.4f}° (2·yaw_range_deg / "
+                f"(yaw_candidates - 1)) must divide 360°"]
+    if not 0 <= c.polar_min_radius_m < c.extent_m / 2 - 2 * c.grid_m:
+        return [f"polar_min_radius_m ({c.polar_min_radius_m}) must leave rings inside the raster"]
+    return []
 
 
 PRESETS: dict[str, dict[str, Any]] = {

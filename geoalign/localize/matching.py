@@ -31,17 +31,19 @@ def good_fft_size(n: int) -> int:
 
 
 def rotate_templates(emb: torch.Tensor, yaws: torch.Tensor) -> torch.Tensor:
-    """(B, K, D, n, n): ``emb`` (B, D, n, n) rotated by each yaw (K,) about its centre.
+    """(B, K, D, n, n): ``emb`` (B, D, n, n) rotated by each yaw about its centre; ``yaws`` is
+    (K,) for the same candidates for every item or (B, K) for candidates per item.
 
     Output pixel q samples the input at R(-θ) q, so content turns by +θ (counter-clockwise in
     the x-y plane). In affine_grid's (col, row) = (y, x) order that is [[c, -s], [s, c]].
     """
     b, d, h, w = emb.shape
-    k = yaws.shape[0]
+    yaws = yaws.expand(b, -1) if yaws.ndim == 1 else yaws
+    k = yaws.shape[1]
     c, s = torch.cos(yaws), torch.sin(yaws)
     zero = torch.zeros_like(c)
-    theta = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], -2)  # (K, 2, 3)
-    theta = theta.to(emb.dtype).repeat(b, 1, 1)
+    theta = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], -2)  # (B, K, 2, 3)
+    theta = theta.to(emb.dtype).reshape(b * k, 2, 3)
     grid = F.affine_grid(theta, [b * k, d, h, w], align_corners=False)
     src = emb.unsqueeze(1).expand(b, k, d, h, w).reshape(b * k, d, h, w)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
@@ -84,7 +86,8 @@ def pick_correlation(method: str, *tensors: torch.Tensor) -> str:
 
 def cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.Tensor,
                 method: str = "auto") -> torch.Tensor:
-    """(B, K, S, S) mean per-pixel correlation of the rotated online templates over the patch."""
+    """(B, K, S, S) mean per-pixel correlation of the rotated online templates over the patch
+    (``yaws`` (K,) or (B, K), as for rotate_templates)."""
     templates = rotate_templates(online_emb, yaws)
     method = pick_correlation(method, aerial_emb, online_emb)
     corr = correlate_fft(aerial_emb, templates) if method == "fft" else correlate_conv(aerial_emb, templates)

@@ -13,6 +13,7 @@ from torch import nn
 
 from geoalign.localize.config import LocalizerConfig, check_modality
 from geoalign.localize.matching import cost_volume, fit_gaussian
+from geoalign.localize.polar import polar_cost_volume
 from geoalign.localize.raster import ONLINE_CHANNELS, aerial_channels
 
 
@@ -52,7 +53,7 @@ class UNet(nn.Module):
 
 
 class Localizer(nn.Module):
-    """Online encoder + geospatial encoder + rotated-template cost volume + Gaussian fit."""
+    """Online encoder + geospatial encoder + cost volume (rotated templates or polar yaw) + Gaussian fit."""
 
     def __init__(self, cfg: LocalizerConfig, modality: str) -> None:
         super().__init__()
@@ -61,6 +62,8 @@ class Localizer(nn.Module):
         self.aerial_encoder = UNet(len(aerial_channels(modality)), cfg.widths, cfg.embed_dim)
         # learned temperature of the softmax over the cost volume
         self.log_scale = nn.Parameter(torch.tensor(0.0))
+        if cfg.yaw_representation == "polar":  # the yaw scores have their own temperature
+            self.log_scale_yaw = nn.Parameter(torch.tensor(0.0))
         self.register_buffer("yaws", torch.tensor(cfg.yaws_rad(), dtype=torch.float32), persistent=False)
         scale = torch.ones(len(ONLINE_CHANNELS))
         scale[:2] = 1.0 / cfg.height_scale_m
@@ -71,6 +74,10 @@ class Localizer(nn.Module):
 
     def forward(self, online: torch.Tensor, aerial: torch.Tensor) -> dict[str, torch.Tensor]:
         emb_o, emb_a = self.embed(online, aerial)
-        scores = cost_volume(emb_a, emb_o, self.yaws, self.cfg.correlation) * torch.exp(self.log_scale)
+        if self.cfg.yaw_representation == "polar":
+            scores = polar_cost_volume(emb_a, emb_o, self.yaws, self.cfg.grid_m, self.cfg.polar_min_radius_m,
+                                       torch.exp(self.log_scale), torch.exp(self.log_scale_yaw), self.cfg.correlation)
+        else:
+            scores = cost_volume(emb_a, emb_o, self.yaws, self.cfg.correlation) * torch.exp(self.log_scale)
         mu, sigma, prob = fit_gaussian(scores, self.cfg.grid_m, self.yaws)
         return {"mu": mu, "sigma": sigma, "prob": prob, "online_emb": emb_o, "aerial_emb": emb_a}
