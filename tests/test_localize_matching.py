@@ -147,3 +147,23 @@ def test_localize_rejects_bad_arrays() -> None:
     assert all(math.isfinite(v) for v in est)
     with pytest.raises(GeoalignError, match="search window"):
         LocalizerConfig(perturb_xy_m=3.0, search_m=2.0)
+
+
+@pytest.mark.parametrize("yaw_representation", ["rotated", "polar"])
+def test_mixed_precision_forward_matches_float32(yaw_representation: str) -> None:
+    """The bfloat16 autocast path CUDA training takes, run on the CPU: the correlation stays in
+    float32 (matching.correlate_fft), so μ and σ match the float32 pass and gradients flow."""
+    torch.manual_seed(0)
+    cfg = localizer_preset("tiny", yaw_representation=yaw_representation)
+    model = Localizer(cfg, "dsm")
+    online, aerial = _pair(cfg, (0.4, -0.3, math.radians(1.0)))
+    on, ae = torch.tensor(online[None]).repeat(2, 1, 1, 1), torch.tensor(aerial[None]).repeat(2, 1, 1, 1)
+    ref = model(on, ae)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(on, ae)
+    assert out["mu"].dtype == torch.float32 and torch.isfinite(out["mu"]).all()
+    assert torch.allclose(out["mu"], ref["mu"], atol=0.05)
+    assert torch.allclose(out["sigma"], ref["sigma"], rtol=0.1, atol=0.02)
+    (out["mu"].sum() + out["sigma"].sum()).backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
