@@ -161,3 +161,14 @@ def test_commands_write_reports_and_reject_bad_names(tiny_store, tmp_path) -> No
         resolve_labels(tiny_store, "truth", "lidar")
     with pytest.raises(GeoalignError, match="no trained model"):
         evaluate_command(tiny_store.root, str(tmp_path / "missing"), preset="tiny")
+
+
+def test_a_checkpoint_from_before_a_new_config_field_still_resumes() -> None:
+    from geoalign.localize.train import _compatible
+
+    cfg = localizer_preset("tiny")
+    old = {k: v for k, v in cfg.to_dict().items() if k not in ("yaw_representation", "polar_min_radius_m")}
+    ck = {"config": old, "modality": "dsm", "labels": "abc"}
+    assert _compatible(ck, cfg, "dsm", "abc")  # a field it lacks means that field's default
+    assert not _compatible(ck, dataclasses.replace(cfg, yaw_representation="polar"), "dsm", "abc")
+    assert not _compatible(ck, cfg, "rgb", "abc") and not _compatible(ck, cfg, "dsm", "other")

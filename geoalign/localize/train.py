@@ -163,7 +163,9 @@ def _save(path: Path, obj: Any) -> None:
 
 
 def _compatible(ck: dict[str, Any], cfg: LocalizerConfig, modality: str, digest: str) -> bool:
-    a = {k: v for k, v in ck["config"].items() if k not in _RESUMABLE}
+    # through from_dict: a field added since the checkpoint was written reads as its default
+    saved = LocalizerConfig.from_dict(ck["config"]).to_dict()
+    a = {k: v for k, v in saved.items() if k not in _RESUMABLE}
     b = {k: v for k, v in cfg.to_dict().items() if k not in _RESUMABLE}
     return a == b and ck["modality"] == modality and ck["labels"] == digest
 
