@@ -148,3 +148,22 @@ def test_odometry_scale_is_recovered_from_a_track():
     T = rigid_2d_fit(odo, gnss)
     placed = odo @ T[:3, :3].T + T[:3, 3]
     assert np.sqrt(np.mean(np.sum((placed[:, :2] - track[:, :2]) ** 2, axis=1))) < 0.1
+
+
+def test_each_runs_odometry_scale_is_fitted_to_the_truth(tiny_store, clean):
+    """The refined scales against the scale each run's odometry truly has (its increments against
+    the true poses'). Loops tie the runs' scales to each other tightly; GNSS alone sets their
+    common scale (bias ~0.5 m over a 0.5 km run: ~0.1 %)."""
+    from geoalign.graph.nodes import fitted_scale, run_nodes
+    from geoalign.sim.truth import SimTruth
+
+    result, _ = clean
+    truth = SimTruth.of(tiny_store)
+    true = []
+    for run in result.runs:
+        raw = run_nodes(tiny_store, run.run, CFG)
+        true.append(fitted_scale(raw.T_odom, truth.world_poses_at(run.run, raw.t)))
+    fitted = [run.scale for run in result.runs]
+    assert len(fitted) >= 2 and all(abs(f - t) < 0.002 for f, t in zip(fitted, true))
+    relative_true, relative_fitted = true[0] / true[1], fitted[0] / fitted[1]
+    assert abs(relative_fitted - relative_true) < 0.0005 < abs(relative_true - 1.0)

@@ -4,11 +4,13 @@
 2. odometry between factors and decimated robust GNSS factors; first solve;
 3. loop-closure candidates by proximity of that estimate, verified by submap GICP;
 4. robust loop factors; solve; prune loops that disagree with the rest; solve again;
-5. marginal sigmas per node.
+5. fit each run's odometry scale to that solution, rescale, solve again with tighter odometry;
+6. marginal sigmas per node.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -18,7 +20,7 @@ import numpy as np
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
-from geoalign.graph.nodes import RunNodes, run_nodes
+from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
 from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
@@ -81,6 +83,14 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
         accepted += list(range(len(loops) - len(fake), len(loops)))
     t2 = time.perf_counter()
     estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+    for _ in range(cfg.scale_refinements):
+        # the odometry's scale error is one constant per run (DESIGN §6), which a chain of
+        # independent increments can only absorb as loose along-track noise: fit it, then trust
+        # the odometry along-track as much as its random walk deserves
+        T_now = _split(estimate, runs)
+        runs = [rescaled(run, fitted_scale(run.T_odom, T)) for run, T in zip(runs, T_now)]
+        graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
+        estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
     timings["final_solve_s"] = time.perf_counter() - t2
     keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
     full = _loop_graph(graph, loops, [i for i in accepted if i not in pruned], cfg)

@@ -68,11 +68,22 @@ class LoopConfig:
     registration: RegistrationConfig = field(default_factory=loop_registration)
 
 
+def scaled_odometry_noise() -> OdometryNoise:
+    """Odometry once its per-run scale is fitted: the along-track sigma no longer has to cover a
+    0.5 % scale error, only its random walk (2 mm/√m in the simulator) and what is left of the
+    scale (a few 0.01 %). demo consistency for 0.001 / 0.002 / 0.003 / 0.005: 4.3 / 4.7 / 5.1 / 6.0 cm."""
+    return OdometryNoise(translation_per_m=0.001)
+
+
 @dataclass(frozen=True)
 class GraphConfig:
     node_every: int = 1  # one node per this many spins
     estimate_odometry_scale: bool = False  # per run, from the whole GNSS track: mixed results (docs/graph.md)
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    # After the loop solve: fit each run's odometry scale to the solved trajectory (GNSS and every
+    # loop hold it), rescale, and solve again with odometry_scaled; repeated this many times (0: off)
+    scale_refinements: int = 3  # the fit converges in ~3 (each solve moves the scale ~1/3 less)
+    odometry_scaled: OdometryNoise = field(default_factory=scaled_odometry_noise)
     gnss: GnssNoise = field(default_factory=GnssNoise)
     loops: LoopConfig = field(default_factory=LoopConfig)
     max_iterations: int = 100

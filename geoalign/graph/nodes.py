@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,6 +91,20 @@ def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
     T_odom = scale_odometry(T_odom, scale)
     T_init = rigid_2d_fit(T_odom[fixed, :3, 3], xyz[fixed]) @ T_odom
     return RunNodes(run, keep, t, T_odom, xyz, sigma, T_init, scale)
+
+
+def fitted_scale(T_odom: np.ndarray, T_solved: np.ndarray) -> float:
+    """The factor that best maps the odometry's increments onto the solved trajectory's (least
+    squares over every increment, each in its own start frame)."""
+    d_odo = np.einsum("kji,kj->ki", T_odom[:-1, :3, :3], T_odom[1:, :3, 3] - T_odom[:-1, :3, 3])
+    d_sol = np.einsum("kji,kj->ki", T_solved[:-1, :3, :3], T_solved[1:, :3, 3] - T_solved[:-1, :3, 3])
+    norm = float((d_odo ** 2).sum())
+    return float((d_odo * d_sol).sum() / norm) if norm > 1e-9 else 1.0
+
+
+def rescaled(run: RunNodes, factor: float) -> RunNodes:
+    """``run`` with its odometry's translations multiplied by ``factor`` (scale accumulates)."""
+    return dataclasses.replace(run, T_odom=scale_odometry(run.T_odom, factor), scale=run.scale * factor)
 
 
 def scale_odometry(T_odom: np.ndarray, scale: float) -> np.ndarray:

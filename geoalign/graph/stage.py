@@ -113,6 +113,7 @@ def graph_report(store: DatasetStore, result: GraphResult) -> dict[str, Any]:
         "loop_closures_rejected": len(result.loops) - n_acc,
         "loop_closures_pruned": len(result.pruned),
         "median_sigma_xy_m": float(np.median(np.concatenate([s[:, 3:5] for s in result.sigma]))),
+        "odometry_scale": {r.run: r.scale for r in result.runs},  # fitted (1.0 when not refined)
         "timings_s": result.timings,
     }
     if store.has_truth:
