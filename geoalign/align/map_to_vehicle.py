@@ -134,6 +134,12 @@ class TileResult:
     K_center: np.ndarray  # (4,4) measured transform in the tile-centred frame (identity if none)
     covariance: np.ndarray  # (6,6) body frame of K_center, [rx ry rz tx ty tz]
 
+    @property
+    def K_local(self) -> np.ndarray:
+        """The measured transform in the local frame: C·K_center·C⁻¹, C the tile centre."""
+        C = _translation(self.center)
+        return C @ self.K_center @ invert(C)
+
 
 def register_tiles(dsm: Raster, origin: np.ndarray, vehicle_points: np.ndarray, grid: TileGrid,
                    cfg: MapToVehicleConfig, progress: Progress | None = None) -> list[TileResult]:

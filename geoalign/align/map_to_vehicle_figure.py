@@ -8,16 +8,19 @@ from pathlib import Path
 import numpy as np
 
 from geoalign.align.map_to_vehicle import TileGrid, TileResult, tile_corrections
+from geoalign.align.map_to_vehicle_stage import TruthPairs, per_tile_residual
 from geoalign.align.warp import warp_raster
 from geoalign.displacement import DisplacementField
 from geoalign.figures import save_png
+from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
 
 _ARROW_SCALE = 0.02  # arrows x50
 
 
 def draw_map_to_vehicle(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], K: np.ndarray,
-                        field: DisplacementField, vehicle: np.ndarray, out: Path) -> None:
+                        field: DisplacementField, vehicle: np.ndarray, dsm: Raster, truth: TruthPairs | None,
+                        out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,7 +28,7 @@ def draw_map_to_vehicle(store: DatasetStore, grid: TileGrid, tiles: list[TileRes
 
     centers = np.array([t.center for t in tiles])
     solved = tile_corrections(K, centers)
-    with_truth = store.has_truth
+    with_truth = truth is not None
     fig, axes = plt.subplots(1, 3 if with_truth else 1, figsize=(21 if with_truth else 8, 7), squeeze=False)
     ax = axes[0, 0]
     status = np.array([t.status for t in tiles])
@@ -38,10 +41,10 @@ def draw_map_to_vehicle(store: DatasetStore, grid: TileGrid, tiles: list[TileRes
     _frame(ax, grid, "solved tile corrections, aerial -> vehicle frame (arrows x50)")
     ax.legend(fontsize=8, loc="lower right")
     if with_truth:
-        _truth_panels(store, grid, K, centers, axes[0, 1], axes[0, 2], fig)
+        _truth_panels(grid, K, centers, truth["dsm"], axes[0, 1], axes[0, 2], fig)
     fig.tight_layout()
     save_png(fig, Path(out) / "correction_field.png")
-    _overlay(store, grid, tiles, field, vehicle, Path(out) / "overlay.png")
+    _overlay(store, grid, tiles, field, vehicle, dsm, Path(out) / "overlay.png")
 
 
 def _frame(ax, grid: TileGrid, title: str) -> None:
@@ -51,22 +54,11 @@ def _frame(ax, grid: TileGrid, title: str) -> None:
     ax.set_title(title, fontsize=10)
 
 
-def _truth_panels(store: DatasetStore, grid: TileGrid, K: np.ndarray, centers: np.ndarray, ax_true, ax_res, fig) -> None:
+def _truth_panels(grid: TileGrid, K: np.ndarray, centers: np.ndarray, pairs, ax_true, ax_res, fig) -> None:
     """Mean true correction of the nodes in each tile (self-consistent pose minus the true pose as
     the aerial map shows it), and the per-tile RMS residual after the warp."""
-    from geoalign.align.map_to_vehicle import blended_displacement
-    from geoalign.graph.stage import read_graph_poses
-    from geoalign.sim.truth import SimTruth
-
-    truth = SimTruth.of(store)
-    need, moved_err, idx = [], [], []
-    for run, v in read_graph_poses(store).items():
-        T_map = truth.field_dsm.transform_poses(truth.world_poses_at(run, v["t"]))
-        p = T_map[:, :3, 3]
-        need.append(v["T"][:, :2, 3] - p[:, :2])
-        moved_err.append(np.linalg.norm(p[:, :2] + blended_displacement(grid, K, p)[:, :2] - v["T"][:, :2, 3], axis=1))
-        idx.append(grid.index_of(v["T"][:, :2, 3]))
-    need, err, i = np.vstack(need), np.concatenate(moved_err), np.concatenate(idx)
+    need = np.vstack([T_sc[:, :2, 3] - T_map[:, :2, 3] for T_sc, T_map in pairs])
+    i = np.concatenate([grid.index_of(T_sc[:, :2, 3]) for T_sc, _ in pairs])
     keep = i >= 0
     n = np.bincount(i[keep], minlength=len(grid))
     mean = np.column_stack([np.bincount(i[keep], weights=need[keep, a], minlength=len(grid)) for a in (0, 1)])
@@ -76,8 +68,7 @@ def _truth_panels(store: DatasetStore, grid: TileGrid, K: np.ndarray, centers: n
                        angles="xy", scale_units="xy", scale=_ARROW_SCALE, cmap="viridis", width=0.003)
     fig.colorbar(q, ax=ax_true, label="m")
     _frame(ax_true, grid, "true correction where the vehicle drove (tile mean over graph nodes)")
-    rms = np.full(len(grid), np.nan)
-    rms[has] = np.sqrt(np.bincount(i[keep], weights=err[keep] ** 2, minlength=len(grid))[has] / n[has])
+    rms = per_tile_residual(grid, K, pairs)
     extent = [grid.x0, grid.x0 + grid.cols * grid.size, grid.y0, grid.y0 + grid.rows * grid.size]
     im = ax_res.imshow(rms.reshape(grid.rows, grid.cols), origin="lower", extent=extent, cmap="magma_r", vmin=0,
                        vmax=max(0.3, float(np.nanpercentile(rms, 95)) if has.any() else 0.3))
@@ -86,7 +77,7 @@ def _truth_panels(store: DatasetStore, grid: TileGrid, K: np.ndarray, centers: n
 
 
 def _overlay(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], field: DisplacementField,
-             vehicle: np.ndarray, path: Path) -> None:
+             vehicle: np.ndarray, dsm: Raster, path: Path) -> None:
     """The DSM before and after the warp, with the vehicle map's points above the ground over it."""
     import matplotlib.pyplot as plt
 
@@ -94,7 +85,6 @@ def _overlay(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], field
     tile = max(good, key=lambda t: min(t.n_source, t.n_target))
     c, o = tile.center, store.origin
     half = 35.0
-    dsm = store.read_dsm()
     crop = dsm.crop(o[0] + c[0] - half - 4, o[1] + c[1] - half - 4, o[0] + c[0] + half + 4, o[1] + c[1] + half + 4)
     near = np.all(np.abs(vehicle[:, :2] - c[:2]) <= half, axis=1)
     pts = vehicle[near]

@@ -64,24 +64,25 @@ def run_map_to_vehicle_stage(store: DatasetStore, cfg: MapToVehicleConfig, progr
     tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)
-    report = m2v_report(store, grid, tiles, K, field, poses, dsm.resolution[0], cfg)
+    truth = truth_pose_pairs(store, poses) if store.has_truth else None
+    report = m2v_report(store, grid, tiles, K, field, dsm, truth, cfg)
     with stage_output(out) as tmp:
-        _write_warped(store, field, tmp, progress)
+        _write_warped(store, dsm, field, tmp, progress)
         write_raster(tmp / "warp_field.tif", _field_raster(field, origin, dsm.crs))
-        write_table(tmp / "tiles.parquet", tile_table(grid, tiles, K, store, poses))
+        write_table(tmp / "tiles.parquet", tile_table(grid, tiles, K, truth))
         write_json(tmp / "report.json", report)
         write_json(tmp / "meta.json", {**stage_meta(dataclasses.asdict(cfg), inputs, {}), "report": report})
         from geoalign.align.map_to_vehicle_figure import draw_map_to_vehicle
 
-        draw_map_to_vehicle(store, grid, tiles, K, field, vehicle, tmp)
+        draw_map_to_vehicle(store, grid, tiles, K, field, vehicle, dsm, truth, tmp)
     return report
 
 
-def _write_warped(store: DatasetStore, field: DisplacementField, out: Path, progress: Progress) -> None:
+def _write_warped(store: DatasetStore, dsm: Raster, field: DisplacementField, out: Path, progress: Progress) -> None:
     origin = store.origin
     names = ["dsm"] + [k for k in ("rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()]
     with progress.stage("warp aerial map", len(names)) as stage:
-        write_raster(out / "dsm.tif", warp_raster(store.read_dsm(), field, origin, add_dz=True))
+        write_raster(out / "dsm.tif", warp_raster(dsm, field, origin, add_dz=True))
         stage.advance()
         if "rgb" in names:
             write_raster(out / "rgb.tif", warp_raster(store.read_rgb(), field, origin, add_dz=False))
@@ -108,11 +109,23 @@ def read_warp_field(store: DatasetStore) -> DisplacementField:
     return field_from_raster(r.data, r.transform, (float(store.origin[0]), float(store.origin[1])))
 
 
-def tile_table(grid: TileGrid, tiles: list[TileResult], K: np.ndarray, store: DatasetStore,
-               poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+# per modality, per run: (self-consistent poses, the true poses as the *unwarped* aerial map shows them)
+TruthPairs = dict[str, list[tuple[np.ndarray, np.ndarray]]]
+
+
+def truth_pose_pairs(store: DatasetStore, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> TruthPairs:
+    """What every truth figure of this stage compares, computed once (simulated worlds only)."""
+    from geoalign.sim.truth import SimTruth
+
+    truth = SimTruth.of(store)
+    world = {run: truth.world_poses_at(run, t) for run, (t, _) in poses.items()}
+    return {modality: [(T, E.transform_poses(world[run])) for run, (_, T) in poses.items()]
+            for modality, E in (("dsm", truth.field_dsm), ("rgb", truth.field_rgb))}
+
+
+def tile_table(grid: TileGrid, tiles: list[TileResult], K: np.ndarray, truth: TruthPairs | None) -> dict[str, np.ndarray]:
     centers = np.array([t.center for t in tiles])
-    measured_local = np.array([_local(t) for t in tiles])
-    meas, solved = tile_corrections(measured_local, centers), tile_corrections(K, centers)
+    meas, solved = tile_corrections(np.array([t.K_local for t in tiles]), centers), tile_corrections(K, centers)
     cols = {"tile": np.arange(len(tiles)), "row": np.arange(len(tiles)) // grid.cols,
             "col": np.arange(len(tiles)) % grid.cols, "x": centers[:, 0], "y": centers[:, 1], "z": centers[:, 2],
             "status": np.array([t.status for t in tiles], dtype=object),
@@ -126,19 +139,14 @@ def tile_table(grid: TileGrid, tiles: list[TileResult], K: np.ndarray, store: Da
     for name, c in (("measured", meas), ("solved", solved)):
         cols.update({f"{name}_dx_m": c[:, 0], f"{name}_dy_m": c[:, 1], f"{name}_dz_m": c[:, 2],
                      f"{name}_dyaw_deg": np.rad2deg(c[:, 3])})
-    if store.has_truth:
-        cols["residual_rms_m"] = _per_tile_residual(store, grid, K, poses)
+    if truth is not None:
+        cols["residual_rms_m"] = per_tile_residual(grid, K, truth["dsm"])
     return cols
 
 
-def _local(t: TileResult) -> np.ndarray:
-    C = np.eye(4)
-    C[:3, 3] = t.center
-    return C @ t.K_center @ np.linalg.inv(C)
-
-
 def m2v_report(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], K: np.ndarray, field: DisplacementField,
-               poses: dict[str, tuple[np.ndarray, np.ndarray]], pixel_m: float, cfg: MapToVehicleConfig) -> dict[str, Any]:
+               dsm: Raster, truth: TruthPairs | None, cfg: MapToVehicleConfig) -> dict[str, Any]:
+    pixel_m = dsm.resolution[0]
     blended, seam = border_steps(grid, K, field, pixel_m)
     status = [t.status for t in tiles]
     report: dict[str, Any] = {
@@ -146,28 +154,19 @@ def m2v_report(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], K: 
         "tiles_without_data": status.count("no data"),
         "tiles_degenerate": sum(1 for t in tiles if t.status == "accepted" and t.degenerate),
         "max_border_step_m": blended, "per_tile_warp_border_step_m": seam}
-    if store.has_truth:
-        report.update(truth_errors(store, field, poses))
-        report["smoothness_sweep"] = smoothness_sweep(store, grid, tiles, poses, pixel_m, cfg)
+    if truth is not None:
+        report.update(truth_errors(field, truth))
+        report["smoothness_sweep"] = smoothness_sweep(grid, tiles, dsm, store.origin, truth, cfg)
         v2m = store.stage_dir("aligned", "vehicle_to_map") / "report.json"
         if v2m.is_file():  # the other alignment on the same nodes, for the side-by-side
             report["vehicle_to_map_rms_m"] = json.loads(v2m.read_text()).get("map_consistent_rms_m")
     return report
 
 
-def _truth_poses(store: DatasetStore, poses: dict[str, tuple[np.ndarray, np.ndarray]], modality: str):
-    """Per run: (self-consistent poses, the true poses as the *unwarped* aerial map shows them)."""
-    from geoalign.sim.truth import SimTruth
-
-    truth = SimTruth.of(store)
-    E = truth.field_dsm if modality == "dsm" else truth.field_rgb
-    return [(T, E.transform_poses(truth.world_poses_at(run, t))) for run, (t, T) in poses.items()]
-
-
-def truth_errors(store: DatasetStore, field: DisplacementField, poses) -> dict[str, float]:
+def truth_errors(field: DisplacementField, truth: TruthPairs) -> dict[str, float]:
     out = {}
     for modality, suffix in (("dsm", ""), ("rgb", "_rgb")):
-        pairs = _truth_poses(store, poses, modality)
+        pairs = truth[modality]
         aligned = [absolute_errors(T_sc, field.transform_poses(T_map)) for T_sc, T_map in pairs]
         unaligned = [absolute_errors(T_sc, T_map) for T_sc, T_map in pairs]
         out[f"residual{suffix}_rms_m"] = rms(np.concatenate([e for e, _ in aligned]))
@@ -177,12 +176,12 @@ def truth_errors(store: DatasetStore, field: DisplacementField, poses) -> dict[s
     return out
 
 
-def _per_tile_residual(store: DatasetStore, grid: TileGrid, K: np.ndarray, poses) -> np.ndarray:
+def per_tile_residual(grid: TileGrid, K: np.ndarray, pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """RMS label error of the nodes in each tile (NaN where no node lies), with the blended warp."""
     from geoalign.align.map_to_vehicle import blended_displacement
 
     err, idx = [], []
-    for T_sc, T_map in _truth_poses(store, poses, "dsm"):
+    for T_sc, T_map in pairs:
         moved = T_map[:, :3, 3] + blended_displacement(grid, K, T_map[:, :3, 3])
         err.append(np.linalg.norm(moved[:, :2] - T_sc[:, :2, 3], axis=1))
         idx.append(grid.index_of(T_sc[:, :2, 3]))
@@ -194,17 +193,16 @@ def _per_tile_residual(store: DatasetStore, grid: TileGrid, K: np.ndarray, poses
         return np.where(n > 0, np.sqrt(sums / np.maximum(n, 1)), np.nan)
 
 
-def smoothness_sweep(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], poses, pixel_m: float,
+def smoothness_sweep(grid: TileGrid, tiles: list[TileResult], dsm: Raster, origin: np.ndarray, truth: TruthPairs,
                      cfg: MapToVehicleConfig) -> list[dict[str, float]]:
     """Residual and border steps against the smoothness sigma (the tile registrations reused)."""
-    dsm = store.read_dsm()
     rows = []
     for s in SWEEP_SIGMAS_M:
         c = dataclasses.replace(cfg, smoothness_sigma_m=s, smoothness_sigma_deg=s)
         K = solve_tile_graph(grid, tiles, c)
-        field = warp_field(grid, K, dsm, store.origin, c.field_spacing_m)
-        blended, seam = border_steps(grid, K, field, pixel_m)
-        err = truth_errors(store, field, poses)
+        field = warp_field(grid, K, dsm, origin, c.field_spacing_m)
+        blended, seam = border_steps(grid, K, field, dsm.resolution[0])
+        err = truth_errors(field, truth)
         rows.append({"smoothness_sigma_m": s, "smoothness_sigma_deg": s, "residual_rms_m": err["residual_rms_m"],
                      "residual_rms_deg": err["residual_rms_deg"], "max_border_step_m": blended,
                      "per_tile_warp_border_step_m": seam})
