@@ -89,3 +89,14 @@ def test_missing_graph_is_a_clear_error(tiny_store, tmp_path, copy_store):
     store = copy_store(tiny_store, tmp_path / "copy")
     with pytest.raises(GeoalignError, match="geoalign graph"):
         run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())
+
+
+def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and_after():
+    from geoalign.align.vehicle_to_map_stage import near_flagged
+
+    xyz = np.zeros((50, 3))
+    xyz[:, 0] = np.arange(50) * 10.0  # a node every 10 m
+    flagged = np.zeros(50, dtype=bool)
+    flagged[20:23] = True
+    assert np.flatnonzero(near_flagged(xyz, flagged, 25.0)).tolist() == [18, 19, 23, 24]
+    assert not near_flagged(xyz, np.zeros(50, dtype=bool), 25.0).any()

@@ -146,7 +146,23 @@ def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult]) ->
             degenerate[u.run][u.node:u.node + 10] = True
     err = np.concatenate([e for e, _ in mc])
     deg = np.concatenate(degenerate)
+    near = np.concatenate([near_flagged(T[:, :3, 3], d, NEIGHBOURS_M) for T, d in zip(T_sc, degenerate)])
     return {"map_consistent_rms_m": rms(err), "map_consistent_rms_deg": rms(np.concatenate([y for _, y in mc])),
             "self_consistent_rms_m": rms(np.concatenate([e for e, _ in sc])),
             "self_consistent_rms_deg": rms(np.concatenate([y for _, y in sc])),
-            "map_consistent_rms_m_at_degenerate": rms(err[deg]), "map_consistent_rms_m_elsewhere": rms(err[~deg])}
+            "map_consistent_rms_m_at_degenerate": rms(err[deg]), "map_consistent_rms_m_elsewhere": rms(err[~deg]),
+            "map_consistent_rms_m_near_degenerate": rms(err[near])}
+
+
+NEIGHBOURS_M = 100.0  # "their neighbours": well-constrained nodes this far along the drive from a degenerate one
+
+
+def near_flagged(xyz: np.ndarray, flagged: np.ndarray, within_m: float) -> np.ndarray:
+    """Unflagged nodes within ``within_m`` of driving distance of a flagged node of the same run."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+    if not flagged.any():
+        return np.zeros(len(s), dtype=bool)
+    fs = s[flagged]
+    i = np.clip(np.searchsorted(fs, s), 1, len(fs) - 1) if len(fs) > 1 else np.zeros(len(s), dtype=int)
+    gap = np.minimum(np.abs(s - fs[i]), np.abs(s - fs[np.maximum(i - 1, 0)]))
+    return ~flagged & (gap <= within_m)
