@@ -128,11 +128,42 @@ def bench_dsm_targets(store: DatasetStore) -> list[dict]:
           f"raw {len(targets['raw airborne points'])} pts")
     subs = [(prepare(p, cfg), E) for p, E in _submaps(store)]
     cases = [("DSM+walls", "GICP"), ("DSM+walls", "VGICP"), ("raw airborne points", "GICP")]
-    return [_run_case(subs, targets[name], replace(cfg, registration_type=typ), f"{name} {typ}") for name, typ in cases]
+    rows = [_run_case(subs, targets[name], replace(cfg, registration_type=typ), f"{name} {typ}") for name, typ in cases]
+    return rows + [_open3d_submap_case(subs, targets["DSM+walls"], cfg)]
+
+
+def _open3d_submap_case(subs, target, cfg: RegistrationConfig) -> dict:
+    """Open3D's GICP on the same prepared submaps and DSM+walls points, same correspondence
+    distance and iteration cap; the target's covariances estimated once, as small_gicp's are."""
+    try:
+        import open3d as o3d
+    except ImportError:
+        return {"case": "submap vs DSM+walls Open3D GICP", "skipped": "open3d not importable"}
+    reg = o3d.pipelines.registration
+    knn = o3d.geometry.KDTreeSearchParamKNN(cfg.num_neighbors)
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target.points))
+    tgt.estimate_covariances(knn)
+    criteria = reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations)
+    times, ec, yaw = [], [], []
+    for S, E in subs:
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S.points))
+        src.estimate_covariances(knn)  # outside the timing, as small_gicp's prepare() is in _run_case
+        t0 = time.perf_counter()
+        T = np.asarray(reg.registration_generalized_icp(src, tgt, cfg.max_correspondence_distance_m, np.eye(4),
+                                                        reg.TransformationEstimationForGeneralizedICP(), criteria).transformation)
+        times.append(time.perf_counter() - t0)
+        C = np.eye(4)
+        C[:3, 3] = S.points.mean(axis=0)
+        e = tangent_error(T @ C, E @ C)
+        ec.append(np.linalg.norm(e[3:]))
+        yaw.append(np.degrees(e[2]))
+    return {"case": "submap vs DSM+walls Open3D GICP", "n": len(subs), "time_s": float(np.median(times)),
+            "rms_all_m": float(np.sqrt(np.mean(np.square(ec)))), "p50_m": float(np.median(ec)),
+            "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw))))}
 
 
 def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
-    times, ec, yaw, errs, covs, raw_covs, usable = [], [], [], [], [], [], []
+    times, ec, yaw, errs, covs, raw_covs, usable, every = [], [], [], [], [], [], [], []
     unit = replace(cfg, covariance_scale=1.0, sigma_floor_rot_rad=0.0, sigma_floor_trans_m=0.0)
     for S, E in subs:
         t0 = time.perf_counter()
@@ -143,6 +174,7 @@ def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
         e = tangent_error(r.T_target_source @ C, E @ C)  # error about the submap centre
         ok = r.accepted and not r.degenerate
         usable.append(ok)
+        every.append(np.linalg.norm(e[3:]))
         if r.accepted:
             ec.append(np.linalg.norm(e[3:]))
             yaw.append(np.degrees(e[2]))
@@ -154,6 +186,7 @@ def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
     row = {"case": f"submap vs {label}", "n": n, "time_s": float(np.median(times)),
            "accepted": len(ec), "usable": int(sum(usable)),
            "rms_m": float(np.sqrt(np.mean(np.square(ec)))) if ec else float("nan"),
+           "rms_all_m": float(np.sqrt(np.mean(np.square(every)))),  # accepted or not: to compare with Open3D
            "p50_m": float(np.median(ec)) if ec else float("nan"),
            "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw)))) if yaw else float("nan")}
     if len(errs) >= 3:
@@ -163,7 +196,7 @@ def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
 
 
 def _print_table(rows: list[dict]) -> None:
-    cols = ["case", "n", "time_s", "accepted", "usable", "err_m", "err_deg", "rms_m", "p50_m", "rms_yaw_deg",
+    cols = ["case", "n", "time_s", "accepted", "usable", "err_m", "err_deg", "rms_m", "rms_all_m", "p50_m", "rms_yaw_deg",
             "mean_nees", "s_calibrated"]
     print(" | ".join(cols))
     for r in rows:
@@ -194,6 +227,11 @@ def main(argv: list[str]) -> None:
               "submap raw/walls usable": raw["usable"] / max(w["usable"], 1)}
     if "time_s" in by["real pair Open3D GICP"]:
         ratios["real Open3D/small_gicp time"] = by["real pair Open3D GICP"]["time_s"] / g["time_s"]
+        ratios["real Open3D/small_gicp error"] = by["real pair Open3D GICP"]["err_m"] / max(g["err_m"], 1e-9)
+    o3d_sub = by["submap vs DSM+walls Open3D GICP"]
+    if "time_s" in o3d_sub:
+        ratios["submap Open3D/small_gicp time"] = o3d_sub["time_s"] / w["time_s"]
+        ratios["submap Open3D/small_gicp rms (all submaps)"] = o3d_sub["rms_all_m"] / w["rms_all_m"]
     _print_table(rows)
     for k, val in ratios.items():
         print(f"{k}: {val:.3g}")
