@@ -39,11 +39,14 @@ def to_polar(emb: torch.Tensor, centre_px: torch.Tensor, radii_px: torch.Tensor,
     """(B, D, R, M): ``emb`` (B, D, H, W) sampled bilinearly at radius r, angle 2π·m/M about
     ``centre_px`` (B, 2) = (row, col); angle 0 along +rows (x), π/2 along +cols (y)."""
     b, _, h, w = emb.shape
-    phi = torch.arange(bins, device=emb.device, dtype=emb.dtype) * (2 * math.pi / bins)
+    # float32 throughout: under bfloat16 autocast sample positions would be off by up to half a cell
+    emb, centre_px, radii_px = emb.float(), centre_px.float(), radii_px.float()
+    phi = torch.arange(bins, device=emb.device, dtype=torch.float32) * (2 * math.pi / bins)
     rows = centre_px[:, 0, None, None] + radii_px[None, :, None] * torch.cos(phi)[None, None]  # (B, R, M)
     cols = centre_px[:, 1, None, None] + radii_px[None, :, None] * torch.sin(phi)[None, None]
     grid = torch.stack([(2 * cols + 1) / w - 1, (2 * rows + 1) / h - 1], dim=-1)  # grid_sample's (x, y)
-    return F.grid_sample(emb, grid.to(emb.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
+    with torch.autocast(device_type=emb.device.type, enabled=False):
+        return F.grid_sample(emb, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 def polar_yaw_scores(aerial_polar: torch.Tensor, online_polar: torch.Tensor, radii_px: torch.Tensor,
@@ -86,9 +89,9 @@ def polar_cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: 
     zero = torch.zeros(1, device=yaws.device, dtype=yaws.dtype)
     coarse = cost_volume(aerial_emb, online_emb, zero, method) * xy_scale  # (B, 1, S, S)
     xy0 = soft_mean_xy(coarse, grid_m).detach()  # a search, not an output: no gradient through it
-    radii = torch.arange(min_radius_m / grid_m, (n - 1) / 2, 1.0, device=online_emb.device, dtype=online_emb.dtype)
-    centre_o = torch.full((b, 2), (n - 1) / 2, device=online_emb.device, dtype=online_emb.dtype)
-    centre_a = (p - 1) / 2 + xy0.to(aerial_emb.dtype) / grid_m
+    radii = torch.arange(min_radius_m / grid_m, (n - 1) / 2, 1.0, device=online_emb.device, dtype=torch.float32)
+    centre_o = torch.full((b, 2), (n - 1) / 2, device=online_emb.device, dtype=torch.float32)
+    centre_a = (p - 1) / 2 + xy0 / grid_m
     s_yaw = polar_yaw_scores(to_polar(aerial_emb, centre_a, radii, bins),
                              to_polar(online_emb, centre_o, radii, bins), radii, shifts) * yaw_scale  # (B, K)
     prob_yaw = torch.softmax(s_yaw, dim=1)
