@@ -45,6 +45,8 @@ def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligne
     assert rejected.any() and all(nodes["reason"][rejected])  # e.g. under the overpass: the DSM shows the deck
     # held by their neighbours: not far worse than the well-constrained places
     assert report["map_consistent_rms_m_at_degenerate"] < 4 * report["map_consistent_rms_m_elsewhere"]
+    # their neighbours (100 m of driving either side) are reported beside them
+    assert 0 < report["map_consistent_rms_m_near_degenerate"] < report["self_consistent_rms_m"] / 4
 
 
 def test_outputs_and_sigmas(aligned):
