@@ -63,6 +63,17 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """(N,) distance travelled along a polyline of points (N, 2 or 3), 0 at the first."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+
+def body_increments(T: np.ndarray) -> np.ndarray:
+    """(N-1,3) translation of each step of a pose sequence (N,4,4), in the frame of the step's start."""
+    return np.einsum("kji,kj->ki", T[:-1, :3, :3], T[1:, :3, 3] - T[:-1, :3, 3])
+
+
 def rotz(theta: float) -> np.ndarray:
     c, s = np.cos(theta), np.sin(theta)
     return np.array([[c, -s], [s, c]])

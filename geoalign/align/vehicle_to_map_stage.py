@@ -13,6 +13,7 @@ import numpy as np
 
 from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, correction, map_consistent_graph, register_all
 from geoalign.errors import GeoalignError
+from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.metrics import absolute_errors, rms
 from geoalign.graph.nodes import RunNodes, run_nodes
@@ -159,7 +160,7 @@ NEIGHBOURS_M = 100.0  # "their neighbours": well-constrained nodes this far alon
 
 def near_flagged(xyz: np.ndarray, flagged: np.ndarray, within_m: float) -> np.ndarray:
     """Unflagged nodes within ``within_m`` of driving distance of a flagged node of the same run."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+    s = arc_length(xyz)
     if not flagged.any():
         return np.zeros(len(s), dtype=bool)
     fs = s[flagged]

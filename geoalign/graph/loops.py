@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from geoalign.align.registration import RegistrationConfig, prepare, register
 from geoalign.align.submaps import accumulate_spins
-from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
+from geoalign.geometry import arc_length, interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.config import LoopConfig
 from geoalign.graph.nodes import RunNodes, scale_odometry
 from geoalign.io.store import DatasetStore
@@ -41,7 +41,7 @@ def find_candidates(runs: list[RunNodes], T_est: list[np.ndarray], cfg: LoopConf
     tree = cKDTree(xy)
     out, seen = [], set()
     for ra, run in enumerate(runs):
-        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T_est[ra][:, :2, 3], axis=0), axis=1))])
+        dist = arc_length(T_est[ra][:, :2, 3])
         picks = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1], cfg.candidate_every_m)))
         for na in picks:
             partner = _best_partner(tree, xy, owner, index, runs, T_est, ra, int(na), cfg)

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from geoalign.geometry import invert, wrap_angle, yaw_of
+from geoalign.geometry import arc_length, invert, wrap_angle, yaw_of
 
 
 def pass_pairs(t: list[np.ndarray], T_true: list[np.ndarray], radius: float = 8.0, every_m: float = 2.0,
@@ -19,7 +19,7 @@ def pass_pairs(t: list[np.ndarray], T_true: list[np.ndarray], radius: float = 8.
     tree = cKDTree(xy)
     pairs = []
     for ra, T in enumerate(T_true):
-        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T[:, :2, 3], axis=0), axis=1))])
+        dist = arc_length(T[:, :2, 3])
         for i in np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1], every_m))):
             best: dict[int, tuple[float, int]] = {}
             for f in tree.query_ball_point(T[i, :2, 3], radius):

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoalign.errors import GeoalignError
-from geoalign.geometry import interpolate_poses
+from geoalign.geometry import body_increments, interpolate_poses
 from geoalign.graph.config import GraphConfig
 from geoalign.io.store import DatasetStore
 
@@ -96,8 +96,7 @@ def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
 def fitted_scale(T_odom: np.ndarray, T_solved: np.ndarray) -> float:
     """The factor that best maps the odometry's increments onto the solved trajectory's (least
     squares over every increment, each in its own start frame)."""
-    d_odo = np.einsum("kji,kj->ki", T_odom[:-1, :3, :3], T_odom[1:, :3, 3] - T_odom[:-1, :3, 3])
-    d_sol = np.einsum("kji,kj->ki", T_solved[:-1, :3, :3], T_solved[1:, :3, 3] - T_solved[:-1, :3, 3])
+    d_odo, d_sol = body_increments(T_odom), body_increments(T_solved)
     norm = float((d_odo ** 2).sum())
     return float((d_odo * d_sol).sum() / norm) if norm > 1e-9 else 1.0
 

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from geoalign.config import DriveConfig
-from geoalign.geometry import pose_from_xyz_rpy
+from geoalign.geometry import arc_length, pose_from_xyz_rpy
 from geoalign.sim.roads import RoadNetwork, resample_polyline
 
 _JUNCTION_TRIM_M = 9.0
@@ -59,7 +59,7 @@ def route_path(roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfi
         line = resample_polyline(roads.oriented_polyline(e, start), 1.0)
         offset = cfg.arterial_lane_offset_m if edge.kind == "arterial" else cfg.lane_offset_m
         line = line + _right_normals(line) * offset
-        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+        s = arc_length(line)
         keep = (s >= (_JUNCTION_TRIM_M if i > 0 else 0)) & (s <= s[-1] - (_JUNCTION_TRIM_M if i < len(route) - 1 else 0))
         line = line[keep]
         if pieces:
@@ -71,9 +71,9 @@ def route_path(roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfi
         limits.append(np.full(len(line), cfg.arterial_speed_mps if edge.kind == "arterial" else cfg.street_speed_mps))
     raw = np.vstack(pieces)
     raw_limit = np.concatenate(limits)
-    s_raw = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(raw, axis=0), axis=1))])
+    s_raw = arc_length(raw)
     path = resample_polyline(raw, _PATH_STEP_M)
-    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s = arc_length(path)
     limit = raw_limit[np.clip(np.searchsorted(s_raw, s), 0, len(raw_limit) - 1)]
     junction_idx = [int(np.searchsorted(s, s_raw[j])) for j in junctions]
     return path, limit, junction_idx

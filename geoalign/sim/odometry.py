@@ -16,7 +16,7 @@ import numpy as np
 
 from geoalign.config import OdometryConfig
 from geoalign.errors import GeoalignError
-from geoalign.geometry import invert, pose_from_xyz_rpy, rpy_of, wrap_angle
+from geoalign.geometry import body_increments, invert, pose_from_xyz_rpy, rpy_of, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -28,12 +28,6 @@ class OdometryMeasurements:
 
     def __len__(self) -> int:
         return len(self.t)
-
-
-def _true_increments(T: np.ndarray) -> np.ndarray:
-    """Translation of each step (N-1,3), in the vehicle frame of the step's start."""
-    dp = T[1:, :3, 3] - T[:-1, :3, 3]
-    return np.einsum("kji,kj->ki", T[:-1, :3, :3], dp)
 
 
 def simulate_odometry(
@@ -51,7 +45,7 @@ def simulate_odometry(
     # per-run constants first, then per-step noise, in a fixed order so a seed fixes the run
     scale = 1.0 + cfg.scale_error_sigma * rng.standard_normal()
     bias = np.radians(cfg.yaw_rate_bias_sigma_dps) * rng.standard_normal()
-    d = _true_increments(T)
+    d = body_increments(T)  # the true increments, in the vehicle frame of each step's start
     dist = np.linalg.norm(d, axis=1)
     step_sigma = np.sqrt(dist)[:, None] * [
         cfg.translation_noise_m_per_sqrt_m,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoalign.config import WorldConfig
-from geoalign.geometry import rotz
+from geoalign.geometry import arc_length, rotz
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ def arterial_city_polyline(cfg: WorldConfig, step_m: float = 2.0) -> np.ndarray:
 
 def resample_polyline(p: np.ndarray, step_m: float) -> np.ndarray:
     """Points at (nearly) equal arc-length spacing, keeping both end points."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    s = arc_length(p)
     n = max(2, int(np.ceil(s[-1] / step_m)) + 1)
     q = np.linspace(0, s[-1], n)
     return np.column_stack([np.interp(q, s, p[:, 0]), np.interp(q, s, p[:, 1])])

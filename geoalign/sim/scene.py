@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoalign.config import WorldConfig
-from geoalign.geometry import rotz
+from geoalign.geometry import arc_length, rotz
 from geoalign.sim.mesh import MeshBuilder, SceneMesh
 from geoalign.sim.mesh import SurfaceClass as C
 from geoalign.sim.roads import RoadNetwork, arterial_city_polyline, grid_node_city_xy
@@ -257,7 +257,7 @@ def _arterial(b: _CityBuilder) -> None:
     normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     for off in (-(w / 2 - 0.4), -0.15, 0.15, w / 2 - 0.4):  # edge lines and a solid double centre line
         b.mesh.strip(line + normal * off, 0.15, 0.004, C.LANE_PAINT, -1, *PAINT)
-    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    s = arc_length(line)
     for sk in np.arange(60.0, s[-1] - 60.0, 90.0):  # sparse trees well away from the road
         k = int(np.searchsorted(s, sk))
         side = rng.choice([-1, 1])
