@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from geoalign.errors import GeoalignError
-from geoalign.localize.config import LocalizerConfig
+from geoalign.localize.config import LocalizerConfig, angular_bins
 from geoalign.localize.matching import fit_gaussian
-from geoalign.localize.polar import angular_bins, polar_cost_volume, to_polar
+from geoalign.localize.polar import polar_cost_volume, to_polar
 from geoalign.localize.raster import grid_offsets
 
 

@@ -148,13 +148,25 @@ def _problems(c: LocalizerConfig) -> list[str]:
     return p
 
 
+def angular_bins(yaw_step_rad: float) -> int:
+    """Angular bins per turn of the polar yaw representation: every yaw candidate a whole number
+    of bins, so the step must divide 360°."""
+    if yaw_step_rad <= 0:
+        raise GeoalignError("the polar yaw representation needs at least 2 yaw candidates")
+    m = round(2 * math.pi / yaw_step_rad)
+    if abs(m * yaw_step_rad - 2 * math.pi) > 1e-6 * m:
+        raise GeoalignError(f"polar yaw: the yaw step {math.degrees(yaw_step_rad):.4f}° (2·yaw_range_deg / "
+                            f"(yaw_candidates - 1)) must divide 360°")
+    return m
+
+
 def _polar_problems(c: LocalizerConfig) -> list[str]:
     if c.yaw_candidates < 2 or c.yaw_range_deg <= 0:
         return ["the polar yaw representation needs yaw_candidates >= 2 and yaw_range_deg > 0"]
-    bins = 360.0 / math.degrees(c.yaw_step_rad)
-    if abs(bins - round(bins)) > 1e-6 * bins:
-        return [f"polar yaw: the yaw step {math.degrees(c.yaw_step_rad):.4f}° (2·yaw_range_deg / "
-                f"(yaw_candidates - 1)) must divide 360°"]
+    try:
+        angular_bins(c.yaw_step_rad)
+    except GeoalignError as exc:
+        return [str(exc)]
     if not 0 <= c.polar_min_radius_m < c.extent_m / 2 - 2 * c.grid_m:
         return [f"polar_min_radius_m ({c.polar_min_radius_m}) must leave rings inside the raster"]
     return []

@@ -21,18 +21,8 @@ import math
 import torch
 import torch.nn.functional as F
 
-from geoalign.errors import GeoalignError
+from geoalign.localize.config import angular_bins
 from geoalign.localize.matching import cost_volume
-
-
-def angular_bins(yaw_step_rad: float) -> int:
-    """Bins per turn such that every yaw candidate is a whole number of bins."""
-    if yaw_step_rad <= 0:
-        raise GeoalignError("the polar yaw representation needs at least 2 yaw candidates")
-    m = round(2 * math.pi / yaw_step_rad)
-    if abs(m * yaw_step_rad - 2 * math.pi) > 1e-6 * m:
-        raise GeoalignError(f"polar yaw: the yaw step {math.degrees(yaw_step_rad):.4f}° must divide 360°")
-    return m
 
 
 def to_polar(emb: torch.Tensor, centre_px: torch.Tensor, radii_px: torch.Tensor, bins: int) -> torch.Tensor:
