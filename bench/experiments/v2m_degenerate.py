@@ -1,0 +1,110 @@
+"""What changes vehicle-to-map's error at degenerate places: the experiments of docs/vehicle-to-map.md.
+
+    .venv/bin/python bench/experiments/v2m_degenerate.py STORE
+
+STORE must hold `graphs/self_consistent/` and simulator truth. The node registrations against the
+DSM are run once (cached in STORE/.v2m_experiment_nodes.pkl) and reused; then, each judged at the
+same nodes against the truth in the map frame:
+
+1. map-consistent graph variants: odometry scale fitted or not, along-track sigma, GNSS floor;
+2. the degenerate nodes re-registered with longer submaps (τ), a longer range, another weak-axis
+   inflation;
+3. a unary every 5th node instead of every 10th;
+4. instead of the graph, the correction interpolated along the drive from the well-constrained nodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, register_all,
+                                           register_node)
+from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+from geoalign.geometry import arc_length
+from geoalign.graph.config import GraphConfig, OdometryNoise
+from geoalign.graph.metrics import rms
+from geoalign.graph.nodes import rescaled
+from geoalign.graph.stage import read_graph_poses, read_loop_closures
+from geoalign.io.store import DatasetStore
+from geoalign.sim.truth import SimTruth
+
+
+def show(name: str, t: dict[str, float]) -> None:
+    print(f"{name:44s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
+          f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
+          f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
+
+
+def main(argv: list[str]) -> None:
+    root = Path(argv[0])
+    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
+    sc = read_graph_poses(store)
+    runs = _nodes_like_saved(store, gcfg, sc)
+    T_sc = [sc[r.run]["T"] for r in runs]
+    loops = read_loop_closures(store)
+    cache = root / ".v2m_experiment_nodes.pkl"
+    base = pickle.loads(cache.read_bytes()) if cache.is_file() else register_all(store, runs, T_sc, cfg)
+    cache.write_bytes(pickle.dumps(base))
+
+    def solve(results, graph_cfg=gcfg, c=cfg, rr=runs):
+        poses, _, _ = map_consistent_graph(rr, T_sc, loops, results, graph_cfg, c)
+        return poses, _truth(store, rr, T_sc, poses, base)  # judged at the same degenerate nodes
+
+    # 1. graph variants
+    scales = json.loads((root / "graphs/self_consistent/report.json").read_text()).get("odometry_scale", {})
+    for name, fit, along, floor in [("as built", False, 0.01, 2.0), ("fitted scale", True, 0.01, 2.0),
+                                    ("fitted scale, along 0.3 %", True, 0.003, 2.0),
+                                    ("fitted scale, along 0.1 %", True, 0.001, 2.0),
+                                    ("fitted scale, along 0.3 %, GNSS floor 5 m", True, 0.003, 5.0),
+                                    ("raw scale, along 0.5 %", False, 0.005, 2.0), ("as built, GNSS floor 5 m", False, 0.01, 5.0)]:
+        rr = [rescaled(r, scales.get(r.run, 1.0)) if fit else r for r in runs]
+        g = dataclasses.replace(gcfg, odometry=OdometryNoise(translation_per_m=along))
+        show(name, solve(base, g, dataclasses.replace(cfg, gnss_sigma_floor_m=(floor,) * 3), rr)[1])
+    # 2. degenerate nodes re-registered
+    for name, change, margin in [("degenerate: tau 3 s", {"tau_s": 3.0}, cfg.target_margin_m),
+                                 ("degenerate: tau 6 s", {"tau_s": 6.0}, cfg.target_margin_m),
+                                 ("degenerate: range 150 m", {"submap_max_range_m": 150.0}, 160.0),
+                                 ("degenerate: tau 3 s, range 150 m", {"tau_s": 3.0, "submap_max_range_m": 150.0}, 160.0),
+                                 ("degenerate: weak inflation 1", {"weak_inflation": 1.0}, cfg.target_margin_m),
+                                 ("degenerate: weak inflation 16", {"weak_inflation": 16.0}, cfg.target_margin_m)]:
+        reg = {k: v for k, v in change.items() if k == "weak_inflation"}
+        c = dataclasses.replace(cfg, target_margin_m=margin, registration=dataclasses.replace(cfg.registration, **reg),
+                                **{k: v for k, v in change.items() if k != "weak_inflation"})
+        target = dsm_target_for(store, T_sc, c)
+        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c) if u.degenerate else u for u in base]
+        redone = [v if v.accepted else u for u, v in zip(base, redone)]
+        show(f"{name} ({sum(v.degenerate for v in redone)} still degenerate)", solve(redone)[1])
+    # 3. denser unaries
+    dense = register_all(store, runs, T_sc, dataclasses.replace(cfg, every=5), done={(u.run, u.node): u for u in base})
+    show("a unary every 5th node", solve(dense, c=dataclasses.replace(cfg, every=5))[1])
+    # 4. interpolation instead of the graph
+    poses, _ = solve(base)
+    truth = SimTruth.of(store)
+    e_graph, e_interp = [], []
+    for r, run in enumerate(runs):
+        deg = np.zeros(len(run), dtype=bool)
+        for u in base:
+            if u.run == r and u.degenerate:
+                deg[u.node:u.node + 10] = True
+        if not deg.any() or deg.all():
+            continue
+        s = arc_length(T_sc[r][:, :2, 3])
+        corr = poses[r][:, :2, 3] - T_sc[r][:, :2, 3]
+        interp = T_sc[r][:, :2, 3] + np.column_stack([np.interp(s, s[~deg], corr[~deg, a]) for a in (0, 1)])
+        true_xy = truth.map_poses_at(run.run, run.t)[:, :2, 3]
+        e_graph.append(np.linalg.norm(poses[r][deg, :2, 3] - true_xy[deg], axis=1))
+        e_interp.append(np.linalg.norm(interp[deg] - true_xy[deg], axis=1))
+    print(f"at degenerate nodes: the graph {rms(np.concatenate(e_graph)):.4f} m, the correction interpolated "
+          f"from the well-constrained nodes {rms(np.concatenate(e_interp)):.4f} m")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
