@@ -1,6 +1,6 @@
 """What changes vehicle-to-map's error at degenerate places: the experiments of docs/vehicle-to-map.md.
 
-    .venv/bin/python bench/experiments/v2m_degenerate.py STORE
+    .venv/bin/python bench/experiments/v2m_degenerate.py STORE [--unaries]
 
 STORE must hold `graphs/self_consistent/` and simulator truth. The node registrations against the
 DSM are run once (cached in STORE/.v2m_experiment_nodes.pkl) and reused; then, each judged at the
@@ -43,6 +43,23 @@ def show(name: str, t: dict[str, float]) -> None:
           f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
 
 
+def print_unaries(store: DatasetStore, runs, base) -> None:
+    """Weak axes of the degenerate registrations, and their error against truth beside their sigma."""
+    from collections import Counter
+
+    truth = SimTruth.of(store)
+    rows = []
+    for u in base:
+        if u.degenerate and u.accepted:
+            T = truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0]
+            d = T[:3, :3].T @ (u.T_map_vehicle[:3, 3] - T[:3, 3])
+            rows.append((d[0], d[1], np.sqrt(u.covariance[3, 3]), np.sqrt(u.covariance[4, 4])))
+    r = np.array(rows)
+    print(f"{len(r)} accepted degenerate registrations: error RMS along {rms(r[:, 0]):.3f} m, lateral "
+          f"{rms(r[:, 1]):.3f} m; median sigma along {np.median(r[:, 2]):.3f} m, lateral {np.median(r[:, 3]):.3f} m")
+    print("weak axes:", dict(Counter(u.weak_axes for u in base if u.degenerate).most_common()))
+
+
 def main(argv: list[str]) -> None:
     root = Path(argv[0])
     store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
@@ -58,6 +75,9 @@ def main(argv: list[str]) -> None:
         poses, _, _ = map_consistent_graph(rr, T_sc, loops, results, graph_cfg, c)
         return poses, _truth(store, rr, T_sc, poses, base)  # judged at the same degenerate nodes
 
+    if "--unaries" in argv:  # only what the degenerate registrations themselves say
+        print_unaries(store, runs, base)
+        return
     # 1. graph variants
     scales = json.loads((root / "graphs/self_consistent/report.json").read_text()).get("odometry_scale", {})
     for name, fit, along, floor in [("as built", False, 0.01, 2.0), ("fitted scale", True, 0.01, 2.0),
