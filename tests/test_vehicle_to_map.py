@@ -49,6 +49,17 @@ def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligne
     assert 0 < report["map_consistent_rms_m_near_degenerate"] < report["self_consistent_rms_m"] / 4
 
 
+def test_a_submap_degenerate_at_the_short_range_is_registered_again_at_the_long_one(aligned):
+    store, _ = aligned
+    nodes = read_table(store.stage_dir("aligned", "vehicle_to_map") / "nodes.parquet")
+    short, long_ = min(CFG.submap_ranges_m), max(CFG.submap_ranges_m)
+    used = nodes["submap_range_m"]
+    assert set(np.unique(used)) == {short, long_}  # both happen on tiny
+    at_short = used == short
+    assert np.all(nodes["status"][at_short] != "rejected") and not nodes["degenerate"][at_short].any()
+    assert nodes["degenerate"][~at_short].any()  # the arterial stays degenerate at 60 m too
+
+
 def test_outputs_and_sigmas(aligned):
     store, report = aligned
     out = store.stage_dir("aligned", "vehicle_to_map")

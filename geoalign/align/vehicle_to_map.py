@@ -19,6 +19,7 @@ import numpy as np
 from geoalign.align.dsm_target import build_dsm_target
 from geoalign.align.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
 from geoalign.align.submaps import accumulate_spins
+from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
 from geoalign.graph.config import GraphConfig
@@ -34,7 +35,10 @@ from geoalign.progress import NullProgress, Progress
 class VehicleToMapConfig:
     tau_s: float = 1.0  # submap: spins in [t_k, t_k + tau]
     every: int = 10  # a unary factor at every n-th node (10 = about one per second of driving)
-    submap_max_range_m: float = 60.0
+    # submap ranges, shortest first: a registration degenerate or rejected at one is redone at the
+    # next. The map's misregistration is not rigid, so a rigid fit measures it where the features
+    # are, and far features bias the pose at the car (demo: 60 m only 4.5 cm elsewhere, 30 m first 3.6 cm)
+    submap_ranges_m: tuple[float, ...] = (30.0, 60.0)
     with_walls: bool = True  # the DSM target gets vertical faces at height steps (docs/registration.md)
     # the jump gate must pass misregistration (up to ~1.5 m) plus the GNSS bias left in the
     # self-consistent poses (~0.5 m), seen at the submap centroid: 2 m rejected whole streets on demo
@@ -46,6 +50,13 @@ class VehicleToMapConfig:
     # GNSS measures the world, not the (misregistered) map: in the map-consistent graph it is only
     # a weak anchor, or it would pull degenerate stretches (along-track on a bare road) off the map
     gnss_sigma_floor_m: tuple[float, float, float] = (2.0, 2.0, 2.0)
+
+    def __post_init__(self) -> None:
+        if self.tau_s <= 0 or self.every < 1:
+            raise GeoalignError(f"need tau_s > 0 and every >= 1, got {self.tau_s}, {self.every}")
+        if not self.submap_ranges_m or min(self.submap_ranges_m) <= 2.0:
+            raise GeoalignError(f"submap_ranges_m must name ranges beyond the 2 m the car's body takes, "
+                                f"got {self.submap_ranges_m}")
 
 
 @dataclass(frozen=True)
@@ -64,12 +75,13 @@ class NodeResult:
     plane_rmse_m: float
     jump_m: float
     sigma_xy_m: float  # sqrt of the larger horizontal variance about the submap centre
+    range_m: float  # the submap range this result was registered with
 
     @staticmethod
-    def of(run: int, node: int, r: RegistrationResult) -> "NodeResult":
+    def of(run: int, node: int, r: RegistrationResult, range_m: float) -> "NodeResult":
         return NodeResult(run, node, r.T_target_source, r.covariance, r.accepted, r.reason, r.degenerate,
                           ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), float(r.jump_m),
-                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))))
+                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))), float(range_m))
 
 
 def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
@@ -81,20 +93,28 @@ def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToM
 
 
 def node_submap(store: DatasetStore, run: str, t_nodes: np.ndarray, T_nodes: np.ndarray, k: int,
-                cfg: VehicleToMapConfig) -> np.ndarray:
-    """Spins in [t_k, t_k + tau] in the vehicle frame of node k, placed with the graph's poses."""
+                cfg: VehicleToMapConfig, max_range_m: float | None = None) -> np.ndarray:
+    """Spins in [t_k, t_k + tau] in the vehicle frame of node k, placed with the graph's poses;
+    returns up to ``max_range_m`` from the sensor (default: the longest of ``cfg.submap_ranges_m``)."""
     reader = store.spins(run)
     ts = reader.timestamps
     idx = np.flatnonzero((ts >= t_nodes[k]) & (ts <= min(t_nodes[k] + cfg.tau_s, t_nodes[-1])))
     T_k_spin = invert(T_nodes[k]) @ interpolate_poses(ts[idx], t_nodes, T_nodes)
     return accumulate_spins(reader, idx, T_k_spin, store.meta.T_vehicle_lidar, voxel=cfg.registration.source_voxel_m / 2,
-                            max_range=cfg.submap_max_range_m)
+                            max_range=max_range_m or max(cfg.submap_ranges_m))
 
 
 def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], r: int, k: int,
                   target: PreparedCloud, cfg: VehicleToMapConfig) -> NodeResult:
-    source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg), cfg.registration)
-    return NodeResult.of(r, k, register(source, target, T_sc[r][k], cfg.registration))
+    """The shortest submap range that registers well constrained; else the longest accepted one."""
+    results = []
+    for range_m in sorted(cfg.submap_ranges_m):
+        source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg, range_m), cfg.registration)
+        results.append(NodeResult.of(r, k, register(source, target, T_sc[r][k], cfg.registration), range_m))
+        if results[-1].accepted and not results[-1].degenerate:
+            return results[-1]
+    accepted = [u for u in results if u.accepted]
+    return (accepted or results)[-1]
 
 
 def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
@@ -134,6 +154,16 @@ def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: li
     poses = [pose_matrices(values, k) for k in keys]
     sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+
+
+def degenerate_nodes(runs: list[RunNodes], results: list[NodeResult], tau_s: float) -> list[np.ndarray]:
+    """Per run, the nodes inside the submap window [t_k, t_k + τ] of a degenerate registration."""
+    flagged = [np.zeros(len(r), dtype=bool) for r in runs]
+    for u in results:
+        if u.degenerate:
+            t = runs[u.run].t
+            flagged[u.run][u.node:int(np.searchsorted(t, t[u.node] + tau_s, side="right"))] = True
+    return flagged
 
 
 def correction(T_sc: np.ndarray, T_mc: np.ndarray) -> np.ndarray:

@@ -60,7 +60,7 @@ def _overlay(store, runs, T_sc, poses, results: list[NodeResult], cfg, path: Pat
 
     u = max((u for u in results if u.accepted and not u.degenerate), key=lambda u: u.inlier_ratio)
     run = runs[u.run]
-    pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg)
+    pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg, u.range_m)
     pts = pts[pts[:, 2] > 2.5]  # walls and roofs: what the DSM edges show
     dsm = store.read_dsm()
     o = store.meta.origin

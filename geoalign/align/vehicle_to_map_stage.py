@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, correction, map_consistent_graph, register_all
+from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, correction, degenerate_nodes, map_consistent_graph,
+                                           register_all)
 from geoalign.errors import GeoalignError
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig
@@ -42,7 +43,7 @@ def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: V
     work = out.parent / f".{STAGE[1]}.work"
     results = register_all(store, runs, T_sc, cfg, _load_work(work, inputs), progress, _Flusher(work, inputs))
     poses, sigmas, pruned = map_consistent_graph(runs, T_sc, read_loop_closures(store), results, graph_cfg, cfg)
-    report = v2m_report(store, runs, T_sc, poses, results, pruned)
+    report = v2m_report(store, runs, T_sc, poses, results, pruned, cfg.tau_s)
     with stage_output(out) as tmp:
         write_table(tmp / "poses.parquet", pose_table(runs, poses, sigmas))
         write_table(tmp / "nodes.parquet", node_table(runs, T_sc, poses, results, pruned))
@@ -104,7 +105,8 @@ def _load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], Node
         for i in range(len(T)):
             r = NodeResult(int(c["run"][i]), int(c["node"][i]), T[i], cov[i], bool(c["accepted"][i]), str(c["reason"][i]),
                            bool(c["degenerate"][i]), str(c["weak_axes"][i]), float(c["inlier_ratio"][i]),
-                           float(c["plane_rmse_m"][i]), float(c["jump_m"][i]), float(c["sigma_xy_m"][i]))
+                           float(c["plane_rmse_m"][i]), float(c["jump_m"][i]), float(c["sigma_xy_m"][i]),
+                           float(c["range_m"][i]))
             done[(r.run, r.node)] = r
     return done
 
@@ -121,30 +123,28 @@ def node_table(runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str
             "inlier_ratio": np.array([u.inlier_ratio for u in results]),
             "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
             "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
+            "submap_range_m": np.array([u.range_m for u in results]),
             "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}
 
 
-def v2m_report(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str, Any]:
+def v2m_report(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], pruned, tau_s: float) -> dict[str, Any]:
     accepted = sum(1 for u in results if u.accepted) - len(pruned)
     report: dict[str, Any] = {"nodes": int(sum(len(r) for r in runs)), "registered": len(results),
                               "accepted": accepted, "rejected": len(results) - accepted,
                               "pruned": len(pruned), "degenerate": sum(1 for u in results if u.degenerate)}
     if store.has_truth:
-        report.update(_truth(store, runs, T_sc, poses, results))
+        report.update(_truth(store, runs, T_sc, poses, results, tau_s))
     return report
 
 
-def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult]) -> dict[str, float]:
+def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], tau_s: float) -> dict[str, float]:
     from geoalign.sim.truth import SimTruth
 
     truth = SimTruth.of(store)
     T_map = [truth.map_poses_at(r.run, r.t) for r in runs]
     mc = [absolute_errors(P, Tm) for P, Tm in zip(poses, T_map)]
     sc = [absolute_errors(P, Tm) for P, Tm in zip(T_sc, T_map)]
-    degenerate = [np.zeros(len(r), dtype=bool) for r in runs]
-    for u in results:  # a degenerate registration speaks for the nodes of its submap window
-        if u.degenerate:
-            degenerate[u.run][u.node:u.node + 10] = True
+    degenerate = degenerate_nodes(runs, results, tau_s)  # a registration speaks for its submap window
     err = np.concatenate([e for e, _ in mc])
     deg = np.concatenate(degenerate)
     near = np.concatenate([near_flagged(T[:, :3, 3], d, NEIGHBOURS_M) for T, d in zip(T_sc, degenerate)])
