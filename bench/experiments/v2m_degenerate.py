@@ -3,7 +3,7 @@
     .venv/bin/python bench/experiments/v2m_degenerate.py STORE [--unaries]
 
 STORE must hold `graphs/self_consistent/` and simulator truth. The node registrations against the
-DSM are run once (cached in STORE/.v2m_experiment_nodes.pkl) and reused; then, each judged at the
+DSM (one 60 m submap range, as before the range ladder of v2m_limits.py) are run once (cached in STORE/.v2m_experiment_nodes.pkl) and reused; then, each judged at the
 same nodes against the truth in the map frame:
 
 1. map-consistent graph variants: odometry scale fitted or not, along-track sigma, GNSS floor;
@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, register_all,
-                                           register_node)
+from geoalign.align.vehicle_to_map import (VehicleToMapConfig, degenerate_nodes, dsm_target_for, map_consistent_graph,
+                                           register_all, register_node)
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig, OdometryNoise
@@ -62,7 +62,8 @@ def print_unaries(store: DatasetStore, runs, base) -> None:
 
 def main(argv: list[str]) -> None:
     root = Path(argv[0])
-    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
+    # these experiments predate the submap range ladder: one 60 m range, as they were measured
+    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(submap_ranges_m=(60.0,))
     sc = read_graph_poses(store)
     runs = _nodes_like_saved(store, gcfg, sc)
     T_sc = [sc[r.run]["T"] for r in runs]
@@ -73,7 +74,7 @@ def main(argv: list[str]) -> None:
 
     def solve(results, graph_cfg=gcfg, c=cfg, rr=runs):
         poses, _, _ = map_consistent_graph(rr, T_sc, loops, results, graph_cfg, c)
-        return poses, _truth(store, rr, T_sc, poses, base)  # judged at the same degenerate nodes
+        return poses, _truth(store, rr, T_sc, poses, base, cfg.tau_s)  # judged at the same degenerate nodes
 
     if "--unaries" in argv:  # only what the degenerate registrations themselves say
         print_unaries(store, runs, base)
@@ -91,8 +92,8 @@ def main(argv: list[str]) -> None:
     # 2. degenerate nodes re-registered
     for name, change, margin in [("degenerate: tau 3 s", {"tau_s": 3.0}, cfg.target_margin_m),
                                  ("degenerate: tau 6 s", {"tau_s": 6.0}, cfg.target_margin_m),
-                                 ("degenerate: range 150 m", {"submap_max_range_m": 150.0}, 160.0),
-                                 ("degenerate: tau 3 s, range 150 m", {"tau_s": 3.0, "submap_max_range_m": 150.0}, 160.0),
+                                 ("degenerate: range 150 m", {"submap_ranges_m": (150.0,)}, 160.0),
+                                 ("degenerate: tau 3 s, range 150 m", {"tau_s": 3.0, "submap_ranges_m": (150.0,)}, 160.0),
                                  ("degenerate: weak inflation 1", {"weak_inflation": 1.0}, cfg.target_margin_m),
                                  ("degenerate: weak inflation 16", {"weak_inflation": 16.0}, cfg.target_margin_m)]:
         reg = {k: v for k, v in change.items() if k == "weak_inflation"}
@@ -110,10 +111,7 @@ def main(argv: list[str]) -> None:
     truth = SimTruth.of(store)
     e_graph, e_interp = [], []
     for r, run in enumerate(runs):
-        deg = np.zeros(len(run), dtype=bool)
-        for u in base:
-            if u.run == r and u.degenerate:
-                deg[u.node:u.node + 10] = True
+        deg = degenerate_nodes(runs, base, cfg.tau_s)[r]
         if not deg.any() or deg.all():
             continue
         s = arc_length(T_sc[r][:, :2, 3])

@@ -1,0 +1,170 @@
+"""What limits vehicle-to-map: submap range, and the degenerate places' floor (docs/vehicle-to-map.md).
+
+    .venv/bin/python bench/experiments/v2m_limits.py STORE
+
+STORE must hold `graphs/self_consistent/` and simulator truth. Node registrations at each single
+submap range are cached in STORE/.v2m_limits_range{R}.pkl. Four parts, each judged against the
+truth in the map frame:
+
+1. the floor of any rigid registration: the best rigid 2-D fit of the true misregistration field
+   over a submap's non-ground points, against the field at the car, by range cut;
+2. range ladders: the first range whose registration is accepted and well constrained, else the
+   longest, then the map-consistent graph;
+3. the degenerate registrations against an ideal 3-D target (the aerial-epoch scene mesh sampled,
+   moved by the true field) instead of the DSM;
+4. the degenerate registrations against the DSM target without walls where the aerial LiDAR says
+   vegetation (class 5): do canopy edges bias them?
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from geoalign.align.dsm_target import dsm_surface_points
+from geoalign.align.registration import prepare
+from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, node_submap,
+                                           register_all, register_node)
+from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.metrics import rms
+from geoalign.graph.stage import read_graph_poses, read_loop_closures
+from geoalign.io.pointcloud import read_laz
+from geoalign.io.store import AERIAL_FILES, DatasetStore
+from geoalign.sim.truth import SimTruth
+
+RANGES = (20.0, 25.0, 30.0, 40.0, 60.0)
+LADDERS = ((60.0,), (30.0,), (20.0, 30.0, 60.0), (25.0, 60.0), (30.0, 60.0), (40.0, 60.0), (30.0, 40.0, 60.0))
+
+
+def show(name: str, t: dict[str, float]) -> None:
+    print(f"{name:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
+          f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
+          f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
+
+
+def rigid_2d(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R·P + t − Q| (Kabsch in x-y)."""
+    mp, mq = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, mq - R @ mp
+
+
+def horizontal_errors(results, runs, truth) -> np.ndarray:
+    """(K,2) along / lateral error of accepted registrations at their node, in the node's frame."""
+    out = []
+    for u in results:
+        if u.accepted:
+            T = truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0]
+            out.append((T[:3, :3].T @ (u.T_map_vehicle[:3, 3] - T[:3, 3]))[:2])
+    return np.array(out)
+
+
+def main(argv: list[str]) -> None:
+    root = Path(argv[0])
+    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
+    sc = read_graph_poses(store)
+    runs = _nodes_like_saved(store, gcfg, sc)
+    T_sc = [sc[r.run]["T"] for r in runs]
+    loops = read_loop_closures(store)
+    truth = SimTruth.of(store)
+    single = {}
+    for r_m in RANGES:
+        cache = root / f".v2m_limits_range{int(r_m)}.pkl"
+        if not cache.is_file():
+            cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, dataclasses.replace(cfg, submap_ranges_m=(r_m,)))))
+        single[r_m] = pickle.loads(cache.read_bytes())
+    base = single[60.0]  # judged at the nodes degenerate at 60 m throughout
+    degenerate = [u for u in base if u.accepted and u.degenerate]
+
+    print("1. rigid fit of the true field over the submap's non-ground points, vs the field at the car:")
+    rng = np.random.default_rng(0)
+    sample = [u for u in base if u.accepted and (u.degenerate or rng.random() < 0.25)]
+    floor: dict[tuple[bool, float], list[float]] = {}
+    for u in sample:
+        run = runs[u.run]
+        Tw = truth.world_poses_at(run.run, run.t[[u.node]])[0]
+        Tm = truth.map_poses_at(run.run, run.t[[u.node]])[0]
+        pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg, 60.0)
+        for cut in (15.0, 20.0, 30.0, 40.0, 60.0):
+            ng = pts[(pts[:, 2] > 0.5) & (np.linalg.norm(pts[:, :2], axis=1) < cut)]
+            if len(ng) < 10:
+                continue
+            pw = ng @ Tw[:3, :3].T + Tw[:3, 3]
+            R, t = rigid_2d(pw[:, :2], pw[:, :2] + truth.field_dsm.displacement(pw[:, :2])[:, :2])
+            floor.setdefault((u.degenerate, cut), []).append(float(np.linalg.norm(R @ Tw[:2, 3] + t - Tm[:2, 3])))
+    for (deg, cut), e in sorted(floor.items()):
+        print(f"   {'degenerate' if deg else 'well constrained':16s} points within {cut:4.0f} m: {rms(np.array(e)):.4f} m ({len(e)} nodes)")
+
+    print("2. range ladders, then the map-consistent graph:")
+    for ladder in LADDERS:
+        picked = []
+        for i in range(len(base)):
+            tries = [single[r][i] for r in ladder]
+            good = [u for u in tries if u.accepted and not u.degenerate]
+            picked.append(good[0] if good else tries[-1])
+        poses, _, _ = map_consistent_graph(runs, T_sc, loops, picked, gcfg, cfg)
+        show(f"   ranges {ladder}", _truth(store, runs, T_sc, poses, base, cfg.tau_s))
+
+    print("3./4. the degenerate registrations (60 m) against other targets:")
+    c60 = dataclasses.replace(cfg, submap_ranges_m=(60.0,))
+    targets = {"DSM with walls (as built)": dsm_target_for(store, T_sc, c60),
+               "ideal 3-D target": ideal_target(store, truth, T_sc, degenerate, c60),
+               "DSM, no walls at vegetation": dsm_without_vegetation_walls(store, T_sc, c60)}
+    for name, target in targets.items():
+        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c60) for u in degenerate]
+        e = horizontal_errors(redone, runs, truth)
+        print(f"   {name:28s} accepted {len(e)}/{len(redone)}, still degenerate {sum(v.degenerate for v in redone)}: "
+              f"along {rms(e[:, 0]):.3f} m, lateral {rms(e[:, 1]):.3f} m, horizontal {rms(np.linalg.norm(e, axis=1)):.3f} m")
+
+
+def ideal_target(store: DatasetStore, truth: SimTruth, T_sc, near, cfg: VehicleToMapConfig):
+    """The aerial-epoch mesh around the given nodes, sampled at ~6 points/m², moved by the true field."""
+    xy = np.array([T_sc[u.run][u.node][:2, 3] for u in near])
+    lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
+    mesh = truth.scene("aerial")
+    tri = mesh.vertices[mesh.triangles]
+    c = tri.mean(1)
+    tri = tri[(c[:, 0] > lo[0]) & (c[:, 0] < hi[0]) & (c[:, 1] > lo[1]) & (c[:, 1] < hi[1])]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(0)
+    idx = np.repeat(np.arange(len(tri)), rng.poisson(area * 6.0) + 1)
+    u, v = np.sqrt(rng.random(len(idx))), rng.random(len(idx))
+    P = (1 - u)[:, None] * tri[idx, 0] + (u * (1 - v))[:, None] * tri[idx, 1] + (u * v)[:, None] * tri[idx, 2]
+    return prepare(truth.field_dsm.apply(P), cfg.registration, role="target")
+
+
+def dsm_without_vegetation_walls(store: DatasetStore, T_sc, cfg: VehicleToMapConfig):
+    """The DSM target, without the wall points next to a pixel holding class-5 aerial LiDAR points."""
+    from scipy.ndimage import binary_dilation
+
+    origin = store.meta.origin
+    xy = np.vstack([T[:, :2, 3] for T in T_sc])
+    lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
+    r = store.read_dsm().crop(lo[0] + origin[0], lo[1] + origin[1], hi[0] + origin[0], hi[1] + origin[1])
+    pts, _, extra = read_laz(store.root / AERIAL_FILES["dsm_points"])  # CRS coordinates, as the raster
+    veg_pts = pts[extra["classification"] == 5]
+    H, W = r.data.shape[1:]
+    row, col = (np.floor(a + 0.5).astype(int) for a in r.xy_to_rowcol(veg_pts[:, 0], veg_pts[:, 1]))
+    inside = (row >= 0) & (row < H) & (col >= 0) & (col < W)
+    vegetation = np.zeros((H, W), dtype=bool)
+    vegetation[row[inside], col[inside]] = True
+    vegetation = binary_dilation(vegetation)
+    P = dsm_surface_points(r, origin, None)
+    n_surface = int(np.isfinite(r.data[0]).sum())  # surface points come first, then the walls
+    walls = P[n_surface:]
+    wr, wc = (np.floor(a + 0.5).astype(int) for a in r.xy_to_rowcol(walls[:, 0] + origin[0], walls[:, 1] + origin[1]))
+    keep = ~vegetation[np.clip(wr, 0, H - 1), np.clip(wc, 0, W - 1)]
+    return prepare(np.vstack([P[:n_surface], walls[keep]]), cfg.registration, role="target")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
