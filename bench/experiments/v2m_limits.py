@@ -9,7 +9,7 @@ truth in the map frame:
 1. the floor of any rigid registration: the best rigid 2-D fit of the true misregistration field
    over a submap's non-ground points, against the field at the car, by range cut;
 2. range ladders: the first range whose registration is accepted and well constrained, else the
-   longest, then the map-consistent graph;
+   longest accepted one (as the stage's register_node), then the map-consistent graph;
 3. the degenerate registrations against an ideal 3-D target (the aerial-epoch scene mesh sampled,
    moved by the true field) instead of the DSM;
 4. the degenerate registrations against the DSM target without walls where the aerial LiDAR says
@@ -110,7 +110,7 @@ def main(argv: list[str]) -> None:
         for i in range(len(base)):
             tries = [single[r][i] for r in ladder]
             good = [u for u in tries if u.accepted and not u.degenerate]
-            picked.append(good[0] if good else tries[-1])
+            picked.append(good[0] if good else ([u for u in tries if u.accepted] or tries)[-1])  # as register_node
         poses, _, _ = map_consistent_graph(runs, T_sc, loops, picked, gcfg, cfg)
         show(f"   ranges {ladder}", _truth(store, runs, T_sc, poses, base, cfg.tau_s))
 

@@ -37,7 +37,8 @@ class VehicleToMapConfig:
     every: int = 10  # a unary factor at every n-th node (10 = about one per second of driving)
     # submap ranges, shortest first: a registration degenerate or rejected at one is redone at the
     # next. The map's misregistration is not rigid, so a rigid fit measures it where the features
-    # are, and far features bias the pose at the car (demo: 60 m only 4.5 cm elsewhere, 30 m first 3.6 cm)
+    # are, and far features bias the pose at the car (demo away from degenerate places: 4.5 cm
+    # with 60 m only, 3.5 cm with 30 m first; docs/vehicle-to-map.md)
     submap_ranges_m: tuple[float, ...] = (30.0, 60.0)
     with_walls: bool = True  # the DSM target gets vertical faces at height steps (docs/registration.md)
     # the jump gate must pass misregistration (up to ~1.5 m) plus the GNSS bias left in the
