@@ -34,6 +34,8 @@ def test_map_consistent_poses_agree_with_the_map(aligned):
     assert report["map_consistent_rms_m"] < report["self_consistent_rms_m"] / 4
     assert report["map_consistent_rms_deg"] < 0.06
     assert report["accepted"] > 0.8 * report["registered"]
+    # the marginal sigmas are optimistic (correlated unary errors), but within a factor of 3
+    assert 1 / 3 < report["map_consistent_error_over_sigma"] < 3
 
 
 def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligned):

@@ -43,7 +43,7 @@ def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: V
     work = out.parent / f".{STAGE[1]}.work"
     results = register_all(store, runs, T_sc, cfg, _load_work(work, inputs), progress, _Flusher(work, inputs))
     poses, sigmas, pruned = map_consistent_graph(runs, T_sc, read_loop_closures(store), results, graph_cfg, cfg)
-    report = v2m_report(store, runs, T_sc, poses, results, pruned, cfg.tau_s)
+    report = v2m_report(store, runs, T_sc, poses, sigmas, results, pruned, cfg.tau_s)
     with stage_output(out) as tmp:
         write_table(tmp / "poses.parquet", pose_table(runs, poses, sigmas))
         write_table(tmp / "nodes.parquet", node_table(runs, T_sc, poses, results, pruned))
@@ -127,17 +127,21 @@ def node_table(runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str
             "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}
 
 
-def v2m_report(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], pruned, tau_s: float) -> dict[str, Any]:
+def v2m_report(store: DatasetStore, runs, T_sc, poses, sigmas, results: list[NodeResult], pruned,
+               tau_s: float) -> dict[str, Any]:
     accepted = sum(1 for u in results if u.accepted) - len(pruned)
     report: dict[str, Any] = {"nodes": int(sum(len(r) for r in runs)), "registered": len(results),
                               "accepted": accepted, "rejected": len(results) - accepted,
                               "pruned": len(pruned), "degenerate": sum(1 for u in results if u.degenerate)}
     if store.has_truth:
-        report.update(_truth(store, runs, T_sc, poses, results, tau_s))
+        report.update(_truth(store, runs, T_sc, poses, results, tau_s, sigmas))
     return report
 
 
-def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], tau_s: float) -> dict[str, float]:
+def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], tau_s: float,
+           sigmas: list[np.ndarray] | None = None) -> dict[str, float]:
+    """Errors against the truth in the map frame; with ``sigmas`` also how honest they are: the RMS
+    of horizontal error / marginal sigma (body-frame x and y; 1 for honest sigmas)."""
     from geoalign.sim.truth import SimTruth
 
     truth = SimTruth.of(store)
@@ -152,7 +156,15 @@ def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], ta
             "self_consistent_rms_m": rms(np.concatenate([e for e, _ in sc])),
             "self_consistent_rms_deg": rms(np.concatenate([y for _, y in sc])),
             "map_consistent_rms_m_at_degenerate": rms(err[deg]), "map_consistent_rms_m_elsewhere": rms(err[~deg]),
-            "map_consistent_rms_m_near_degenerate": rms(err[near])}
+            "map_consistent_rms_m_near_degenerate": rms(err[near]), **_sigma_honesty(T_map, poses, sigmas, deg)}
+
+
+def _sigma_honesty(T_map, poses, sigmas, deg: np.ndarray) -> dict[str, float]:
+    if sigmas is None:
+        return {}
+    e = np.concatenate([np.einsum("nji,nj->ni", Tm[:, :3, :3], P[:, :3, 3] - Tm[:, :3, 3])[:, :2] for Tm, P in zip(T_map, poses)])
+    ratio = e / np.concatenate([s[:, 3:5] for s in sigmas])
+    return {"map_consistent_error_over_sigma": rms(ratio), "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg])}
 
 
 NEIGHBOURS_M = 100.0  # "their neighbours": well-constrained nodes this far along the drive from a degenerate one
