@@ -14,6 +14,10 @@ truth in the map frame:
    moved by the true field) instead of the DSM;
 4. the degenerate registrations against the DSM target without walls where the aerial LiDAR says
    vegetation (class 5): do canopy edges bias them?
+5. at the degenerate nodes, the true field at the car predicted from the true field at the
+   submap's non-ground points: rigid fit, their mean (translation only), an affine fit (strain
+   allowed), kriging (Gaussian process with the simulator's 300 m correlation): is the floor of
+   part 1 the rigid model's, or the place's?
 """
 
 from __future__ import annotations
@@ -124,6 +128,41 @@ def main(argv: list[str]) -> None:
         e = horizontal_errors(redone, runs, truth)
         print(f"   {name:28s} accepted {len(e)}/{len(redone)}, still degenerate {sum(v.degenerate for v in redone)}: "
               f"along {rms(e[:, 0]):.3f} m, lateral {rms(e[:, 1]):.3f} m, horizontal {rms(np.linalg.norm(e, axis=1)):.3f} m")
+
+    print("5. at degenerate nodes, the field at the car from the true field at the non-ground points:")
+    for name, e in field_at_car_oracles(store, runs, T_sc, truth, degenerate, cfg).items():
+        print(f"   {name:32s} {rms(np.array(e)):.4f} m ({len(e)} nodes)")
+
+
+def field_at_car_oracles(store, runs, T_sc, truth: SimTruth, nodes, cfg: VehicleToMapConfig,
+                         length_m: float = 300.0) -> dict[str, list[float]]:
+    """Horizontal error at the car of four predictions of the true field from its values at (up to
+    300 of) each submap's non-ground points."""
+    rng = np.random.default_rng(0)
+    out: dict[str, list[float]] = {"rigid fit": [], "mean (translation only)": [], "affine fit": [],
+                                   "kriging": []}
+    for u in nodes:
+        run = runs[u.run]
+        Tw = truth.world_poses_at(run.run, run.t[[u.node]])[0]
+        car = Tw[:2, 3]
+        at_car = truth.field_dsm.displacement(car[None])[0, :2]
+        pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg, 60.0)
+        ng = pts[pts[:, 2] > 0.5]
+        if len(ng) < 20:
+            continue
+        xy = (ng @ Tw[:3, :3].T + Tw[:3, 3])[:, :2]
+        xy = xy[rng.choice(len(xy), min(300, len(xy)), replace=False)]
+        E = truth.field_dsm.displacement(xy)[:, :2]
+        R, t = rigid_2d(xy, xy + E)
+        out["rigid fit"].append(float(np.linalg.norm(R @ car + t - car - at_car)))
+        out["mean (translation only)"].append(float(np.linalg.norm(E.mean(0) - at_car)))
+        coef = np.linalg.lstsq(np.column_stack([np.ones(len(xy)), xy - car]), E, rcond=None)[0]
+        out["affine fit"].append(float(np.linalg.norm(coef[0] - at_car)))
+        K = np.exp(-np.sum((xy[:, None] - xy[None]) ** 2, -1) / (2 * length_m**2)) + 1e-4 * np.eye(len(xy))
+        k = np.exp(-np.sum((xy - car) ** 2, -1) / (2 * length_m**2))
+        m = E.mean(0)
+        out["kriging"].append(float(np.linalg.norm(m + k @ np.linalg.solve(K, E - m) - at_car)))
+    return out
 
 
 def ideal_target(store: DatasetStore, truth: SimTruth, T_sc, near, cfg: VehicleToMapConfig):
