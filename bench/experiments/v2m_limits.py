@@ -37,7 +37,9 @@ from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, m
                                            register_all, register_node)
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
 from geoalign.graph.config import GraphConfig
+from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.graph.metrics import rms
+from geoalign.graph.nodes import rigid_2d_fit
 from geoalign.graph.stage import read_graph_poses, read_loop_closures
 from geoalign.io.pointcloud import read_laz
 from geoalign.io.store import AERIAL_FILES, DatasetStore
@@ -53,23 +55,11 @@ def show(name: str, t: dict[str, float]) -> None:
           f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
 
 
-def rigid_2d(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising |R·P + t − Q| (Kabsch in x-y)."""
-    mp, mq = P.mean(0), Q.mean(0)
-    U, _, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
-    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, mq - R @ mp
-
-
 def horizontal_errors(results, runs, truth) -> np.ndarray:
     """(K,2) along / lateral error of accepted registrations at their node, in the node's frame."""
-    out = []
-    for u in results:
-        if u.accepted:
-            T = truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0]
-            out.append((T[:3, :3].T @ (u.T_map_vehicle[:3, 3] - T[:3, 3]))[:2])
-    return np.array(out)
+    ok = [u for u in results if u.accepted]
+    T_true = np.array([truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0] for u in ok])
+    return vehicle_frame_errors(T_true, np.array([u.T_map_vehicle for u in ok]))[:, :2]
 
 
 def main(argv: list[str]) -> None:
@@ -103,8 +93,8 @@ def main(argv: list[str]) -> None:
             if len(ng) < 10:
                 continue
             pw = ng @ Tw[:3, :3].T + Tw[:3, 3]
-            R, t = rigid_2d(pw[:, :2], pw[:, :2] + truth.field_dsm.displacement(pw[:, :2])[:, :2])
-            floor.setdefault((u.degenerate, cut), []).append(float(np.linalg.norm(R @ Tw[:2, 3] + t - Tm[:2, 3])))
+            F = rigid_2d_fit(pw, truth.field_dsm.apply(pw))
+            floor.setdefault((u.degenerate, cut), []).append(float(np.linalg.norm(F[:2, :2] @ Tw[:2, 3] + F[:2, 3] - Tm[:2, 3])))
     for (deg, cut), e in sorted(floor.items()):
         print(f"   {'degenerate' if deg else 'well constrained':16s} points within {cut:4.0f} m: {rms(np.array(e)):.4f} m ({len(e)} nodes)")
 
@@ -150,11 +140,11 @@ def field_at_car_oracles(store, runs, T_sc, truth: SimTruth, nodes, cfg: Vehicle
         ng = pts[pts[:, 2] > 0.5]
         if len(ng) < 20:
             continue
-        xy = (ng @ Tw[:3, :3].T + Tw[:3, 3])[:, :2]
-        xy = xy[rng.choice(len(xy), min(300, len(xy)), replace=False)]
-        E = truth.field_dsm.displacement(xy)[:, :2]
-        R, t = rigid_2d(xy, xy + E)
-        out["rigid fit"].append(float(np.linalg.norm(R @ car + t - car - at_car)))
+        pw = ng @ Tw[:3, :3].T + Tw[:3, 3]
+        pw = pw[rng.choice(len(pw), min(300, len(pw)), replace=False)]
+        xy, E = pw[:, :2], truth.field_dsm.displacement(pw[:, :2])[:, :2]
+        F = rigid_2d_fit(pw, truth.field_dsm.apply(pw))
+        out["rigid fit"].append(float(np.linalg.norm(F[:2, :2] @ car + F[:2, 3] - car - at_car)))
         out["mean (translation only)"].append(float(np.linalg.norm(E.mean(0) - at_car)))
         coef = np.linalg.lstsq(np.column_stack([np.ones(len(xy)), xy - car]), E, rcond=None)[0]
         out["affine fit"].append(float(np.linalg.norm(coef[0] - at_car)))

@@ -14,6 +14,7 @@ import numpy as np
 from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, correction, degenerate_nodes, map_consistent_graph,
                                            register_all)
 from geoalign.errors import GeoalignError
+from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.metrics import absolute_errors, rms
@@ -162,7 +163,7 @@ def _truth(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], ta
 def _sigma_honesty(T_map, poses, sigmas, deg: np.ndarray) -> dict[str, float]:
     if sigmas is None:
         return {}
-    e = np.concatenate([np.einsum("nji,nj->ni", Tm[:, :3, :3], P[:, :3, 3] - Tm[:, :3, 3])[:, :2] for Tm, P in zip(T_map, poses)])
+    e = np.concatenate([vehicle_frame_errors(Tm, P)[:, :2] for Tm, P in zip(T_map, poses)])  # along, lateral
     ratio = e / np.concatenate([s[:, 3:5] for s in sigmas])
     return {"map_consistent_error_over_sigma": rms(ratio), "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg])}
 
