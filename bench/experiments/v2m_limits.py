@@ -18,6 +18,10 @@ truth in the map frame:
    submap's non-ground points: rigid fit, their mean (translation only), an affine fit (strain
    allowed), kriging (Gaussian process with the simulator's 300 m correlation): is the floor of
    part 1 the rigid model's, or the place's?
+6. with the stage's ladder (30 m, then 60 m), graph variants not kept: degenerate unaries' covariance
+   x2 / x4, tighter gyro odometry, a non-rigidity variance (g·d)² on every unary (d: RMS distance
+   of the submap's non-ground points from the car), degenerate nodes re-registered with τ 2 / 3 s.
+   Prints the map-consistent graph's RMS and how honest its sigmas are (error / sigma).
 """
 
 from __future__ import annotations
@@ -122,6 +126,48 @@ def main(argv: list[str]) -> None:
     print("5. at degenerate nodes, the field at the car from the true field at the non-ground points:")
     for name, e in field_at_car_oracles(store, runs, T_sc, truth, degenerate, cfg).items():
         print(f"   {name:32s} {rms(np.array(e)):.4f} m ({len(e)} nodes)")
+
+    print("6. graph variants on the stage's ladder:")
+    ladder_variants(store, runs, T_sc, loops, single, base, gcfg, cfg)
+
+
+def ladder_variants(store, runs, T_sc, loops, single, base, gcfg: GraphConfig, cfg: VehicleToMapConfig) -> None:
+    ladder = [a if (a.accepted and not a.degenerate) else (b if b.accepted or not a.accepted else a)
+              for a, b in zip(single[30.0], single[60.0])]  # as register_node with (30, 60)
+
+    def solve(name: str, results, g: GraphConfig = gcfg, c: VehicleToMapConfig = cfg) -> None:
+        poses, sigmas, _ = map_consistent_graph(runs, T_sc, loops, results, g, c)
+        t = _truth(store, runs, T_sc, poses, base, c.tau_s, sigmas)
+        show(f"   {name} (error/sigma {t['map_consistent_error_over_sigma']:.2f})", t)
+
+    def with_covariance(u, C):
+        return dataclasses.replace(u, covariance=C)
+
+    solve("ladder (30, 60) as built", ladder)
+    for f in (2.0, 4.0):
+        solve(f"degenerate unaries' covariance x{f:g}", [with_covariance(u, u.covariance * f) if u.degenerate else u
+                                                         for u in ladder])
+    for yaw in (0.01, 0.003):
+        solve(f"gyro odometry {yaw} deg/s", ladder, dataclasses.replace(gcfg, odometry=dataclasses.replace(gcfg.odometry, yaw_deg_per_s=yaw)))
+    distance = []
+    for u in ladder:
+        run = runs[u.run]
+        pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg, u.range_m)
+        ng = pts[pts[:, 2] > 0.5]
+        distance.append(float(np.sqrt(np.mean(np.sum(ng[:, :2] ** 2, axis=1)))) if len(ng) else u.range_m)
+    for g in (0.001, 0.002):
+        out = []
+        for u, d in zip(ladder, distance):
+            C = u.covariance.copy()
+            C[3, 3] += (g * d) ** 2
+            C[4, 4] += (g * d) ** 2
+            out.append(with_covariance(u, C))
+        solve(f"non-rigidity variance g = {g}", out)
+    target = dsm_target_for(store, T_sc, cfg)
+    for tau in (2.0, 3.0):
+        c = dataclasses.replace(cfg, tau_s=tau, submap_ranges_m=(60.0,))
+        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c) if u.degenerate else u for u in ladder]
+        solve(f"degenerate re-registered, tau {tau:g} s", [v if v.accepted else u for u, v in zip(ladder, redone)])
 
 
 def field_at_car_oracles(store, runs, T_sc, truth: SimTruth, nodes, cfg: VehicleToMapConfig,
