@@ -123,6 +123,9 @@ def align(
     method: str = typer.Option("vehicle-to-map", "--method", help="vehicle-to-map | map-to-vehicle."),
     force: bool = typer.Option(False, "--force", help="Recompute even if current."),
     every: int = typer.Option(10, "--every", help="vehicle-to-map: register every n-th graph node against the DSM."),
+    unaries: str = typer.Option("field", "--unaries",
+                                help="vehicle-to-map: field (measurements of the map's correction field where the "
+                                     "features are) | pose (the reference's pose prior at the node)."),
     tile: float = typer.Option(32.0, "--tile", help="map-to-vehicle: tile size in metres."),
 ) -> None:
     """Align the vehicle data and the aerial map."""
@@ -134,7 +137,7 @@ def align(
         from geoalign.align.vehicle_to_map import VehicleToMapConfig
         from geoalign.align.vehicle_to_map_stage import STAGE, run_vehicle_to_map_stage
 
-        cfg = VehicleToMapConfig(every=every)
+        cfg = VehicleToMapConfig(every=every, unaries=unaries)
         _run_stage("vehicle-to-map (map-consistent graph)", store.stage_dir(*STAGE),
                    lambda p: run_vehicle_to_map_stage(store, GraphConfig(), cfg, p, force=force))
     elif method == "map-to-vehicle":

@@ -63,7 +63,8 @@ def print_unaries(store: DatasetStore, runs, base) -> None:
 def main(argv: list[str]) -> None:
     root = Path(argv[0])
     # these experiments predate the submap range ladder: one 60 m range, as they were measured
-    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(submap_ranges_m=(60.0,))
+    # measured with the pose-prior unaries and one 60 m range, before the ladder and the field
+    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(submap_ranges_m=(60.0,), unaries="pose")
     sc = read_graph_poses(store)
     runs = _nodes_like_saved(store, gcfg, sc)
     T_sc = [sc[r.run]["T"] for r in runs]

@@ -68,7 +68,8 @@ def horizontal_errors(results, runs, truth) -> np.ndarray:
 
 def main(argv: list[str]) -> None:
     root = Path(argv[0])
-    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
+    # the pose-prior unaries throughout: what this script measured (v2m_field.py compares the field)
+    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(unaries="pose")
     sc = read_graph_poses(store)
     runs = _nodes_like_saved(store, gcfg, sc)
     T_sc = [sc[r.run]["T"] for r in runs]

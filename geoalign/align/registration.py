@@ -112,6 +112,7 @@ class RegistrationResult:
     information: np.ndarray  # (6,6) inverse of covariance
     hessian: np.ndarray  # (6,6) small_gicp's raw Gauss-Newton H (same frame and order)
     center: np.ndarray  # (3,) source centroid: the origin of the frame the analysis uses
+    feature_centre: np.ndarray  # (3,) source frame, z = 0: where it measures horizontal position
     radius_m: float  # RMS distance of the source points from ``center`` (the rotation scale)
     eigenvalues: np.ndarray  # (6,) of H about ``center``, rotations scaled by the cloud radius
     degenerate: bool
@@ -175,7 +176,7 @@ def register(
     )
     n_in = int(raw.num_inliers)
     jump_m, jump_deg = _jump(T0, T, center)
-    rmse, plane_rmse = _inlier_rmse(source, target, T, cfg.max_correspondence_distance_m, cfg.num_threads)
+    rmse, plane_rmse, feature_centre = _inlier_fit(source, target, T, cfg.max_correspondence_distance_m, cfg.num_threads)
     ratio = n_in / len(source)
     checks = {"finite": bool(np.all(np.isfinite(T)) and np.isfinite(raw.error)), "converged": converged,
               "iterations": int(raw.iterations), "num_inliers": n_in, "ratio": ratio,
@@ -183,7 +184,7 @@ def register(
     reason = _reject_reason(checks, cfg)
     return RegistrationResult(
         T_target_source=T, covariance=cov, covariance_at_center=cov_c, information=_inverse_spd(cov),
-        hessian=H, center=center, radius_m=radius, eigenvalues=eig, degenerate=bool(weak), weak_directions=tuple(weak),
+        hessian=H, center=center, feature_centre=feature_centre, radius_m=radius, eigenvalues=eig, degenerate=bool(weak), weak_directions=tuple(weak),
         weak_axes=tuple(AXIS_NAMES[int(np.argmax(np.abs(v)))] for v in weak),
         inlier_ratio=ratio, num_inliers=n_in, error_per_inlier=float(raw.error) / max(n_in, 1),
         rmse_m=rmse, plane_rmse_m=plane_rmse,
@@ -248,7 +249,7 @@ def _empty_result(T0: np.ndarray, reason: str, cfg: RegistrationConfig) -> Regis
     return RegistrationResult(
         T_target_source=T0.copy(), covariance=cov, covariance_at_center=cov.copy(),
         information=np.linalg.inv(cov), hessian=np.zeros((6, 6)),
-        center=np.zeros(3), radius_m=0.0, eigenvalues=np.zeros(6), degenerate=True,
+        center=np.zeros(3), feature_centre=np.zeros(3), radius_m=0.0, eigenvalues=np.zeros(6), degenerate=True,
         weak_directions=tuple(np.eye(6)), weak_axes=AXIS_NAMES, inlier_ratio=0.0, num_inliers=0,
         error_per_inlier=float("nan"), rmse_m=float("nan"), plane_rmse_m=float("nan"), iterations=0, converged=False,
         jump_m=0.0, jump_deg=0.0, accepted=False, reason=reason,
@@ -264,22 +265,42 @@ def _jump(T0: np.ndarray, T: np.ndarray, center: np.ndarray) -> tuple[float, flo
     return float(np.linalg.norm(moved)), float(np.degrees(Rotation.from_matrix(dR).magnitude()))
 
 
-def _inlier_rmse(
+def _inlier_fit(
     source: PreparedCloud, target: PreparedCloud, T: np.ndarray, max_dist: float, threads: int
-) -> tuple[float, float]:
-    """RMS point-to-point and point-to-plane distance of the source points within ``max_dist``."""
+) -> tuple[float, float, np.ndarray]:
+    """RMS point-to-point and point-to-plane distance of the source points within ``max_dist``,
+    and the feature centre of those inliers (``horizontal_centre``)."""
     if not np.all(np.isfinite(T)):
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), np.zeros(3)
     moved = source.points @ T[:3, :3].T + T[:3, 3]
     idx, sq = target.tree.batch_nearest_neighbor_search(moved, threads)
     idx = np.asarray(idx, dtype=np.int64).ravel()
     sq = np.asarray(sq, dtype=np.float64).ravel()
     ok = (idx >= 0) & np.isfinite(sq) & (sq <= max_dist**2)
     if not ok.any():
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), np.zeros(3)
+    normals = target.normals[idx[ok]]
     d = moved[ok] - target.points[idx[ok]]
-    along_normal = np.einsum("ij,ij->i", d, target.normals[idx[ok]])
-    return float(np.sqrt(sq[ok].mean())), float(np.sqrt(np.mean(along_normal**2)))
+    along_normal = np.einsum("ij,ij->i", d, normals)
+    centre = horizontal_centre(source.points[ok], normals @ T[:3, :3])  # normals into the source frame
+    return float(np.sqrt(sq[ok].mean())), float(np.sqrt(np.mean(along_normal**2))), centre
+
+
+def horizontal_centre(points: np.ndarray, normals: np.ndarray, ridge: float = 1e-2) -> np.ndarray:
+    """Where a registration measures horizontal position, (3,) with z = 0: the centroid of the
+    points, each weighted by the horizontal information of its normal (n_xy n_xyᵀ), so a wall
+    counts where it is across its face. Under a misregistration that is not rigid, the registration
+    reports the field here, not at the sensor. Along a direction nothing constrains, the plain
+    weighted centroid fills in (``ridge``, a fraction of the strongest direction)."""
+    nxy = normals[:, :2]
+    w = np.einsum("ij,ij->i", nxy, nxy)
+    if w.sum() <= 1e-9:
+        return np.zeros(3)
+    A = nxy.T @ nxy  # Σ n nᵀ
+    b = np.einsum("ni,nj,nj->i", nxy, nxy, points[:, :2])  # Σ n nᵀ p
+    c0 = w @ points[:, :2] / w.sum()
+    lam = ridge * float(np.linalg.eigvalsh(A)[-1])
+    return np.r_[np.linalg.solve(A + lam * np.eye(2), b + lam * c0), 0.0]
 
 
 # --- covariance model -------------------------------------------------------------------------

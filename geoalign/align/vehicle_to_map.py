@@ -1,10 +1,13 @@
-"""Vehicle-to-map alignment: per-node LiDAR submaps registered to the DSM become unary factors
-in the self-consistent graph, which re-optimised gives the map-consistent graph (DESIGN §7).
+"""Vehicle-to-map alignment: per-node LiDAR submaps registered to the DSM enter the
+self-consistent graph, which re-optimised gives the map-consistent graph (DESIGN §7).
 
 For every ``every``-th node k of every run: the spins in [t_k, t_k + τ] placed with the
 self-consistent poses, in the vehicle frame of node k; GICP against the DSM target (built once
-for the whole area) from the self-consistent pose. The result *is* a measurement of
-T_map_vehicle_k with a covariance in its body frame — exactly a gtsam PriorFactorPose3.
+for the whole area) from the self-consistent pose. The result measures T_map_vehicle_k with a
+covariance in its body frame. It enters the graph either as the reference's PriorFactorPose3 on
+node k (``unaries="pose"``) or, by default, as a measurement of the map's smooth correction
+field where the submap's features are (``unaries="field"``, align/correction_field.py): the
+map's misregistration is not rigid, and what a registration reports is the map *there*.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Callable
 import gtsam
 import numpy as np
 
+from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
 from geoalign.align.dsm_target import build_dsm_target
 from geoalign.align.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
 from geoalign.align.submaps import accumulate_spins
@@ -23,7 +27,7 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key
+from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key, robust_gaussian
 from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes
 from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
@@ -51,10 +55,21 @@ class VehicleToMapConfig:
     # GNSS measures the world, not the (misregistered) map: in the map-consistent graph it is only
     # a weak anchor, or it would pull degenerate stretches (along-track on a bare road) off the map
     gnss_sigma_floor_m: tuple[float, float, float] = (2.0, 2.0, 2.0)
+    # how a registration enters the graph: "field" — a measurement of the map's smooth correction
+    # field where its features are, interpolated to the car (align/correction_field.py); "pose" —
+    # the reference's pose prior at the node (docs/vehicle-to-map.md compares them)
+    unaries: str = "field"
+    correction: FieldConfig = field(default_factory=FieldConfig)
+    # marginal sigmas with the field: a joint marginal of the pose and four grid nodes per queried
+    # node (~6 ms on demo, ~0.15 s on city), so at every n-th node (≈ n m of driving), interpolated
+    field_marginal_every: int = 50
 
     def __post_init__(self) -> None:
-        if self.tau_s <= 0 or self.every < 1:
-            raise GeoalignError(f"need tau_s > 0 and every >= 1, got {self.tau_s}, {self.every}")
+        if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1:
+            raise GeoalignError(f"need tau_s > 0, every >= 1 and field_marginal_every >= 1, got {self.tau_s}, "
+                                f"{self.every}, {self.field_marginal_every}")
+        if self.unaries not in ("field", "pose"):
+            raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
         if not self.submap_ranges_m or min(self.submap_ranges_m) <= 2.0:
             raise GeoalignError(f"submap_ranges_m must name ranges beyond the 2 m the car's body takes, "
                                 f"got {self.submap_ranges_m}")
@@ -77,12 +92,14 @@ class NodeResult:
     jump_m: float
     sigma_xy_m: float  # sqrt of the larger horizontal variance about the submap centre
     range_m: float  # the submap range this result was registered with
+    feature_centre: np.ndarray  # (3,) vehicle frame: where it measures the map (registration.horizontal_centre)
 
     @staticmethod
     def of(run: int, node: int, r: RegistrationResult, range_m: float) -> "NodeResult":
         return NodeResult(run, node, r.T_target_source, r.covariance, r.accepted, r.reason, r.degenerate,
                           ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), float(r.jump_m),
-                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))), float(range_m))
+                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))), float(range_m),
+                          np.asarray(r.feature_centre, dtype=np.float64))
 
 
 def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
@@ -120,8 +137,10 @@ def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarr
 
 def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
                          unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
-    """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM unaries, solved
-    from the self-consistent poses. Returns (poses per run, sigmas per run, pruned unaries)."""
+    """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
+    solved from the self-consistent poses: as measurements of the correction field where their
+    features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
+    per run, sigmas per run, pruned unaries as (run, node))."""
     weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
     graph, _ = base_graph(runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
     for lc in loops:
@@ -131,13 +150,27 @@ def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: li
     for r, T in enumerate(T_sc):
         for k in range(len(T)):
             initial.insert(node_key(r, k), gtsam.Pose3(T[k]))
+    keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
     use = [u for u in unaries if u.accepted]
+    if cfg.unaries == "field":
+        final, values, grid, pruned = solve_with_field(graph, initial, use, T_sc, cfg.correction, (cfg.huber_k, cfg.cauchy_k),
+                                                       cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb,
+                                                       max(cfg.submap_ranges_m))
+        poses = [map_poses(values, grid, k) for k in keys]
+        sigmas = [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
+        return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+    final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg)
+    poses = [pose_matrices(values, k) for k in keys]
+    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
+    return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
 
+
+def _solve_with_pose_priors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, use: list[NodeResult],
+                            graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+    """The reference's form: each registration a robust PriorFactorPose3 on its node."""
     def factor(i: int, kernel: str):
         u = use[i]
-        est = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[kernel]
-        k = cfg.huber_k if kernel == "huber" else cfg.cauchy_k
-        model = gtsam.noiseModel.Robust.Create(est.Create(k), gtsam.noiseModel.Gaussian.Covariance(u.covariance))
+        model = robust_gaussian(u.covariance, kernel, cfg.huber_k if kernel == "huber" else cfg.cauchy_k)
         return gtsam.PriorFactorPose3(node_key(u.run, u.node), gtsam.Pose3(u.T_map_vehicle), model)
 
     def residual2(i: int, values: gtsam.Values) -> float:
@@ -151,10 +184,7 @@ def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: li
     for i in range(len(use)):
         if i not in set(pruned):
             final.add(factor(i, "cauchy"))
-    keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
-    poses = [pose_matrices(values, k) for k in keys]
-    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
-    return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+    return final, values, pruned
 
 
 def degenerate_nodes(runs: list[RunNodes], results: list[NodeResult], tau_s: float) -> list[np.ndarray]:

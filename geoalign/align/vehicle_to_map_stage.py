@@ -85,7 +85,8 @@ class _Flusher:
 
 def _result_columns(results: list[NodeResult]) -> dict[str, np.ndarray]:
     cols = {f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
-            for f in dataclasses.fields(NodeResult) if f.name not in ("T_map_vehicle", "covariance")}
+            for f in dataclasses.fields(NodeResult) if f.name not in ("T_map_vehicle", "covariance", "feature_centre")}
+    cols.update({f"feature_centre_{a}": np.array([r.feature_centre[i] for r in results]) for i, a in enumerate("xyz")})
     cols.update(poses_to_columns(np.zeros(len(results)), np.array([r.T_map_vehicle for r in results])))
     cols.update(covariances_to_columns(np.array([r.covariance for r in results])))
     return cols
@@ -107,7 +108,7 @@ def _load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], Node
             r = NodeResult(int(c["run"][i]), int(c["node"][i]), T[i], cov[i], bool(c["accepted"][i]), str(c["reason"][i]),
                            bool(c["degenerate"][i]), str(c["weak_axes"][i]), float(c["inlier_ratio"][i]),
                            float(c["plane_rmse_m"][i]), float(c["jump_m"][i]), float(c["sigma_xy_m"][i]),
-                           float(c["range_m"][i]))
+                           float(c["range_m"][i]), np.array([c[f"feature_centre_{a}"][i] for a in "xyz"]))
             done[(r.run, r.node)] = r
     return done
 
@@ -125,6 +126,8 @@ def node_table(runs, T_sc, poses, results: list[NodeResult], pruned) -> dict[str
             "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
             "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
             "submap_range_m": np.array([u.range_m for u in results]),
+            "feature_centre_x_m": np.array([u.feature_centre[0] for u in results]),  # vehicle frame
+            "feature_centre_y_m": np.array([u.feature_centre[1] for u in results]),
             "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}
 
 

@@ -40,13 +40,17 @@ def gnss_factor(k: int, xyz: np.ndarray, reported_sigma: np.ndarray, noise: Gnss
     return gtsam.GPSFactor(k, np.asarray(xyz, dtype=float), robust)
 
 
-def loop_factor(k_a: int, k_b: int, T_a_b: np.ndarray, covariance: np.ndarray, kernel: str, k: float):
-    """Between factor from a registration (covariance in gtsam's [rotation, translation] order) with
-    a Huber (convex: safe from a far initial guess) or Cauchy (redescending: ignores outliers) kernel."""
-    base = gtsam.noiseModel.Gaussian.Covariance(covariance)
+def robust_gaussian(covariance: np.ndarray, kernel: str, k: float):
+    """A Gaussian noise model under a Huber (convex: safe from a far initial guess) or Cauchy
+    (redescending: ignores outliers) kernel of width ``k`` sigmas."""
     estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[kernel]
-    robust = gtsam.noiseModel.Robust.Create(estimator.Create(k), base)
-    return gtsam.BetweenFactorPose3(k_a, k_b, gtsam.Pose3(T_a_b), robust)
+    return gtsam.noiseModel.Robust.Create(estimator.Create(k), gtsam.noiseModel.Gaussian.Covariance(covariance))
+
+
+def loop_factor(k_a: int, k_b: int, T_a_b: np.ndarray, covariance: np.ndarray, kernel: str, k: float):
+    """Between factor from a registration (covariance in gtsam's [rotation, translation] order)
+    with a robust kernel (``robust_gaussian``)."""
+    return gtsam.BetweenFactorPose3(k_a, k_b, gtsam.Pose3(T_a_b), robust_gaussian(covariance, kernel, k))
 
 
 def between_mahalanobis2(T_a: np.ndarray, T_b: np.ndarray, T_a_b: np.ndarray, covariance: np.ndarray) -> float:

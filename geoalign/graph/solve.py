@@ -51,6 +51,38 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_itera
     return result
 
 
+def optimize_python_factors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int,
+                            stack_mb: int, relative_tolerance: float = 1e-7) -> gtsam.Values:
+    """Gauss-Newton driven from Python, for graphs with many ``gtsam.CustomFactor``: inside
+    gtsam's own optimizers each Python factor cost ~10 ms on a 43k-variable graph (city: 80 s per
+    Levenberg-Marquardt iteration for 4k of them), linearised from here ~50 µs (0.6 s per
+    iteration). A step that raises the error is halved until it does not."""
+
+    def solve() -> gtsam.Values:
+        values, error = initial, graph.error(initial)
+        for _ in range(max_iterations):
+            delta = graph.linearize(values).optimize()
+            step = 1.0
+            while True:
+                trial = values.retract(delta.scale(step))
+                trial_error = graph.error(trial)
+                if trial_error <= error or step < 1e-3:
+                    break
+                step /= 2
+            if trial_error > error:
+                break
+            values, done = trial, error - trial_error <= relative_tolerance * max(error, 1e-12)
+            error = trial_error
+            if done:
+                break
+        return values
+
+    result = with_large_stack(solve, stack_mb)
+    if not np.isfinite(graph.error(result)):
+        raise GeoalignError("the graph optimisation diverged (non-finite error)")
+    return result
+
+
 def marginal_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], every: int,
                     stack_mb: int) -> np.ndarray:
     """(K,6) 1-sigma [rx, ry, rz, tx, ty, tz] (body frame) of ``keys``, queried at every ``every``-th
@@ -71,12 +103,14 @@ def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
 
 def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n: int,
                      make_factor: Callable[[int, str], object], residual2: Callable[[int, gtsam.Values], float],
-                     prune_chi2: float, max_iterations: int, stack_mb: int) -> tuple[gtsam.Values, list[int]]:
+                     prune_chi2: float, max_iterations: int, stack_mb: int,
+                     solver: Callable[..., gtsam.Values] = optimize) -> tuple[gtsam.Values, list[int]]:
     """Add ``n`` robust measurements to ``base`` and solve in two stages: Huber first (convex, so
     measurements far from ``initial`` still pull), drop those whose squared Mahalanobis residual
     then exceeds ``prune_chi2``, and solve again with Cauchy from there (what is left of an
     outlier has ~no weight). A redescending kernel started where every measurement sits at
-    hundreds of sigmas would make them all weightless. Returns (values, pruned indices)."""
+    hundreds of sigmas would make them all weightless. ``solver``: ``optimize`` or, for Python
+    factors, ``optimize_python_factors``. Returns (values, pruned indices)."""
     if n == 0:
         return initial, []
 
@@ -87,7 +121,7 @@ def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n:
         return g
 
     everything = list(range(n))
-    first = optimize(graph_with(everything, "huber"), initial, max_iterations, stack_mb)
+    first = solver(graph_with(everything, "huber"), initial, max_iterations, stack_mb)
     pruned = [i for i in everything if residual2(i, first) > prune_chi2]
     kept = [i for i in everything if i not in set(pruned)]
-    return optimize(graph_with(kept, "cauchy"), first, max_iterations, stack_mb), pruned
+    return solver(graph_with(kept, "cauchy"), first, max_iterations, stack_mb), pruned
