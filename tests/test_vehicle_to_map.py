@@ -30,7 +30,7 @@ def aligned(tiny_store, tmp_path_factory, copy_store):
 def test_map_consistent_poses_agree_with_the_map(aligned):
     store, report = aligned
     assert report["self_consistent_rms_m"] > 0.4  # the misregistration the alignment must remove
-    assert report["map_consistent_rms_m"] < 0.12
+    assert report["map_consistent_rms_m"] < 0.06  # 0.031 with the correction field (pose priors 0.081)
     assert report["map_consistent_rms_m"] < report["self_consistent_rms_m"] / 4
     assert report["map_consistent_rms_deg"] < 0.06
     assert report["accepted"] > 0.8 * report["registered"]
@@ -46,7 +46,7 @@ def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligne
     rejected = nodes["status"] == "rejected"
     assert rejected.any() and all(nodes["reason"][rejected])  # e.g. under the overpass: the DSM shows the deck
     # held by their neighbours: not far worse than the well-constrained places
-    assert report["map_consistent_rms_m_at_degenerate"] < 4 * report["map_consistent_rms_m_elsewhere"]
+    assert report["map_consistent_rms_m_at_degenerate"] < 3 * report["map_consistent_rms_m_elsewhere"]
     # their neighbours (100 m of driving either side) are reported beside them
     assert 0 < report["map_consistent_rms_m_near_degenerate"] < report["self_consistent_rms_m"] / 4
 
@@ -115,3 +115,24 @@ def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and
     flagged[20:23] = True
     assert np.flatnonzero(near_flagged(xyz, flagged, 25.0)).tolist() == [18, 19, 23, 24]
     assert not near_flagged(xyz, np.zeros(50, dtype=bool), 25.0).any()
+
+
+def test_the_correction_field_beats_pose_priors_on_the_same_registrations(aligned):
+    from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+    from geoalign.graph.stage import read_loop_closures
+
+    store, report = aligned
+    sc = read_graph_poses(store)
+    runs = _nodes_like_saved(store, GRAPH, sc)
+    T_sc = [sc[r.run]["T"] for r in runs]
+    results = v2m.register_all(store, runs, T_sc, CFG)
+    truth = {}
+    for unaries in ("pose", "field"):
+        cfg = dataclasses.replace(CFG, unaries=unaries)
+        poses, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, read_loop_closures(store), results, GRAPH, cfg)
+        truth[unaries] = _truth(store, runs, T_sc, poses, results, cfg.tau_s, sigmas)
+    assert truth["field"]["map_consistent_rms_m"] == pytest.approx(report["map_consistent_rms_m"], rel=0.05)  # the stage's
+    # the arterial's trees 20-40 m off the road report the map there, not at the car
+    assert truth["field"]["map_consistent_rms_m"] < 0.7 * truth["pose"]["map_consistent_rms_m"]
+    assert truth["field"]["map_consistent_rms_m_at_degenerate"] < 0.7 * truth["pose"]["map_consistent_rms_m_at_degenerate"]
+    assert truth["field"]["map_consistent_rms_deg"] < truth["pose"]["map_consistent_rms_deg"]
