@@ -184,7 +184,8 @@ def register(
     reason = _reject_reason(checks, cfg)
     return RegistrationResult(
         T_target_source=T, covariance=cov, covariance_at_center=cov_c, information=_inverse_spd(cov),
-        hessian=H, center=center, feature_centre=feature_centre, radius_m=radius, eigenvalues=eig, degenerate=bool(weak), weak_directions=tuple(weak),
+        hessian=H, center=center, feature_centre=feature_centre, radius_m=radius, eigenvalues=eig,
+        degenerate=bool(weak), weak_directions=tuple(weak),
         weak_axes=tuple(AXIS_NAMES[int(np.argmax(np.abs(v)))] for v in weak),
         inlier_ratio=ratio, num_inliers=n_in, error_per_inlier=float(raw.error) / max(n_in, 1),
         rmse_m=rmse, plane_rmse_m=plane_rmse,
