@@ -115,3 +115,26 @@ def test_a_map_sheared_across_the_road_is_followed_to_the_car_from_features_off_
     assert np.sqrt(np.mean(err**2)) < 0.1 * 15 * shear
     sig = map_pose_sigmas(final, values, grid, keys, 10, 512)
     assert sig.shape == (len(keys), 6) and np.all(np.isfinite(sig)) and np.all(sig[:, 3:5] > 0)
+
+
+def test_the_field_prior_leaves_affine_fields_free_and_charges_curvature_and_twist():
+    from geoalign.align.correction_field import field_prior
+
+    grid = FieldGrid(0.0, 0.0, 80.0, (6, 6))
+    cfg = FieldConfig(level_sigma_m=1e6, level_sigma_deg=1e6)  # the level prior out of the way
+    graph = gtsam.NonlinearFactorGraph()
+    for f in field_prior(grid, cfg):
+        graph.add(f)
+
+    def error_of(fn) -> float:
+        values = gtsam.Values()
+        for r in range(6):
+            for c in range(6):
+                x, y = 80.0 * c, 80.0 * r
+                values.insert(grid.key(r, c), np.array(fn(x, y)))
+        return graph.error(values)
+
+    affine = error_of(lambda x, y: [0.3 + 1e-3 * x - 2e-3 * y, -0.2 + 5e-4 * y, 0.1, 1e-5 * x])
+    bend = error_of(lambda x, y: [1e-4 * x * x, 0.0, 0.0, 0.0])  # second difference 1.3 m, ~5 sigma
+    twist = error_of(lambda x, y: [1e-4 * x * y, 0.0, 0.0, 0.0])  # invisible along rows and columns
+    assert affine < 1e-6 and bend > 10.0 and twist > 10.0
