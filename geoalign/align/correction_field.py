@@ -36,8 +36,8 @@ class FieldConfig:
     spacing_m: float = 80.0  # grid of the correction field
     # prior on the aerial product's misregistration: std per axis and correlation length of its
     # smooth part; only its curvature (~ sigma / correlation²) enters the smoothness. Kept looser
-    # than the simulator's field (300 m): stiffer than the truth biases, looser only costs noise
-    # (demo 0.058 m at 300 m, 0.051 at 150 m; tiny and city alike: docs/vehicle-to-map.md)
+    # than the simulator's field (300 m): a prior stiffer than the drive supports holds the field
+    # back (demo 0.055 m at 300 m, 0.051 at 150 m; tiny 0.030 / 0.031: docs/vehicle-to-map.md)
     sigma_m: float = 0.5
     correlation_m: float = 150.0
     # the field's local rotation (its curl): ~ sigma / correlation, and shorter-correlated than the field
@@ -168,7 +168,7 @@ def measurement_factor(m: FieldMeasurement, kernel: str, k: float):
 
     def error(this, values, H):
         W = values.atPose3(m.pose_key).matrix()
-        f = sum(w * values.atVector(key) for key, w in m.corners)
+        f = interpolate(values, m.corners)
         if H is not None:
             R = W[:3, :3]
             Hw = np.zeros((4, 6))
@@ -183,8 +183,13 @@ def measurement_factor(m: FieldMeasurement, kernel: str, k: float):
     return gtsam.CustomFactor(robust_gaussian(m.covariance, kernel, k), gtsam.KeyVector(keys), error)
 
 
+def interpolate(values: gtsam.Values, corners: list[tuple[int, float]]) -> np.ndarray:
+    """The field (4,) from its grid nodes' values and bilinear weights."""
+    return sum(w * values.atVector(k) for k, w in corners)
+
+
 def field_at(values: gtsam.Values, grid: FieldGrid, xy: np.ndarray) -> np.ndarray:
-    return sum(w * values.atVector(k) for k, w in grid.corners(xy))
+    return interpolate(values, grid.corners(xy))
 
 
 def compose(W: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -220,18 +225,15 @@ def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, un
 
     def residual2(i: int, v: gtsam.Values) -> float:
         m = meas[i]
-        e = measurement_error(m, v.atPose3(m.pose_key).matrix(), sum(w * v.atVector(k) for k, w in m.corners))
+        e = measurement_error(m, v.atPose3(m.pose_key).matrix(), interpolate(v, m.corners))
         return float(e @ np.linalg.solve(m.covariance, e))
 
     def factor(i: int, kernel: str):
         return measurement_factor(meas[i], kernel, kernel_k[0] if kernel == "huber" else kernel_k[1])
 
-    values, pruned = robust_two_stage(graph, values, len(meas), factor, residual2, prune_chi2, max_iterations, stack_mb,
-                                      optimize_python_factors)
-    for i in range(len(meas)):
-        if i not in set(pruned):
-            graph.add(factor(i, "cauchy"))
-    return graph, values, grid, pruned
+    values, pruned, final = robust_two_stage(graph, values, len(meas), factor, residual2, prune_chi2, max_iterations,
+                                             stack_mb, optimize_python_factors)
+    return final, values, grid, pruned
 
 
 def map_poses(values: gtsam.Values, grid: FieldGrid, keys: list[int]) -> np.ndarray:

@@ -178,12 +178,8 @@ def _solve_with_pose_priors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Va
         X = values.atPose3(node_key(u.run, u.node)).matrix()
         return between_mahalanobis2(np.eye(4), X, u.T_map_vehicle, u.covariance)
 
-    values, pruned = robust_two_stage(graph, initial, len(use), factor, residual2, cfg.prune_chi2,
-                                      graph_cfg.max_iterations, graph_cfg.stack_mb)
-    final = gtsam.NonlinearFactorGraph(graph)
-    for i in range(len(use)):
-        if i not in set(pruned):
-            final.add(factor(i, "cauchy"))
+    values, pruned, final = robust_two_stage(graph, initial, len(use), factor, residual2, cfg.prune_chi2,
+                                             graph_cfg.max_iterations, graph_cfg.stack_mb)
     return final, values, pruned
 
 

@@ -82,7 +82,7 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
         loops += fake
         accepted += list(range(len(loops) - len(fake), len(loops)))
     t2 = time.perf_counter()
-    estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+    estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
     for _ in range(cfg.scale_refinements):
         # the odometry's scale error is one constant per run (DESIGN §6), which a chain of
         # independent increments can only absorb as loose along-track noise: fit it, then trust
@@ -90,10 +90,9 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
         T_now = _split(estimate, runs)
         runs = [rescaled(run, fitted_scale(run.T_odom, T)) for run, T in zip(runs, T_now)]
         graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
-        estimate, pruned = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+        estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
     timings["final_solve_s"] = time.perf_counter() - t2
     keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
-    full = _loop_graph(graph, loops, [i for i in accepted if i not in pruned], cfg)
     t3 = time.perf_counter()
     sigma = [marginal_sigmas(full, estimate, k, cfg.marginal_every, cfg.stack_mb) for k in keys]
     timings["marginals_s"] = time.perf_counter() - t3
@@ -113,26 +112,20 @@ def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress) -> list[LoopCl
     return out
 
 
-def _loop_graph(base: gtsam.NonlinearFactorGraph, loops: list[LoopClosure], use: list[int], cfg: GraphConfig):
-    """``base`` plus the (Cauchy-robust) loop factors ``use``: the final graph, for marginals."""
-    graph = gtsam.NonlinearFactorGraph(base)
-    for i in use:
-        graph.add(_loop_factor(loops[i], "cauchy", cfg))
-    return graph
-
-
 def _loop_factor(lc: LoopClosure, kernel: str, cfg: GraphConfig):
     k = cfg.loops.cauchy_k if kernel == "cauchy" else cfg.loops.huber_k
     return loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b, lc.covariance, kernel, k)
 
 
-def _solve_with_loops(base, estimate, runs, loops, accepted, cfg: GraphConfig) -> tuple[gtsam.Values, list[int]]:
+def _solve_with_loops(base, estimate, runs, loops, accepted, cfg: GraphConfig
+                      ) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
     def residual2(i: int, values: gtsam.Values) -> float:
         lc = loops[accepted[i]]
         T_a = values.atPose3(node_key(lc.run_a, lc.node_a)).matrix()
         T_b = values.atPose3(node_key(lc.run_b, lc.node_b)).matrix()
         return between_mahalanobis2(T_a, T_b, lc.T_a_b, lc.covariance)
 
-    values, pruned = robust_two_stage(base, estimate, len(accepted), lambda i, kern: _loop_factor(loops[accepted[i]], kern, cfg),
-                                      residual2, cfg.loops.prune_chi2, cfg.max_iterations, cfg.stack_mb)
-    return values, [accepted[i] for i in pruned]
+    values, pruned, final = robust_two_stage(base, estimate, len(accepted),
+                                             lambda i, kern: _loop_factor(loops[accepted[i]], kern, cfg),
+                                             residual2, cfg.loops.prune_chi2, cfg.max_iterations, cfg.stack_mb)
+    return values, [accepted[i] for i in pruned], final

@@ -104,15 +104,17 @@ def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
 def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n: int,
                      make_factor: Callable[[int, str], object], residual2: Callable[[int, gtsam.Values], float],
                      prune_chi2: float, max_iterations: int, stack_mb: int,
-                     solver: Callable[..., gtsam.Values] = optimize) -> tuple[gtsam.Values, list[int]]:
+                     solver: Callable[..., gtsam.Values] = optimize
+                     ) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
     """Add ``n`` robust measurements to ``base`` and solve in two stages: Huber first (convex, so
     measurements far from ``initial`` still pull), drop those whose squared Mahalanobis residual
     then exceeds ``prune_chi2``, and solve again with Cauchy from there (what is left of an
     outlier has ~no weight). A redescending kernel started where every measurement sits at
     hundreds of sigmas would make them all weightless. ``solver``: ``optimize`` or, for Python
-    factors, ``optimize_python_factors``. Returns (values, pruned indices)."""
+    factors, ``optimize_python_factors``. Returns (values, pruned indices, the final graph: ``base``
+    plus the kept measurements under Cauchy, for marginals)."""
     if n == 0:
-        return initial, []
+        return initial, [], gtsam.NonlinearFactorGraph(base)
 
     def graph_with(kept: list[int], kernel: str) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph(base)
@@ -124,4 +126,5 @@ def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n:
     first = solver(graph_with(everything, "huber"), initial, max_iterations, stack_mb)
     pruned = [i for i in everything if residual2(i, first) > prune_chi2]
     kept = [i for i in everything if i not in set(pruned)]
-    return solver(graph_with(kept, "cauchy"), first, max_iterations, stack_mb), pruned
+    final = graph_with(kept, "cauchy")
+    return solver(final, first, max_iterations, stack_mb), pruned, final
