@@ -20,6 +20,7 @@ that distance. Here each registration is a measurement of the field at its featu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import gtsam
 import numpy as np
@@ -204,10 +205,12 @@ def compose(W: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, unaries: list, T_sc: list[np.ndarray],
                      cfg: FieldConfig, kernel_k: tuple[float, float], prune_chi2: float, max_iterations: int,
-                     stack_mb: int, margin_m: float) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
+                     stack_mb: int, margin_m: float, solver: Callable[..., gtsam.Values] = optimize_python_factors
+                     ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
     """``base`` (world-frame poses: odometry, GNSS, loops) plus the field and the accepted
     registrations ``unaries`` (vehicle_to_map.NodeResult) as field measurements, solved robustly
-    (Huber, prune, Cauchy). Returns (final graph, values, grid, pruned indices into the accepted)."""
+    (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM).
+    Returns (final graph, values, grid, pruned indices into the accepted)."""
     grid = FieldGrid.covering(np.vstack([T[:, :2, 3] for T in T_sc]), margin_m + cfg.spacing_m, cfg.spacing_m)
     graph = gtsam.NonlinearFactorGraph(base)
     for f in field_prior(grid, cfg):
@@ -232,7 +235,7 @@ def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, un
         return measurement_factor(meas[i], kernel, kernel_k[0] if kernel == "huber" else kernel_k[1])
 
     values, pruned, final = robust_two_stage(graph, values, len(meas), factor, residual2, prune_chi2, max_iterations,
-                                             stack_mb, optimize_python_factors)
+                                             stack_mb, solver)
     return final, values, grid, pruned
 
 

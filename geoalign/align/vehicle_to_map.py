@@ -135,12 +135,10 @@ def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarr
     return (accepted or results)[-1]
 
 
-def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
-                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
-    """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
-    solved from the self-consistent poses: as measurements of the correction field where their
-    features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
-    per run, sigmas per run, pruned unaries as (run, node))."""
+def map_consistent_base(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
+                        graph_cfg: GraphConfig, cfg: VehicleToMapConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """What the registrations are added to: odometry, weak GNSS and the saved loop closures, with
+    the self-consistent poses as the initial estimate."""
     weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
     graph, _ = base_graph(runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
     for lc in loops:
@@ -150,6 +148,16 @@ def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: li
     for r, T in enumerate(T_sc):
         for k in range(len(T)):
             initial.insert(node_key(r, k), gtsam.Pose3(T[k]))
+    return graph, initial
+
+
+def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
+                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+    """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
+    solved from the self-consistent poses: as measurements of the correction field where their
+    features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
+    per run, sigmas per run, pruned unaries as (run, node))."""
+    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
     use = [u for u in unaries if u.accepted]
     if cfg.unaries == "field":

@@ -54,9 +54,9 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_itera
 def optimize_python_factors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int,
                             stack_mb: int, relative_tolerance: float = 1e-7) -> gtsam.Values:
     """Gauss-Newton driven from Python, for graphs with many ``gtsam.CustomFactor``: inside
-    gtsam's own optimizers each Python factor cost ~10 ms on a 43k-variable graph (city: 80 s per
-    Levenberg-Marquardt iteration for 4k of them), linearised from here ~50 µs (0.6 s per
-    iteration). A step that raises the error is halved until it does not."""
+    gtsam's own optimizers each Python factor costs far more than when the graph is linearised
+    from here, and the more so the larger the graph (bench/bench_field_solve.py: 6x per iteration
+    on demo, 64x on city). A step that raises the error is halved until it does not."""
 
     def solve() -> gtsam.Values:
         values, error = initial, graph.error(initial)
