@@ -117,22 +117,57 @@ def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and
     assert not near_flagged(xyz, np.zeros(50, dtype=bool), 25.0).any()
 
 
-def test_the_correction_field_beats_pose_priors_on_the_same_registrations(aligned):
-    from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+@pytest.fixture(scope="module")
+def first_pass(aligned):
+    """The stage's inputs and its registrations before the degenerate nodes are run again."""
+    from geoalign.align.vehicle_to_map_stage import _nodes_like_saved
     from geoalign.graph.stage import read_loop_closures
 
     store, report = aligned
     sc = read_graph_poses(store)
     runs = _nodes_like_saved(store, GRAPH, sc)
     T_sc = [sc[r.run]["T"] for r in runs]
-    results = v2m.register_all(store, runs, T_sc, CFG)
+    return store, report, runs, T_sc, read_loop_closures(store), v2m.register_all(store, runs, T_sc, CFG)
+
+
+def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_pass):
+    from geoalign.align.vehicle_to_map_stage import _truth
+
+    store, report, runs, T_sc, loops, results = first_pass
     truth = {}
     for unaries in ("pose", "field"):
         cfg = dataclasses.replace(CFG, unaries=unaries)
-        poses, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, read_loop_closures(store), results, GRAPH, cfg)
+        poses, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, loops, results, GRAPH, cfg)
         truth[unaries] = _truth(store, runs, T_sc, poses, results, cfg.tau_s, sigmas)
-    assert truth["field"]["map_consistent_rms_m"] == pytest.approx(report["map_consistent_rms_m"], rel=0.05)  # the stage's
     # the arterial's trees 20-40 m off the road report the map there, not at the car
     assert truth["field"]["map_consistent_rms_m"] < 0.7 * truth["pose"]["map_consistent_rms_m"]
     assert truth["field"]["map_consistent_rms_m_at_degenerate"] < 0.7 * truth["pose"]["map_consistent_rms_m_at_degenerate"]
     assert truth["field"]["map_consistent_rms_deg"] < truth["pose"]["map_consistent_rms_deg"]
+
+
+def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_less_of_their_start(first_pass):
+    from geoalign.align.vehicle_to_map_stage import _truth
+    from geoalign.sim.truth import SimTruth
+
+    store, report, runs, T_sc, loops, results = first_pass
+    poses, _, _ = v2m.map_consistent_graph(runs, T_sc, loops, results, GRAPH, CFG, with_sigmas=False)
+    again = v2m.reregister_degenerate(store, runs, T_sc, results, poses, CFG)
+    redone = [i for i, (a, b) in enumerate(zip(results, again)) if a is not b]
+    assert redone and all(results[i].degenerate and results[i].accepted for i in redone)
+    truth = SimTruth.of(store)
+
+    def centre_rms(rs: list) -> float:  # where each registration measures the map
+        e = [truth.point_error(runs[rs[i].run].run, runs[rs[i].run].t[rs[i].node], rs[i].T_map_vehicle,
+                               rs[i].feature_centre) for i in redone]
+        return float(np.sqrt(np.mean(np.sum(np.square(e), axis=1))))
+
+    # along weak directions GICP keeps part of its start: the self-consistent pose is ~1 m off, the
+    # map-consistent one a few cm (here 0.145 -> 0.137 m; the rest is the place's own bias, which no
+    # start removes: bench/experiments/v2m_floor.py)
+    assert centre_rms(again) < 0.97 * centre_rms(results)
+    final, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, loops, again, GRAPH, CFG)
+    after = _truth(store, runs, T_sc, final, again, CFG.tau_s, sigmas)
+    # what the stage did (small_gicp sums over 2 threads: not bit-identical run to run)
+    assert after["map_consistent_rms_m"] == pytest.approx(report["map_consistent_rms_m"], rel=0.05)
+    before = _truth(store, runs, T_sc, poses, results, CFG.tau_s)
+    assert after["map_consistent_rms_m_at_degenerate"] < before["map_consistent_rms_m_at_degenerate"]

@@ -63,6 +63,10 @@ class VehicleToMapConfig:
     # marginal sigmas with the field: a joint marginal of the pose and four grid nodes per queried
     # node (~6 ms on demo, ~0.15 s on city), so at every n-th node (≈ n m of driving), interpolated
     field_marginal_every: int = 50
+    # along weak directions GICP keeps part of its start (~15 % of the offset on demo): degenerate
+    # registrations are run again from the map-consistent poses and the graph solved again
+    # (tiny 0.0305 -> 0.0281 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
+    reregister_degenerate: bool = True
 
     def __post_init__(self) -> None:
         if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1:
@@ -135,6 +139,35 @@ def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarr
     return (accepted or results)[-1]
 
 
+def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], results: list[NodeResult],
+                          poses: list[np.ndarray], cfg: VehicleToMapConfig, progress: Progress | None = None) -> list[NodeResult]:
+    """``results`` with every accepted degenerate registration run again, same submap, from the
+    map-consistent pose in ``poses``; a rejected rerun keeps the first result."""
+    todo = [i for i, u in enumerate(results) if u.accepted and u.degenerate]
+    out = list(results)
+    with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
+        target = dsm_target_for(store, T_sc, cfg) if todo else None
+        for i in todo:
+            u = results[i]
+            source = prepare(node_submap(store, runs[u.run].run, runs[u.run].t, T_sc[u.run], u.node, cfg, u.range_m),
+                             cfg.registration)
+            again = NodeResult.of(u.run, u.node, register(source, target, poses[u.run][u.node], cfg.registration), u.range_m)
+            out[i] = again if again.accepted else u
+            stage.advance()
+    return out
+
+
+def with_degenerate_reregistered(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray],
+                                 loops: list[LoopClosure], results: list[NodeResult], graph_cfg: GraphConfig,
+                                 cfg: VehicleToMapConfig, progress: Progress | None = None) -> list[NodeResult]:
+    """``results`` as the final graph takes them: with ``cfg.reregister_degenerate``, the degenerate
+    nodes registered again from a first map-consistent solve."""
+    if not cfg.reregister_degenerate:
+        return results
+    first, _, _ = map_consistent_graph(runs, T_sc, loops, results, graph_cfg, cfg, with_sigmas=False)
+    return reregister_degenerate(store, runs, T_sc, results, first, cfg, progress)
+
+
 def map_consistent_base(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
                         graph_cfg: GraphConfig, cfg: VehicleToMapConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """What the registrations are added to: odometry, weak GNSS and the saved loop closures, with
@@ -152,25 +185,36 @@ def map_consistent_base(runs: list[RunNodes], T_sc: list[np.ndarray], loops: lis
 
 
 def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
-                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig,
+                         with_sigmas: bool = True):
     """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
     solved from the self-consistent poses: as measurements of the correction field where their
     features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
-    per run, sigmas per run, pruned unaries as (run, node))."""
-    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
+    per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node))."""
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
     use = [u for u in unaries if u.accepted]
     if cfg.unaries == "field":
-        final, values, grid, pruned = solve_with_field(graph, initial, use, T_sc, cfg.correction, (cfg.huber_k, cfg.cauchy_k),
-                                                       cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb,
-                                                       max(cfg.submap_ranges_m))
+        final, values, grid, pruned = field_solution(runs, T_sc, loops, use, graph_cfg, cfg)
         poses = [map_poses(values, grid, k) for k in keys]
-        sigmas = [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
+        sigmas = [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb)
+                  for k in keys] if with_sigmas else None
         return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
     final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg)
     poses = [pose_matrices(values, k) for k in keys]
-    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
+    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb)
+              for k in keys] if with_sigmas else None
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
+
+
+def field_solution(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure], unaries: list[NodeResult],
+                   graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+    """The base graph plus the accepted registrations as field measurements, solved: (final graph,
+    values, field grid, pruned indices into the accepted)."""
+    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
+    return solve_with_field(graph, initial, [u for u in unaries if u.accepted], T_sc, cfg.correction,
+                            (cfg.huber_k, cfg.cauchy_k), cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb,
+                            max(cfg.submap_ranges_m))
 
 
 def _solve_with_pose_priors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, use: list[NodeResult],

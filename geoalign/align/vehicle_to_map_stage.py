@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, correction, degenerate_nodes, map_consistent_graph,
-                                           register_all)
+                                           register_all, with_degenerate_reregistered)
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.geometry import arc_length
@@ -43,7 +43,9 @@ def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: V
     T_sc = [sc[r.run]["T"] for r in runs]
     work = out.parent / f".{STAGE[1]}.work"
     results = register_all(store, runs, T_sc, cfg, _load_work(work, inputs), progress, _Flusher(work, inputs))
-    poses, sigmas, pruned = map_consistent_graph(runs, T_sc, read_loop_closures(store), results, graph_cfg, cfg)
+    loops = read_loop_closures(store)
+    results = with_degenerate_reregistered(store, runs, T_sc, loops, results, graph_cfg, cfg, progress)
+    poses, sigmas, pruned = map_consistent_graph(runs, T_sc, loops, results, graph_cfg, cfg)
     report = v2m_report(store, runs, T_sc, poses, sigmas, results, pruned, cfg.tau_s)
     with stage_output(out) as tmp:
         write_table(tmp / "poses.parquet", pose_table(runs, poses, sigmas))

@@ -61,6 +61,15 @@ class SimTruth:
         """T_map_vehicle_true (N,4,4, local map frame, DSM's misregistration) at times ``t``."""
         return self.field_dsm.transform_poses(self.world_poses_at(run, t))
 
+    def point_error(self, run: str, t: float, T_map_vehicle: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """(2,) map-frame horizontal error of an estimate ``T_map_vehicle`` at time ``t`` where it
+        places the vehicle-frame point ``c`` (a registration's feature centre): T·c minus where the
+        misregistered map truly shows that point."""
+        T_world = self.world_poses_at(run, np.array([t]))[0]
+        p = T_world[:3, :3] @ c + T_world[:3, 3]
+        true_map = p + self.field_dsm.displacement(p[None, :2])[0]
+        return (T_map_vehicle[:3, :3] @ c + T_map_vehicle[:3, 3] - true_map)[:2]
+
     def map_poses(self, run: str, modality: str = "dsm") -> tuple[np.ndarray, np.ndarray]:
         """T_map_vehicle_true (local map frame) against the DSM's or the RGB's misregistration."""
         t, T = self.world_poses(run)
