@@ -13,7 +13,6 @@ and elsewhere, and how honest the sigmas are (RMS error / sigma; 1 is honest).
 
 from __future__ import annotations
 
-import dataclasses
 import pickle
 import sys
 import time
@@ -39,6 +38,15 @@ def variant(spec: str) -> VehicleToMapConfig:
     return VehicleToMapConfig(unaries=name, correction=fc)
 
 
+def stage_registrations(root: Path, store: DatasetStore, runs, T_sc) -> list:
+    """The stage's node registrations (default config), run once and cached in STORE."""
+    cache = root / ".v2m_ladder_nodes.pkl"
+    if not cache.is_file():
+        with RichProgress().running() as progress:
+            cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, VehicleToMapConfig(), progress=progress)))
+    return pickle.loads(cache.read_bytes())
+
+
 def main(argv: list[str]) -> None:
     root = Path(argv[0])
     store, gcfg = DatasetStore.open(root), GraphConfig()
@@ -46,11 +54,7 @@ def main(argv: list[str]) -> None:
     runs = _nodes_like_saved(store, gcfg, sc)
     T_sc = [sc[r.run]["T"] for r in runs]
     loops = read_loop_closures(store)
-    cache = root / ".v2m_ladder_nodes.pkl"
-    if not cache.is_file():
-        with RichProgress().running() as progress:
-            cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, VehicleToMapConfig(), progress=progress)))
-    results = pickle.loads(cache.read_bytes())
+    results = stage_registrations(root, store, runs, T_sc)
     for spec in argv[1:] or SWEEP:
         cfg = variant(spec)
         t0 = time.perf_counter()
