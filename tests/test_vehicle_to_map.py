@@ -43,6 +43,8 @@ def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligne
     nodes = read_table(store.stage_dir("aligned", "vehicle_to_map") / "nodes.parquet")
     assert report["degenerate"] >= 3 and nodes["degenerate"].sum() == report["degenerate"]
     assert any("tx" in w for w in nodes["weak_axes"][nodes["degenerate"]])  # along-track on the arterial
+    again = nodes["registered_again"]  # from the map-consistent pose (step 5)
+    assert again.any() and np.all(nodes["status"][again] != "rejected")
     rejected = nodes["status"] == "rejected"
     assert rejected.any() and all(nodes["reason"][rejected])  # e.g. under the overpass: the DSM shows the deck
     # held by their neighbours: not far worse than the well-constrained places

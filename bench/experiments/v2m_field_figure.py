@@ -3,10 +3,11 @@
     .venv/bin/python bench/experiments/v2m_field_figure.py STORE OUT.png
 
 STORE must hold `graphs/self_consistent/` and simulator truth; the stage's registrations come from
-v2m_field.py's cache (degenerate nodes registered again, as the stage does). Three panels: the true DSM misregistration d(q) near the drives, the solved
-field's error f - d there (f also carries the car's own world frame W, its GNSS level and
-odometry scale, an affine part that X = E(x) ∘ W cancels: removed by a least-squares fit), and the map-consistent error along the drives with the
-registrations' feature centres (red: degenerate).
+v2m_field.py's cache (degenerate nodes registered again, as the stage does). Three panels: the
+true DSM misregistration d(q) near the drives; the solved field's error f - d there (f also
+carries the car's own world frame W, its GNSS level and odometry scale: an affine part that
+X = E(x) ∘ W cancels, removed by a least-squares fit); the map-consistent error along the drives
+with the registrations' feature centres (red: degenerate).
 """
 
 from __future__ import annotations

@@ -140,7 +140,8 @@ def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarr
 
 
 def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], results: list[NodeResult],
-                          poses: list[np.ndarray], cfg: VehicleToMapConfig, progress: Progress | None = None) -> list[NodeResult]:
+                          poses: list[np.ndarray], cfg: VehicleToMapConfig,
+                          progress: Progress | None = None) -> list[NodeResult]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
     map-consistent pose in ``poses``; a rejected rerun keeps the first result."""
     todo = [i for i, u in enumerate(results) if u.accepted and u.degenerate]
