@@ -46,7 +46,8 @@ def main(root: Path, out: Path) -> None:
     runs = _nodes_like_saved(store, gcfg, sc)
     T_sc = [sc[r.run]["T"] for r in runs]
     loops = read_loop_closures(store)
-    results = with_degenerate_reregistered(store, runs, T_sc, loops, stage_registrations(root, store, runs, T_sc), gcfg, cfg)
+    results, _ = with_degenerate_reregistered(store, runs, T_sc, loops, stage_registrations(root, store, runs, T_sc),
+                                              gcfg, cfg)
     _, values, grid, _ = field_solution(runs, T_sc, loops, results, gcfg, cfg)
     truth = SimTruth.of(store)
 
@@ -80,7 +81,7 @@ def main(root: Path, out: Path) -> None:
         e = np.linalg.norm(P[:, :2, 3] - truth.map_poses_at(run.run, run.t)[:, :2, 3], axis=1)
         sc_plot = ax.scatter(P[:, 0, 3], P[:, 1, 3], c=e, s=2, cmap="magma_r", vmin=0.0, vmax=0.2)
     for degenerate, colour in ((False, "k"), (True, "r")):
-        c = np.array([T_sc[u.run][u.node][:3, :3] @ u.feature_centre + T_sc[u.run][u.node][:3, 3]
+        c = np.array([u.T_map_vehicle[:3, :3] @ u.feature_centre + u.T_map_vehicle[:3, 3]  # map frame, as the dots
                       for u in results if u.accepted and u.degenerate == degenerate]).reshape(-1, 3)
         ax.plot(c[:, 0], c[:, 1], "o", mfc="none", ms=3, color=colour,
                 label=f"feature centre ({'degenerate' if degenerate else 'well constrained'})")

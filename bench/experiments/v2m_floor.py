@@ -14,9 +14,9 @@ lateral of the car):
    GICP keeps part of its start, so a start nearer the truth ends nearer it;
 2. how much the error is the place's rather than the pass's: correlation between the errors of
    registrations from different runs whose centres lie within 8 m of each other;
-3. the map-consistent graph with every degenerate registration started from the truth (an oracle
-   no pipeline has) and with them re-registered from the map-consistent poses (what a pipeline
-   could do): RMS at degenerate nodes against their neighbours.
+3. the map-consistent graph with the degenerate registrations re-registered from the
+   map-consistent poses (the stage's step 5, `reregister_degenerate`) and with every one started
+   from the truth (an oracle no pipeline has): RMS at degenerate nodes against their neighbours.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from v2m_field import stage_registrations  # noqa: E402
 
 from geoalign.align.registration import prepare, register  # noqa: E402
 from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, dsm_target_for,  # noqa: E402
-                                           map_consistent_graph, node_submap)
+                                           map_consistent_graph, node_submap, reregister_degenerate)
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
 from geoalign.graph.metrics import rms  # noqa: E402
@@ -63,13 +63,13 @@ def main(root: Path) -> None:
     loops = read_loop_closures(store)
     results = stage_registrations(root, store, runs, T_sc)
     truth = SimTruth.of(store)
-    poses, _, _ = map_consistent_graph(runs, T_sc, loops, results, gcfg, cfg)
+    poses, _, _ = map_consistent_graph(runs, T_sc, loops, results, gcfg, cfg, with_sigmas=False)
     target = dsm_target_for(store, T_sc, cfg)
     rng = np.random.default_rng(0)
 
     starts = ("self-consistent", "map-consistent", "truth", "truth + 0.1 m", "truth + 0.3 m")
     errors: dict[str, list[np.ndarray]] = {s: [] for s in starts}
-    replaced: dict[str, dict[tuple[int, int], NodeResult]] = {"truth": {}, "map-consistent": {}}
+    oracle: dict[tuple[int, int], NodeResult] = {}
     where = []
     degenerate = [u for u in results if u.accepted and u.degenerate]
     for u in degenerate:
@@ -84,8 +84,8 @@ def main(root: Path) -> None:
                 T0[:2, 3] += float(s.split()[2]) * np.array([np.cos(a), np.sin(a)])
             r = register(source, target, T0, cfg.registration)
             errors[s].append(centre_error(truth, run.run, run.t[u.node], r.T_target_source, u.feature_centre, T_world))
-            if s in replaced and r.accepted:
-                replaced[s][(u.run, u.node)] = NodeResult.of(u.run, u.node, r, u.range_m)
+            if s == "truth" and r.accepted:
+                oracle[(u.run, u.node)] = NodeResult.of(u.run, u.node, r, u.range_m)
         p = T_world[:3, :3] @ u.feature_centre + T_world[:3, 3]
         where.append((u.run, p[0], p[1]))
 
@@ -103,10 +103,11 @@ def main(root: Path) -> None:
               f"y {corr[1]:+.2f}")
 
     print("3. map-consistent graph (field), RMS at degenerate nodes against their neighbours:")
-    show("   stage registrations", _truth(store, runs, T_sc, poses, results, cfg.tau_s))
-    for s, label in (("map-consistent", "re-registered from map-consistent"), ("truth", "started from the truth (oracle)")):
-        swapped = [replaced[s].get((u.run, u.node), u) for u in results]
-        p, _, _ = map_consistent_graph(runs, T_sc, loops, swapped, gcfg, cfg)
+    show("   first pass", _truth(store, runs, T_sc, poses, results, cfg.tau_s))
+    step5, _ = reregister_degenerate(store, runs, T_sc, results, poses, cfg)
+    for label, swapped in (("step 5 (the stage's rerun)", step5),
+                           ("started from the truth (oracle)", [oracle.get((u.run, u.node), u) for u in results])):
+        p, _, _ = map_consistent_graph(runs, T_sc, loops, swapped, gcfg, cfg, with_sigmas=False)
         show(f"   {label}", _truth(store, runs, T_sc, p, results, cfg.tau_s))
 
 

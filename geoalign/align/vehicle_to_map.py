@@ -65,13 +65,14 @@ class VehicleToMapConfig:
     field_marginal_every: int = 50
     # along weak directions GICP keeps part of its start (~15 % of the offset on demo): degenerate
     # registrations are run again from the map-consistent poses and the graph solved again
-    # (tiny 0.0305 -> 0.0281 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
+    # (tiny 0.0305 -> 0.028 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
     reregister_degenerate: bool = True
+    rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
 
     def __post_init__(self) -> None:
-        if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1:
-            raise GeoalignError(f"need tau_s > 0, every >= 1 and field_marginal_every >= 1, got {self.tau_s}, "
-                                f"{self.every}, {self.field_marginal_every}")
+        if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1 or not self.rerun_max_jump_m > 0:
+            raise GeoalignError(f"need tau_s > 0, every >= 1, field_marginal_every >= 1 and rerun_max_jump_m > 0, "
+                                f"got {self.tau_s}, {self.every}, {self.field_marginal_every}, {self.rerun_max_jump_m}")
         if self.unaries not in ("field", "pose"):
             raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
         if not self.submap_ranges_m or min(self.submap_ranges_m) <= 2.0:
@@ -131,40 +132,53 @@ def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarr
     """The shortest submap range that registers well constrained; else the longest accepted one."""
     results = []
     for range_m in sorted(cfg.submap_ranges_m):
-        source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg, range_m), cfg.registration)
-        results.append(NodeResult.of(r, k, register(source, target, T_sc[r][k], cfg.registration), range_m))
+        results.append(_register_from(store, runs, T_sc, r, k, range_m, T_sc[r][k], target, cfg, cfg.registration))
         if results[-1].accepted and not results[-1].degenerate:
             return results[-1]
     accepted = [u for u in results if u.accepted]
     return (accepted or results)[-1]
 
 
+def _register_from(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], r: int, k: int, range_m: float,
+                   start: np.ndarray, target: PreparedCloud, cfg: VehicleToMapConfig,
+                   reg: RegistrationConfig) -> NodeResult:
+    """Node k's submap (placed with ``T_sc``, out to ``range_m``) registered to ``target`` from
+    ``start`` with ``reg``."""
+    source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg, range_m), reg)
+    return NodeResult.of(r, k, register(source, target, start, reg), range_m)
+
+
 def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], results: list[NodeResult],
                           poses: list[np.ndarray], cfg: VehicleToMapConfig,
-                          progress: Progress | None = None) -> list[NodeResult]:
+                          progress: Progress | None = None) -> tuple[list[NodeResult], list[int]]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
-    map-consistent pose in ``poses``; a rejected rerun keeps the first result."""
+    map-consistent pose in ``poses`` (pruned ones too: the final solve prunes again), and the
+    indices replaced. A rerun is kept only if accepted within ``cfg.rerun_max_jump_m`` of its start:
+    from a start a few cm off, a longer slide along a weak direction is not information."""
     todo = [i for i, u in enumerate(results) if u.accepted and u.degenerate]
-    out = list(results)
+    reg = dataclasses.replace(cfg.registration, max_jump_m=cfg.rerun_max_jump_m)
+    out, replaced = list(results), []
     with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
         target = dsm_target_for(store, T_sc, cfg) if todo else None
         for i in todo:
             u = results[i]
-            source = prepare(node_submap(store, runs[u.run].run, runs[u.run].t, T_sc[u.run], u.node, cfg, u.range_m),
-                             cfg.registration)
-            again = NodeResult.of(u.run, u.node, register(source, target, poses[u.run][u.node], cfg.registration), u.range_m)
-            out[i] = again if again.accepted else u
+            again = _register_from(store, runs, T_sc, u.run, u.node, u.range_m, poses[u.run][u.node], target, cfg, reg)
+            if again.accepted:
+                out[i] = again
+                replaced.append(i)
             stage.advance()
-    return out
+    return out, replaced
 
 
 def with_degenerate_reregistered(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray],
                                  loops: list[LoopClosure], results: list[NodeResult], graph_cfg: GraphConfig,
-                                 cfg: VehicleToMapConfig, progress: Progress | None = None) -> list[NodeResult]:
-    """``results`` as the final graph takes them: with ``cfg.reregister_degenerate``, the degenerate
-    nodes registered again from a first map-consistent solve."""
+                                 cfg: VehicleToMapConfig, progress: Progress | None = None
+                                 ) -> tuple[list[NodeResult], list[int]]:
+    """``results`` as the final graph takes them, and the indices registered again: with
+    ``cfg.reregister_degenerate``, the degenerate nodes registered again from a first
+    map-consistent solve."""
     if not cfg.reregister_degenerate:
-        return results
+        return results, []
     first, _, _ = map_consistent_graph(runs, T_sc, loops, results, graph_cfg, cfg, with_sigmas=False)
     return reregister_degenerate(store, runs, T_sc, results, first, cfg, progress)
 

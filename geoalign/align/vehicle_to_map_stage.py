@@ -44,13 +44,16 @@ def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: V
     work = out.parent / f".{STAGE[1]}.work"
     results = register_all(store, runs, T_sc, cfg, _load_work(work, inputs), progress, _Flusher(work, inputs))
     loops = read_loop_closures(store)
-    first_pass, results = results, with_degenerate_reregistered(store, runs, T_sc, loops, results, graph_cfg, cfg, progress)
-    again = {(u.run, u.node) for a, u in zip(first_pass, results) if a is not u}
+    first_pass = results
+    results, again = with_degenerate_reregistered(store, runs, T_sc, loops, first_pass, graph_cfg, cfg, progress)
     poses, sigmas, pruned = map_consistent_graph(runs, T_sc, loops, results, graph_cfg, cfg)
-    report = v2m_report(store, runs, T_sc, poses, sigmas, results, pruned, cfg.tau_s)
+    # the degenerate places are the first pass's (a rerun may come back well constrained); reruns
+    # replace accepted results only, so the counts are the same
+    report = v2m_report(store, runs, T_sc, poses, sigmas, first_pass, pruned, cfg.tau_s)
     with stage_output(out) as tmp:
         write_table(tmp / "poses.parquet", pose_table(runs, poses, sigmas))
-        write_table(tmp / "nodes.parquet", node_table(runs, T_sc, poses, results, pruned, again))
+        write_table(tmp / "nodes.parquet", node_table(runs, T_sc, poses, results, pruned, again,
+                                                      [u.degenerate for u in first_pass]))
         write_json(tmp / "report.json", report)
         write_json(tmp / "meta.json", {**stage_meta(dataclasses.asdict(cfg), inputs, {}), "report": report})
         if store.has_truth:
@@ -116,22 +119,23 @@ def _load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], Node
     return done
 
 
-def node_table(runs, T_sc, poses, results: list[NodeResult], pruned, again: set[tuple[int, int]]) -> dict[str, np.ndarray]:
-    """The per-node report; ``again``: the (run, node) registered a second time, from the
-    map-consistent pose (their jump is from there)."""
-    pr = set(pruned)
+def node_table(runs, T_sc, poses, results: list[NodeResult], pruned, again: list[int],
+               degenerate: list[bool]) -> dict[str, np.ndarray]:
+    """The per-node report; ``again``: indices into ``results`` registered a second time, from the
+    map-consistent pose; ``degenerate``: the places flagged (by the first pass)."""
+    pr, again_set = set(pruned), set(again)
     corr = np.array([correction(T_sc[u.run][u.node][None], poses[u.run][u.node][None])[0] for u in results])
     status = ["pruned" if (u.run, u.node) in pr else ("accepted" if u.accepted else "rejected") for u in results]
     return {"run": np.array([runs[u.run].run for u in results], dtype=object),
             "node": np.array([u.node for u in results]), "t": np.array([runs[u.run].t[u.node] for u in results]),
             "status": np.array(status, dtype=object), "reason": np.array([u.reason for u in results], dtype=object),
-            "degenerate": np.array([u.degenerate for u in results]),
+            "degenerate": np.array(degenerate, dtype=bool),
             "weak_axes": np.array([u.weak_axes for u in results], dtype=object),
             "inlier_ratio": np.array([u.inlier_ratio for u in results]),
             "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
             "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
             "submap_range_m": np.array([u.range_m for u in results]),
-            "registered_again": np.array([(u.run, u.node) in again for u in results]),
+            "registered_again": np.array([i in again_set for i in range(len(results))]),
             "feature_centre_x_m": np.array([u.feature_centre[0] for u in results]),  # vehicle frame
             "feature_centre_y_m": np.array([u.feature_centre[1] for u in results]),
             "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}

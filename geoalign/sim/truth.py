@@ -66,8 +66,7 @@ class SimTruth:
         places the vehicle-frame point ``c`` (a registration's feature centre): T·c minus where the
         misregistered map truly shows that point."""
         T_world = self.world_poses_at(run, np.array([t]))[0]
-        p = T_world[:3, :3] @ c + T_world[:3, 3]
-        true_map = p + self.field_dsm.displacement(p[None, :2])[0]
+        true_map = self.field_dsm.apply((T_world[:3, :3] @ c + T_world[:3, 3])[None])[0]
         return (T_map_vehicle[:3, :3] @ c + T_map_vehicle[:3, 3] - true_map)[:2]
 
     def map_poses(self, run: str, modality: str = "dsm") -> tuple[np.ndarray, np.ndarray]:
