@@ -16,6 +16,7 @@ from __future__ import annotations
 import pickle
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -38,23 +39,35 @@ def variant(spec: str) -> VehicleToMapConfig:
     return VehicleToMapConfig(unaries=name, correction=fc)
 
 
-def stage_registrations(root: Path, store: DatasetStore, runs, T_sc) -> list:
-    """The stage's node registrations (default config), run once and cached in STORE."""
+@dataclass(frozen=True)
+class StageInputs:
+    """What the vehicle-to-map experiments re-solve from: the store, its graph nodes, the
+    self-consistent poses, the loop closures and the stage's first-pass registrations."""
+
+    store: DatasetStore
+    runs: list
+    T_sc: list
+    loops: list
+    results: list
+
+
+def stage_inputs(root: Path, graph_cfg: GraphConfig) -> StageInputs:
+    """The stage's inputs; its node registrations (default config) run once and cached in STORE."""
+    store = DatasetStore.open(root)
+    sc = read_graph_poses(store)
+    runs = _nodes_like_saved(store, graph_cfg, sc)
+    T_sc = [sc[r.run]["T"] for r in runs]
     cache = root / ".v2m_ladder_nodes.pkl"
     if not cache.is_file():
         with RichProgress().running() as progress:
             cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, VehicleToMapConfig(), progress=progress)))
-    return pickle.loads(cache.read_bytes())
+    return StageInputs(store, runs, T_sc, read_loop_closures(store), pickle.loads(cache.read_bytes()))
 
 
 def main(argv: list[str]) -> None:
-    root = Path(argv[0])
-    store, gcfg = DatasetStore.open(root), GraphConfig()
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, gcfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    loops = read_loop_closures(store)
-    results = stage_registrations(root, store, runs, T_sc)
+    gcfg = GraphConfig()
+    x = stage_inputs(Path(argv[0]), gcfg)
+    store, runs, T_sc, loops, results = x.store, x.runs, x.T_sc, x.loops, x.results
     for spec in argv[1:] or SWEEP:
         cfg = variant(spec)
         t0 = time.perf_counter()

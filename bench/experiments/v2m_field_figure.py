@@ -21,17 +21,14 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from v2m_field import stage_registrations  # noqa: E402
+from v2m_field import stage_inputs  # noqa: E402
 
 from geoalign.align.correction_field import field_at, map_poses  # noqa: E402
 from geoalign.align.vehicle_to_map import (VehicleToMapConfig, field_solution,  # noqa: E402
                                            with_degenerate_reregistered)
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved  # noqa: E402
 from geoalign.figures import save_png  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
 from geoalign.graph.factors import node_key  # noqa: E402
-from geoalign.graph.stage import read_graph_poses, read_loop_closures  # noqa: E402
-from geoalign.io.store import DatasetStore  # noqa: E402
 from geoalign.sim.truth import SimTruth  # noqa: E402
 
 
@@ -41,13 +38,10 @@ def main(root: Path, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, gcfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    loops = read_loop_closures(store)
-    results, _ = with_degenerate_reregistered(store, runs, T_sc, loops, stage_registrations(root, store, runs, T_sc),
-                                              gcfg, cfg)
+    gcfg, cfg = GraphConfig(), VehicleToMapConfig()
+    x = stage_inputs(root, gcfg)
+    store, runs, T_sc, loops = x.store, x.runs, x.T_sc, x.loops
+    results, _ = with_degenerate_reregistered(store, runs, T_sc, loops, x.results, gcfg, cfg)
     _, values, grid, _ = field_solution(runs, T_sc, loops, results, gcfg, cfg)
     truth = SimTruth.of(store)
 

@@ -30,16 +30,14 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from v2m_field import stage_registrations  # noqa: E402
+from v2m_field import stage_inputs  # noqa: E402
 
 from geoalign.align.registration import prepare, register  # noqa: E402
 from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, dsm_target_for,  # noqa: E402
                                            map_consistent_graph, node_submap, reregister_degenerate)
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth  # noqa: E402
+from geoalign.align.vehicle_to_map_stage import _truth  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
 from geoalign.graph.metrics import rms  # noqa: E402
-from geoalign.graph.stage import read_graph_poses, read_loop_closures  # noqa: E402
-from geoalign.io.store import DatasetStore  # noqa: E402
 from geoalign.sim.truth import SimTruth  # noqa: E402
 
 
@@ -56,12 +54,9 @@ def show(name: str, t: dict[str, float]) -> None:
 
 
 def main(root: Path) -> None:
-    store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig()
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, gcfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    loops = read_loop_closures(store)
-    results = stage_registrations(root, store, runs, T_sc)
+    gcfg, cfg = GraphConfig(), VehicleToMapConfig()
+    x = stage_inputs(root, gcfg)
+    store, runs, T_sc, loops, results = x.store, x.runs, x.T_sc, x.loops, x.results
     truth = SimTruth.of(store)
     poses, _, _ = map_consistent_graph(runs, T_sc, loops, results, gcfg, cfg, with_sigmas=False)
     target = dsm_target_for(store, T_sc, cfg)

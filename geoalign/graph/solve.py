@@ -125,6 +125,7 @@ def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n:
     everything = list(range(n))
     first = solver(graph_with(everything, "huber"), initial, max_iterations, stack_mb)
     pruned = [i for i in everything if residual2(i, first) > prune_chi2]
-    kept = [i for i in everything if i not in set(pruned)]
+    dropped = set(pruned)
+    kept = [i for i in everything if i not in dropped]
     final = graph_with(kept, "cauchy")
     return solver(final, first, max_iterations, stack_mb), pruned, final
