@@ -63,7 +63,7 @@ class VehicleToMapConfig:
     # marginal sigmas with the field: a joint marginal of the pose and four grid nodes per queried
     # node (~6 ms on demo, ~0.15 s on city), so at every n-th node (≈ n m of driving), interpolated
     field_marginal_every: int = 50
-    # along weak directions GICP keeps part of its start (~15 % of the offset on demo): degenerate
+    # along weak directions GICP keeps part of its start (~20 % of a 0.3 m offset on demo): degenerate
     # registrations are run again from the map-consistent poses and the graph solved again
     # (tiny 0.0305 -> 0.028 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
     reregister_degenerate: bool = True
