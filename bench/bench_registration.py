@@ -25,8 +25,8 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geoalign.align.dsm_target import build_dsm_target
-from geoalign.align.registration import (
+from geoalign.registration.dsm_target import build_dsm_target
+from geoalign.registration import (
     RegistrationConfig,
     calibrate_covariance_scale,
     covariance_from_hessian,
@@ -35,7 +35,7 @@ from geoalign.align.registration import (
     register,
     tangent_error,
 )
-from geoalign.align.submaps import submap_at_time
+from geoalign.registration.submaps import submap_at_time
 from geoalign.io.pointcloud import read_ply_xyz
 from geoalign.io.store import DatasetStore
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from geoalign.align.correction_field import (FieldConfig, FieldGrid, map_pose_sigmas, map_poses, measurement,
                                              measurement_error, measurement_factor, solve_with_field)
-from geoalign.align.registration import horizontal_centre
+from geoalign.registration import horizontal_centre
 from geoalign.align.vehicle_to_map import NodeResult
 from geoalign.graph.factors import node_key
 

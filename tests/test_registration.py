@@ -12,12 +12,12 @@ import small_gicp
 from affine import Affine
 from scipy.spatial.transform import Rotation
 
-from geoalign.align.dsm_target import (
+from geoalign.registration.dsm_target import (
     build_dsm_target,
     dsm_points_in_bounds,
     dsm_surface_points,
 )
-from geoalign.align.registration import (
+from geoalign.registration import (
     RegistrationConfig,
     calibrate_covariance_scale,
     covariance_from_hessian,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from geoalign.align.registration import RegistrationConfig, prepare, register
-from geoalign.align.submaps import (
+from geoalign.registration import RegistrationConfig, prepare, register
+from geoalign.registration.submaps import (
     accumulate_spins,
     poses_at,
     submap_at_time,

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from v2m_field import stage_inputs  # noqa: E402
 
-from geoalign.align.registration import prepare, register  # noqa: E402
+from geoalign.registration import prepare, register  # noqa: E402
 from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, dsm_target_for,  # noqa: E402
                                            map_consistent_graph, node_submap, reregister_degenerate)
 from geoalign.align.vehicle_to_map_stage import _truth  # noqa: E402

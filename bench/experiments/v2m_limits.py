@@ -35,8 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from geoalign.align.dsm_target import dsm_surface_points
-from geoalign.align.registration import prepare
+from geoalign.registration.dsm_target import dsm_surface_points
+from geoalign.registration import prepare
 from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, node_submap,
                                            register_all, register_node)
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth

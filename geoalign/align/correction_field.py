@@ -25,7 +25,7 @@ from typing import Callable
 import gtsam
 import numpy as np
 
-from geoalign.align.registration import translation_adjoint
+from geoalign.registration import translation_adjoint
 from geoalign.errors import GeoalignError
 from geoalign.geometry import wrap_angle, yaw_of
 from geoalign.graph.factors import node_key, robust_gaussian

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from geoalign.align.dsm_target import dsm_surface_points
-from geoalign.align.registration import RegistrationConfig, RegistrationResult, prepare, register
+from geoalign.registration.dsm_target import dsm_surface_points
+from geoalign.registration import RegistrationConfig, RegistrationResult, prepare, register
 from geoalign.align.vehicle_map import VehicleMapConfig
 from geoalign.displacement import DisplacementField
 from geoalign.errors import GeoalignError

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoalign.align.submaps import accumulate_spins, poses_at
+from geoalign.registration.submaps import accumulate_spins, poses_at
 from geoalign.errors import GeoalignError
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress

@@ -20,9 +20,9 @@ import gtsam
 import numpy as np
 
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
-from geoalign.align.dsm_target import build_dsm_target
-from geoalign.align.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
-from geoalign.align.submaps import accumulate_spins
+from geoalign.registration.dsm_target import build_dsm_target
+from geoalign.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
+from geoalign.registration.submaps import accumulate_spins
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph

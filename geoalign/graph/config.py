@@ -6,7 +6,7 @@ import numpy as np
 
 from dataclasses import dataclass, field
 
-from geoalign.align.registration import RegistrationConfig
+from geoalign.registration import RegistrationConfig
 
 
 def loop_registration() -> RegistrationConfig:

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geoalign.align.registration import RegistrationConfig, prepare, register
-from geoalign.align.submaps import accumulate_spins
+from geoalign.registration import RegistrationConfig, prepare, register
+from geoalign.registration.submaps import accumulate_spins
 from geoalign.geometry import arc_length, interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.config import LoopConfig
 from geoalign.graph.nodes import RunNodes, scale_odometry

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoalign.align.registration import PreparedCloud, RegistrationConfig, prepare
+from geoalign.registration.config import RegistrationConfig
+from geoalign.registration.gicp import PreparedCloud, prepare
 from geoalign.errors import GeoalignError
 from geoalign.io.raster import Raster
 

@@ -1,4 +1,4 @@
-"""The one registration layer of geoalign: small_gicp GICP/VGICP plus a calibrated covariance.
+"""GICP / VGICP through small_gicp: prepared clouds, one registration with its verdict.
 
 Loop closures of the self-consistent graph and both alignments (vehicle-to-map, map-to-vehicle)
 call ``prepare`` once per cloud and ``register`` per pair. ``register`` never raises on a bad
@@ -20,45 +20,8 @@ import small_gicp
 from scipy.spatial.transform import Rotation
 
 from geoalign.errors import GeoalignError
-
-RegistrationType = Literal["GICP", "VGICP"]
-AXIS_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
-
-
-@dataclass(frozen=True)
-class RegistrationConfig:
-    """Registration settings; the defaults target a LiDAR submap against a 0.5 m DSM."""
-
-    source_voxel_m: float = 0.5  # the DSM has 0.5 m pixels: finer source points add time, not accuracy
-    target_voxel_m: float = 0.5
-    num_neighbors: int = 10  # covariance neighbourhood (small_gicp's default; 20 blurs roof edges)
-    max_correspondence_distance_m: float = 1.5  # > the 0.5-1.5 m GNSS-vs-aerial offsets to recover
-    registration_type: RegistrationType = "GICP"
-    vgicp_voxel_m: float = 1.0  # VGICP's Gaussian voxel size (only for registration_type="VGICP")
-    max_iterations: int = 50
-    rotation_epsilon_rad: float = 1e-3  # convergence: last update below both (tighter: oscillation, no gain)
-    translation_epsilon_m: float = 1e-3
-    num_threads: int = 2
-    covariance_scale: float = 150.0  # s in Σ = s·H⁻¹: NEES-calibrated, 1 s submaps vs DSM (docs)
-    sigma_floor_rot_rad: float = np.deg2rad(0.05)  # H⁻¹ ignores correlated errors: never trust less
-    sigma_floor_trans_m: float = 0.03
-    degeneracy_ratio: float = 5e-3  # eigenvalue / largest below this (scaled, centred H): weak
-    weak_sigma_m: float = 10.0  # cap of the sigma along weak directions: "this registration says nothing"
-    weak_inflation: float = 4.0  # variance factor along weak directions (sigma x2); tiny world: v2m RMS 8.2 -> 7.4 cm vs a flat 10 m
-    min_inlier_ratio: float = 0.3
-    min_inliers: int = 50
-    max_plane_rmse_m: float = 0.3  # aligned: ≈ noise + clutter; a wrong basin: ≈ 0.5-0.8 m
-    max_jump_m: float = 2.0  # GNSS-vs-aerial offsets are 0.5-2 m; more is a wrong basin
-    max_jump_deg: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.registration_type not in ("GICP", "VGICP"):
-            raise GeoalignError(f"registration_type must be 'GICP' or 'VGICP', got {self.registration_type!r}")
-        positive = ("source_voxel_m", "target_voxel_m", "max_correspondence_distance_m", "vgicp_voxel_m",
-                    "covariance_scale", "weak_sigma_m", "max_jump_m", "max_jump_deg")
-        bad = [n for n in positive if not getattr(self, n) > 0]
-        if bad or self.num_neighbors < 5 or self.max_iterations < 1 or self.num_threads < 1:
-            raise GeoalignError(f"invalid RegistrationConfig: {', '.join(bad) or 'counts'} must be positive")
+from geoalign.registration.config import AXIS_NAMES, RegistrationConfig
+from geoalign.registration.covariance import about_origin, covariance_from_hessian, inverse_spd, scaling, translation_adjoint
 
 
 @dataclass(eq=False)
@@ -170,7 +133,7 @@ def register(
     if not np.all(np.isfinite(H)):
         H = np.zeros((6, 6))  # a diverged run: every direction weak, and rejected below
     cov_c, eig, weak = covariance_from_hessian(H, center, radius, cfg)
-    cov = _about_origin(cov_c, center)
+    cov = about_origin(cov_c, center)
     converged = bool(raw.converged) or (
         bool(weak) and _settled_where_constrained(source, target, T, center, radius, weak, cfg)
     )
@@ -183,7 +146,7 @@ def register(
               "plane_rmse": plane_rmse, "jump_m": jump_m, "jump_deg": jump_deg}
     reason = _reject_reason(checks, cfg)
     return RegistrationResult(
-        T_target_source=T, covariance=cov, covariance_at_center=cov_c, information=_inverse_spd(cov),
+        T_target_source=T, covariance=cov, covariance_at_center=cov_c, information=inverse_spd(cov),
         hessian=H, center=center, feature_centre=feature_centre, radius_m=radius, eigenvalues=eig,
         degenerate=bool(weak), weak_directions=tuple(weak),
         weak_axes=tuple(AXIS_NAMES[int(np.argmax(np.abs(v)))] for v in weak),
@@ -235,7 +198,7 @@ def _settled_where_constrained(source: PreparedCloud, target: PreparedCloud, T: 
         return False
     one = _run_small_gicp(source, target, T, replace(cfg, max_iterations=1))
     xi = np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T) @ one.T_target_source)), dtype=np.float64)
-    S, _ = _scaling(radius)
+    S, _ = scaling(radius)
     u = np.linalg.solve(S, np.linalg.solve(translation_adjoint(center), xi))  # centred, scaled step
     for v in weak:
         u = u - v * (v @ u)
@@ -302,100 +265,3 @@ def horizontal_centre(points: np.ndarray, normals: np.ndarray, ridge: float = 1e
     c0 = w @ points[:, :2] / w.sum()
     lam = ridge * float(np.linalg.eigvalsh(A)[-1])
     return np.r_[np.linalg.solve(A + lam * np.eye(2), b + lam * c0), 0.0]
-
-
-# --- covariance model -------------------------------------------------------------------------
-
-
-def translation_adjoint(c: np.ndarray) -> np.ndarray:
-    """Ad of a pure translation by ``c`` in [rot, trans] order: ξ_origin = Ad · ξ_about_c."""
-    x, y, z = c
-    Ad = np.eye(6)
-    Ad[3:, :3] = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return Ad
-
-
-def _scaling(radius: float) -> tuple[np.ndarray, float]:
-    """S with ξ_centred = S·u, u = [L·ω, v]: rotations as metres of motion at the cloud radius L."""
-    L = max(float(radius), 1.0)
-    return np.diag([1.0 / L] * 3 + [1.0] * 3), L
-
-
-def covariance_from_hessian(
-    H: np.ndarray, center: np.ndarray, radius: float, cfg: RegistrationConfig
-) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Σ = s·H⁻¹ about ``center`` with weak directions inflated and per-axis floors.
-
-    ``H`` is small_gicp's Hessian (body frame, about the source frame's origin); the analysis runs
-    about the source centroid ``center`` (a far origin would mix rotation into translation) with
-    rotations scaled by the cloud's RMS ``radius``, so all six eigenvalues compare. Returns the
-    covariance about ``center`` (axes unchanged; ``_about_origin`` maps it back), the scaled
-    eigenvalues and the weak eigen-directions (unit 6-vectors in the scaled frame). See
-    docs/registration.md.
-    """
-    Ad = translation_adjoint(np.asarray(center, dtype=np.float64))
-    S, _ = _scaling(radius)
-    Hu = S @ (Ad.T @ H @ Ad) @ S
-    lam, V = np.linalg.eigh(0.5 * (Hu + Hu.T))
-    weak_mask = lam < cfg.degeneracy_ratio * max(float(lam[-1]), 1e-300)
-    # weak directions: trusted `weak_inflation` times less than H says (their little information is
-    # the most easily biased), and a singular one carries none: capped at the weak sigma, not s/λ → ∞
-    var = cfg.covariance_scale / np.maximum(lam, 1e-300)
-    var = np.where(weak_mask, np.minimum(cfg.weak_inflation * var, cfg.weak_sigma_m**2), var)
-    cov_c = _apply_floors(S @ (V * var) @ V.T @ S, cfg)
-    return 0.5 * (cov_c + cov_c.T), lam, [V[:, i].copy() for i in np.flatnonzero(weak_mask)]
-
-
-def _about_origin(cov_c: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """Covariance about ``center`` → about the source frame's origin (the Pose3 body frame)."""
-    Ad = translation_adjoint(center)
-    cov = Ad @ cov_c @ Ad.T
-    return 0.5 * (cov + cov.T)
-
-
-def _apply_floors(cov: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
-    """Raise each axis' variance to its floor by adding the deficit (keeps Σ positive definite)."""
-    floor = np.array([cfg.sigma_floor_rot_rad] * 3 + [cfg.sigma_floor_trans_m] * 3) ** 2
-    return cov + np.diag(np.maximum(floor - np.diag(cov), 0.0))
-
-
-def _inverse_spd(A: np.ndarray) -> np.ndarray:
-    lam, V = np.linalg.eigh(0.5 * (A + A.T))
-    return (V / np.maximum(lam, 1e-300)) @ V.T
-
-
-def reframe_covariance(cov: np.ndarray, T_old_new: np.ndarray) -> np.ndarray:
-    """Covariance of ``X·T_old_new`` given that of ``X`` (both body-frame, [rot, trans] order)."""
-    R, t = T_old_new[:3, :3].T, -T_old_new[:3, :3].T @ T_old_new[:3, 3]  # inverse
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[3:, 3:] = R
-    Ad[3:, :3] = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ R
-    return Ad @ cov @ Ad.T
-
-
-def tangent_error(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
-    """Logmap(T_true⁻¹ · T_est) in gtsam order: the error that ``covariance`` describes."""
-    return np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_true) @ T_est)), dtype=np.float64)
-
-
-def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
-    """Normalized estimation error squared eᵀ Σ⁻¹ e per sample ((K,6), (K,6,6) -> (K,))."""
-    e = np.asarray(errors, dtype=np.float64)
-    P = np.asarray(covariances, dtype=np.float64)
-    return np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
-
-
-def calibrate_covariance_scale(errors: np.ndarray, covariances: np.ndarray, robust: bool = True) -> float:
-    """The factor s that makes Σ consistent with the errors against truth: NEES averages to 6.
-
-    Pass covariances computed with ``covariance_scale=1`` and zero floors (the floors are added,
-    not scaled); the new ``covariance_scale`` is then the returned value. ``robust`` uses the
-    median NEES against the χ²₆ median (5.35), so a few gross failures do not dominate.
-    """
-    e = np.asarray(errors, dtype=np.float64)
-    P = np.asarray(covariances, dtype=np.float64)
-    if e.ndim != 2 or e.shape[1] != 6 or P.shape != (len(e), 6, 6) or len(e) == 0:
-        raise GeoalignError(f"need errors (K,6) and covariances (K,6,6), got {e.shape} and {P.shape}")
-    q = nees(e, P)
-    return float(np.median(q) / 5.348120627447116 if robust else np.mean(q) / 6.0)
