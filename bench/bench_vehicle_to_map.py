@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from geoalign.align.vehicle_to_map import VehicleToMapConfig, dsm_target_for, register_node
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.metrics import rms
+from geoalign.evaluate.trajectory_metrics import rms
 from geoalign.graph.stage import read_graph_poses, run_graph_stage
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress

@@ -24,7 +24,7 @@ from geoalign.align.vehicle_map import VehicleMapConfig, build_vehicle_map
 from geoalign.align.warp import warp_raster
 from geoalign.errors import GeoalignError
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.metrics import absolute_errors, rms
+from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.graph.stage import run_graph_stage
 from geoalign.io.raster import Raster, read_raster
 from geoalign.io.tables import read_table

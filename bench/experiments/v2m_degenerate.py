@@ -30,7 +30,7 @@ from geoalign.align.vehicle_to_map import (VehicleToMapConfig, degenerate_nodes,
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig, OdometryNoise
-from geoalign.graph.metrics import rms
+from geoalign.evaluate.trajectory_metrics import rms
 from geoalign.graph.nodes import rescaled
 from geoalign.graph.stage import read_graph_poses, read_loop_closures
 from geoalign.io.store import DatasetStore

@@ -37,7 +37,7 @@ from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, dsm_t
                                            map_consistent_graph, node_submap, reregister_degenerate)
 from geoalign.align.vehicle_to_map_stage import _truth  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
-from geoalign.graph.metrics import rms  # noqa: E402
+from geoalign.evaluate.trajectory_metrics import rms  # noqa: E402
 from geoalign.sim.truth import SimTruth  # noqa: E402
 
 

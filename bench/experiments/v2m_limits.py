@@ -42,7 +42,7 @@ from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, m
 from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
 from geoalign.graph.config import GraphConfig
 from geoalign.evaluate.metrics import vehicle_frame_errors
-from geoalign.graph.metrics import rms
+from geoalign.evaluate.trajectory_metrics import rms
 from geoalign.graph.nodes import rigid_2d_fit
 from geoalign.graph.stage import read_graph_poses, read_loop_closures
 from geoalign.io.pointcloud import read_laz

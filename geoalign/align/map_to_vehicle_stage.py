@@ -33,7 +33,7 @@ from geoalign.align.map_to_vehicle import (
 from geoalign.align.vehicle_map import build_vehicle_map
 from geoalign.align.warp import warp_points, warp_raster
 from geoalign.displacement import DisplacementField
-from geoalign.graph.metrics import absolute_errors, rms
+from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.graph.stage import STAGE as GRAPH_STAGE
 from geoalign.graph.stage import read_graph_poses
 from geoalign.io.pointcloud import read_laz, write_laz

@@ -17,7 +17,7 @@ from geoalign.errors import GeoalignError
 from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.metrics import absolute_errors, rms
+from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.graph.nodes import RunNodes, run_nodes
 from geoalign.graph.stage import STAGE as GRAPH_STAGE
 from geoalign.graph.stage import pose_table, read_graph_poses, read_loop_closures

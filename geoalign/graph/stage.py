@@ -14,7 +14,7 @@ from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.export import write_trajectories
-from geoalign.graph.metrics import absolute_errors, consistency, pass_pairs, rms
+from geoalign.evaluate.trajectory_metrics import absolute_errors, consistency, pass_pairs, rms
 from geoalign.io.stage import digest_config, digest_files, is_current, read_stage_meta, stage_meta, stage_output, write_json
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import columns_to_covariances, covariances_to_columns, poses_to_columns, read_table, write_table
