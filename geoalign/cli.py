@@ -93,27 +93,30 @@ def show(
     typer.echo(f"wrote {out}")
 
 
+CONFIG_HELP = "A stage config file (YAML, sections graph / vehicle_to_map / map_to_vehicle / localizer; geoalign/presets/stages.yaml)."
+
+
 @app.command()
 @friendly_errors
 def graph(
     dataset: Path = typer.Argument(..., help="Dataset store."),
     force: bool = typer.Option(False, "--force", help="Rebuild even if a current graph exists."),
-    node_every: int = typer.Option(1, "--node-every", help="One pose node per this many spins."),
+    node_every: int = typer.Option(None, "--node-every", help="One pose node per this many spins (default: the config's, 1)."),
     no_loops: bool = typer.Option(False, "--no-loops", help="GNSS + odometry only."),
+    config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
     """Build the self-consistent factor graph of every drive (GNSS + odometry + loop closures)."""
     import dataclasses
 
+    from geoalign import api
+    from geoalign.configs import read_config_file
 
-    from geoalign.graph.config import GraphConfig
-    from geoalign.graph.stage import STAGE, run_graph_stage
-    from geoalign.io.store import DatasetStore
-
-    store = DatasetStore.open(dataset)
-    cfg = GraphConfig(node_every=node_every)
+    cfg = read_config_file(config).graph
+    if node_every is not None:
+        cfg = dataclasses.replace(cfg, node_every=node_every)
     if no_loops:
         cfg = dataclasses.replace(cfg, loops=dataclasses.replace(cfg.loops, enabled=False))
-    _run_stage("self-consistent graph", store.stage_dir(*STAGE), lambda p: run_graph_stage(store, cfg, p, force=force))
+    _run_stage("self-consistent graph", lambda p: api.build_graph(store=dataset, config=cfg, progress=p, force=force))
 
 
 @app.command()
@@ -122,34 +125,25 @@ def align(
     dataset: Path = typer.Argument(..., help="Dataset store with a self-consistent graph."),
     method: str = typer.Option("vehicle-to-map", "--method", help="vehicle-to-map | map-to-vehicle."),
     force: bool = typer.Option(False, "--force", help="Recompute even if current."),
-    every: int = typer.Option(10, "--every", help="vehicle-to-map: register every n-th graph node against the DSM."),
-    unaries: str = typer.Option("field", "--unaries",
+    every: int = typer.Option(None, "--every", help="vehicle-to-map: register every n-th graph node against the DSM (default 10)."),
+    unaries: str = typer.Option(None, "--unaries",
                                 help="vehicle-to-map: field (measurements of the map's correction field where the "
-                                     "features are) | pose (the reference's pose prior at the node)."),
-    tile: float = typer.Option(32.0, "--tile", help="map-to-vehicle: tile size in metres."),
+                                     "features are; default) | pose (the reference's pose prior at the node)."),
+    tile: float = typer.Option(None, "--tile", help="map-to-vehicle: tile size in metres (default 32)."),
+    config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
     """Align the vehicle data and the aerial map."""
-    from geoalign.graph.config import GraphConfig
-    from geoalign.io.store import DatasetStore
+    import dataclasses
 
-    store = DatasetStore.open(dataset)
-    if method == "vehicle-to-map":
-        from geoalign.align.vehicle_to_map import VehicleToMapConfig
-        from geoalign.align.vehicle_to_map_stage import STAGE, run_vehicle_to_map_stage
+    from geoalign import api
+    from geoalign.configs import read_config_file
 
-        cfg = VehicleToMapConfig(every=every, unaries=unaries)
-        _run_stage("vehicle-to-map (map-consistent graph)", store.stage_dir(*STAGE),
-                   lambda p: run_vehicle_to_map_stage(store, GraphConfig(), cfg, p, force=force))
-    elif method == "map-to-vehicle":
-        from geoalign.align.map_to_vehicle import MapToVehicleConfig
-        from geoalign.align.map_to_vehicle_stage import STAGE as M2V
-        from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
-
-        m2v = MapToVehicleConfig(tile_m=tile)
-        _run_stage("map-to-vehicle (warped aerial map)", store.stage_dir(*M2V),
-                   lambda p: run_map_to_vehicle_stage(store, m2v, p, force=force))
-    else:
-        raise GeoalignError(f"unknown method {method!r}; use vehicle-to-map or map-to-vehicle")
+    configs = read_config_file(config)
+    stage_cfg = configs.for_method(method)
+    given = {"vehicle-to-map": {"every": every, "unaries": unaries}, "map-to-vehicle": {"tile_m": tile}}[method]
+    stage_cfg = dataclasses.replace(stage_cfg, **{k: v for k, v in given.items() if v is not None})
+    _run_stage(f"{method} alignment", lambda p: api.align(store=dataset, method=method, graph_config=configs.graph,
+                                                          config=stage_cfg, progress=p, force=force))
 
 
 @app.command()
@@ -164,14 +158,18 @@ def train(
     device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda if available)."),
     force: bool = typer.Option(False, "--force", help="Retrain even if a finished model exists."),
     yaw: str = typer.Option(None, "--yaw", help="Yaw candidates by 'rotated' templates or the 'polar' representation (default from the preset)."),
+    config: Path = typer.Option(None, "--config", help=CONFIG_HELP + " Its localizer section overrides the preset."),
 ) -> None:
     """Train the learned localizer on a label source and aerial modality (resumes if interrupted)."""
-    from geoalign.localize.commands import train_command
+    from geoalign import api
+    from geoalign.configs import read_config_file
     from geoalign.progress import RichProgress
 
+    cfg = api.localizer_config(preset=preset, overrides=read_config_file(config).localizer, steps=steps, yaw=yaw)
     progress = RichProgress()
     with progress.running():
-        result = train_command(dataset, labels, modality, out, steps, preset, None, device, force, progress, yaw)
+        result = api.train_localizer(store=dataset, labels=labels, modality=modality, out=out, config=cfg,
+                                     device=device, force=force, progress=progress)
     typer.echo(f"wrote {result.model_path} ({result.steps} steps, {result.seconds:.0f} s)")
 
 
@@ -182,18 +180,18 @@ def evaluate(
     model: str = typer.Option(..., "--model", help="A model folder, or 'baseline' (NCC, no learning)."),
     labels: str = typer.Option("vehicle-to-map", "--labels", help="Label source of the priors (as for train)."),
     modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
-    preset: str = typer.Option("demo", "--preset"),
+    preset: str = typer.Option("demo", "--preset", help="The baseline's sample geometry: localizer preset tiny | demo | city."),
     max_samples: int = typer.Option(None, "--max-samples"),
 ) -> None:
     """RMS / P50 / P99 lateral, longitudinal, yaw error on the held-out region, vs map-frame truth."""
-    from geoalign.localize.commands import evaluate_command
+    from geoalign import api
+    from geoalign.evaluate.metrics import markdown_table
     from geoalign.progress import RichProgress
 
     progress = RichProgress()
     with progress.running():
-        result = evaluate_command(dataset, model, labels, modality, None, None, preset, max_samples, 0, None, progress)
-    from geoalign.evaluate.metrics import markdown_table
-
+        result = api.evaluate_localizer(store=dataset, model=model, labels=labels, modality=modality, preset=preset,
+                                        max_samples=max_samples, progress=progress)
     typer.echo(markdown_table({str(model): result.metrics}))
 
 
@@ -205,34 +203,42 @@ def localize(
     run: str = typer.Option(..., "--run"),
     spin: int = typer.Option(..., "--spin"),
     labels: str = typer.Option("vehicle-to-map", "--labels"),
+    modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
     offset: tuple[float, float, float] = typer.Option((0.5, -0.4, 1.5), "--offset", help="Prior offset: m, m, deg."),
     figure: Path = typer.Option(None, "--figure", help="Write the Fig. 5-style picture here."),
 ) -> None:
     """Localize one spin window from a perturbed prior: x, y, theta and their sigmas."""
-    from geoalign.localize.commands import localize_command
+    from geoalign import api
 
-    est, prior, pose, _ = localize_command(dataset, model, run, spin, labels, None, offset, figure)
+    shot = api.localize_spin(store=dataset, model=model, run=run, spin=spin, labels=labels, modality=modality,
+                             offset=offset, figure=figure)
+    est = shot.estimate
     typer.echo(f"estimate in the prior frame: x {est[0]:+.3f} m, y {est[1]:+.3f} m, theta {np.degrees(est[2]):+.3f} deg "
                f"(sigma {est[3]:.3f} m, {est[4]:.3f} m, {np.degrees(est[5]):.3f} deg)")
     if figure is not None:
         typer.echo(f"wrote {figure}")
 
 
-def _run_stage(title: str, out: Path, run: Callable) -> None:
-    """Run ``run(progress)`` under a progress bar, then print its report and where it went."""
+def _run_stage(title: str, run: Callable) -> None:
+    """Run ``run(progress)`` (a stage: returns its ``StageOutcome``) under a progress bar, then print
+    its report and where it went."""
     from rich.console import Console
 
     from geoalign.progress import RichProgress
 
     progress = RichProgress()
     with progress.running():
-        report = run(progress)
+        outcome = run(progress)
+    report, out = outcome.report, outcome.out
     console = Console()
+    if outcome.reused:
+        console.print(f"[yellow]current:[/] {out} was made from the same inputs; its report (use --force to recompute):")
     console.print(_report_table(title, report))
     for key, rows in report.items():
         if isinstance(rows, list) and rows and isinstance(rows[0], dict):
             console.print(_rows_table(key.replace("_", " "), rows))
-    console.print(f"[green]wrote[/] {out}")
+    if not outcome.reused:
+        console.print(f"[green]wrote[/] {out}")
 
 
 def _cell(v) -> str:
@@ -273,13 +279,16 @@ def benchmark(
     steps: int = typer.Option(None, "--steps", help="Training steps per model (default: the localizer preset's)."),
     max_samples: int = typer.Option(None, "--max-samples", help="Held-out samples per evaluation (default: all)."),
     jobs: int = typer.Option(None, "--jobs", help="Models trained side by side (default: 2 on >= 2 CPUs without a GPU)."),
+    config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
     """The ablation: {none, map-to-vehicle, vehicle-to-map} x {rgb, dsm, rgb+dsm}, resumable."""
-    from geoalign.evaluate.benchmark import BenchmarkPlan, default_jobs, default_localizer
+    from geoalign.configs import read_config_file
+    from geoalign.evaluate.benchmark_plan import BenchmarkPlan, default_jobs, default_localizer
 
+    configs = read_config_file(config)
     plan = BenchmarkPlan(preset, localizer or default_localizer(preset), _names(methods), _names(modalities), steps,
-                         max_samples, jobs=jobs or default_jobs())
-    _print_benchmark(_run_benchmark(out, plan))
+                         max_samples, jobs=jobs or default_jobs(), localizer_overrides=configs.localizer)
+    _print_benchmark(_run_benchmark(out, plan, configs))
 
 
 @app.command()
@@ -290,13 +299,14 @@ def demo(
 ) -> None:
     """The README demo: simulate the world (reused if present), build the self-consistent graph, align
     both ways, train a no-alignment and a vehicle-to-map DSM + imagery localizer, evaluate them."""
-    from geoalign.evaluate.benchmark import BenchmarkPlan, default_jobs, default_localizer
+    from geoalign.configs import StageConfigs
+    from geoalign.evaluate.benchmark_plan import BenchmarkPlan, default_jobs, default_localizer
     from geoalign.io.store import DatasetStore
     from geoalign.show import draw_dataset
 
     plan = BenchmarkPlan(preset, default_localizer(preset), ("none", "vehicle-to-map"), ("rgb+dsm",), baseline=True,
                          jobs=default_jobs())
-    result = _run_benchmark(out, plan, also_align=("map-to-vehicle",))
+    result = _run_benchmark(out, plan, StageConfigs(), also_align=("map-to-vehicle",))
     draw_dataset(DatasetStore.open(result.out / "world"), result.out / "world.png")
     _print_benchmark(result)
 
@@ -305,13 +315,13 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
 
 
-def _run_benchmark(out: Path, plan, also_align: tuple[str, ...] = ()):
+def _run_benchmark(out: Path, plan, configs, also_align: tuple[str, ...] = ()):
     from geoalign.evaluate.benchmark import run_benchmark
     from geoalign.progress import RichProgress
 
     progress = RichProgress()
     with progress.running():
-        return run_benchmark(out, plan, progress, also_align=also_align)
+        return run_benchmark(out, plan, configs=configs, progress=progress, also_align=also_align)
 
 
 def _print_benchmark(result) -> None:

@@ -150,23 +150,28 @@ class SimConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
 
-def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
-    """Build a (nested) frozen dataclass from a dict, rejecting unknown keys."""
+def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "", base: T | None = None) -> T:
+    """Build a (nested) frozen dataclass from a dict over ``base`` (default: the class defaults),
+    rejecting unknown keys. A nested section starts from ``base``'s value of it, so a field whose
+    default differs from its class's defaults (e.g. a stage's own registration settings) keeps it."""
+    if data is not None and not isinstance(data, dict):
+        raise GeoalignError(f"{where or cls.__name__}: expected a mapping of keys, got {type(data).__name__}")
     data = dict(data or {})
+    base = base if base is not None else cls()
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise GeoalignError(f"unknown config key(s) {unknown} in {where or cls.__name__}")
     kwargs = {}
     for name, value in data.items():
-        default = getattr(cls(), name)
-        if dataclasses.is_dataclass(default):
-            kwargs[name] = from_dict(type(default), value, f"{where}.{name}".lstrip("."))
-        elif isinstance(default, tuple):
-            kwargs[name] = tuple(value)
+        default = getattr(base, name)
+        if dataclasses.is_dataclass(default) and not isinstance(default, type):
+            kwargs[name] = from_dict(type(default), value, f"{where}.{name}".lstrip("."), base=default)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         else:
             kwargs[name] = value
-    return cls(**kwargs)
+    return dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
 
 
 def to_dict(obj: Any) -> dict[str, Any]:
@@ -177,7 +182,7 @@ def to_dict(obj: Any) -> dict[str, Any]:
             return [plain(x) for x in v]
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
-        return v
+        return v.item() if hasattr(v, "item") and hasattr(v, "dtype") else v  # numpy scalars: Python numbers
 
     return plain(dataclasses.asdict(obj))
 

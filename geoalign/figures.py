@@ -17,3 +17,13 @@ def save_png(fig, path: Path, dpi: int = 90) -> Path:
         fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
     return path
+
+
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (imported late: matplotlib is slow to load)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -5,17 +5,20 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
 
-import geoalign.evaluate.benchmark as bench
-import geoalign.localize.commands as commands
+import geoalign.api as api
+import geoalign.evaluate.benchmark_plan as plan_module
 from geoalign.errors import GeoalignError
-from geoalign.evaluate.benchmark import BenchmarkPlan, run_benchmark
+from geoalign.evaluate.benchmark import run_benchmark
+from geoalign.evaluate.benchmark_plan import METHODS, BenchmarkPlan
 
-PLAN = BenchmarkPlan(world="tiny", localizer="tiny", methods=("none",), modalities=("dsm", "rgb"), steps=2,
-                     max_eval_samples=8)
+# every label source, one modality: three models and the baseline
+PLAN = BenchmarkPlan(world="tiny", localizer="tiny", methods=METHODS, modalities=("dsm",), steps=2, max_eval_samples=8)
+MODELS = [("none", "dsm"), ("map-to-vehicle", "dsm"), ("vehicle-to-map", "dsm"), ("baseline", "dsm")]
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +30,18 @@ def finished(tiny_store, tmp_path_factory, copy_store):
 
 def test_tables_and_figures_are_written(finished):
     out, result = finished
-    assert [(m.method, m.modality) for m in result.models] == [("none", "dsm"), ("none", "rgb"), ("baseline", "dsm")]
+    assert [(m.method, m.modality) for m in result.models] == MODELS
     md = (out / "benchmark.md").read_text()
-    assert "| none | dsm |" in md and "NCC baseline" in md and "0.9-1.0" in md  # the reference beside ours
+    for method, _ in MODELS[:3]:
+        assert f"| {method} | dsm |" in md
+    assert "NCC baseline" in md and "0.9-1.0" in md and "0.27-0.30" in md  # the reference beside ours
     rows = list(csv.DictReader((out / "benchmark.csv").open()))
-    assert len(rows) == 3 and all(float(r["rms_lateral_m"]) >= 0 for r in rows)
-    assert result.alignment["none"]["rms_m"] > 0.2  # the no-alignment labels carry the GNSS-vs-map offset
+    assert [(r["labels"], r["modality"]) for r in rows] == MODELS and all(float(r["rms_lateral_m"]) >= 0 for r in rows)
+    # the label error of each source against the truth: alignment removes most of the GNSS-vs-map offset
+    assert set(result.alignment) == {"none", "map-to-vehicle", "vehicle-to-map"}
+    assert result.alignment["none"]["rms_m"] > 0.2
+    assert result.alignment["vehicle-to-map"]["rms_m"] < 0.25 * result.alignment["none"]["rms_m"]
+    assert result.alignment["map-to-vehicle"]["rms_m"] < 0.5 * result.alignment["none"]["rms_m"]
     errors = np.load(out / "results" / "none-dsm.npz")["errors"]
     assert errors.shape == (result.models[0].metrics["n"], 3)
     assert np.isclose(np.sqrt(np.mean(errors[:, 1] ** 2)), result.models[0].metrics["lateral"]["rms_m"])
@@ -42,25 +51,27 @@ def test_tables_and_figures_are_written(finished):
 
 def test_an_interrupted_benchmark_resumes_at_the_unfinished_model(finished, monkeypatch):
     out, _ = finished
-    (out / "results" / "none-rgb.json").unlink()  # as if interrupted while evaluating model 2
+    (out / "results" / "vehicle-to-map-dsm.json").unlink()  # as if interrupted while evaluating model 3
     calls = []
-    real = commands.evaluate_command
+    real = api.evaluate_localizer
 
-    def counting(dataset, model, *args, **kwargs):
-        calls.append(model)
-        return real(dataset, model, *args, **kwargs)
+    def counting(**kwargs):
+        calls.append(str(kwargs["model"]))
+        return real(**kwargs)
 
-    monkeypatch.setattr(commands, "evaluate_command", counting)
+    monkeypatch.setattr(api, "evaluate_localizer", counting)
     result = run_benchmark(out, PLAN)
-    assert [c.split("/")[-1] for c in calls] == ["none-rgb"]  # model 1 and the baseline were reused
-    assert len(result.models) == 3 and (out / "results" / "none-rgb.json").is_file()
+    assert [c.split("/")[-1] for c in calls] == ["vehicle-to-map-dsm"]  # the others and the baseline were reused
+    assert len(result.models) == 4 and (out / "results" / "vehicle-to-map-dsm.json").is_file()
 
 
 def test_models_side_by_side_give_the_same_results(finished, tmp_path, tiny_store, copy_store):
     out, serial = finished
-    copy_store(tiny_store, tmp_path / "world")
+    shutil.copytree(out / "world", tmp_path / "world", symlinks=True)  # with its graph and alignments: reused, not redone
     parallel = run_benchmark(tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False))
-    for a, b in zip(serial.models, parallel.models):
+    learned = [m for m in serial.models if m.method != "baseline"]
+    assert len(parallel.models) == len(learned) == 3
+    for a, b in zip(learned, parallel.models, strict=True):
         assert (a.method, a.modality) == (b.method, b.modality)
         # seeded training and evaluation: the same numbers in a worker (to float rounding)
         assert _flat(a.metrics).keys() == _flat(b.metrics).keys()
@@ -82,4 +93,4 @@ def test_a_bad_plan_is_refused():
         BenchmarkPlan(modalities=())
     with pytest.raises(GeoalignError, match="jobs"):
         BenchmarkPlan(jobs=0)
-    assert bench.default_localizer("tiny") == "tiny"
+    assert plan_module.default_localizer("tiny") == "tiny"

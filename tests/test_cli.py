@@ -92,10 +92,12 @@ def test_info_and_show_on_tiny(tmp_path, tiny_store):
 def test_train_evaluate_localize_from_the_command_line(tmp_path, tiny_store, copy_store):
     store = copy_store(tiny_store, tmp_path / "copy")
     model = tmp_path / "model"
+    config = tmp_path / "stages.yaml"
+    config.write_text("localizer:\n  steps: 3\n")  # over the tiny preset's 20
     result = runner.invoke(app, ["train", str(store.root), "--labels", "truth", "--modality", "dsm", "--preset", "tiny",
-                                 "--steps", "3", "--out", str(model)])
+                                 "--config", str(config), "--out", str(model)])
     assert result.exit_code == 0, result.output
-    assert (model / "model.pt").is_file()
+    assert (model / "model.pt").is_file() and "(3 steps" in result.output
     result = runner.invoke(app, ["evaluate", str(store.root), "--model", str(model), "--labels", "truth",
                                  "--preset", "tiny", "--max-samples", "6"])
     assert result.exit_code == 0, result.output
@@ -116,3 +118,18 @@ def test_bad_benchmark_and_align_arguments(tmp_path, tiny_store):
     line = _one_error_line(runner.invoke(app, ["align", str(tiny_store.root), "--method", "sideways"]))
     assert "unknown method 'sideways'" in line
     assert not (tmp_path / "b").exists()
+
+
+def test_a_bad_config_file_is_one_error_line(tmp_path, tiny_store):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("graph:\n  node_evry: 2\n")
+    line = _one_error_line(runner.invoke(app, ["graph", str(tiny_store.root), "--config", str(bad)]))
+    assert "node_evry" in line and "bad.yaml" in line
+    bad.write_text("grahp: {}\n")
+    line = _one_error_line(runner.invoke(app, ["align", str(tiny_store.root), "--config", str(bad)]))
+    assert "unknown section" in line and "grahp" in line
+    bad.write_text("graph: [1, 2\n")
+    line = _one_error_line(runner.invoke(app, ["graph", str(tiny_store.root), "--config", str(bad)]))
+    assert "invalid YAML at line" in line
+    line = _one_error_line(runner.invoke(app, ["graph", str(tiny_store.root), "--config", str(tmp_path / "none.yaml")]))
+    assert "config file not found" in line

@@ -11,7 +11,9 @@ from geoalign.errors import GeoalignError
 from geoalign.graph.build import build_self_consistent_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.export import kitti_text, tum_text
-from geoalign.graph.stage import graph_report, read_graph_poses, run_graph_stage
+from geoalign.evaluate.truth import truth_judge
+from geoalign.evaluate.truth.graph import graph_truth_report
+from geoalign.graph.stage import graph_report, read_trajectories, run_graph_stage
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table, write_table
 from geoalign.progress import NullProgress
@@ -19,10 +21,15 @@ from geoalign.progress import NullProgress
 CFG = GraphConfig(node_every=2)
 
 
+def report_with_truth(store, result) -> dict:
+    """The stage's report and the truth evaluation's, as the stage writes them for a simulated store."""
+    return {**graph_report(result), **graph_truth_report(store, [r.t for r in result.runs], result.T)}
+
+
 @pytest.fixture(scope="module")
 def clean(tiny_store):
     result = build_self_consistent_graph(tiny_store, CFG)
-    return result, graph_report(tiny_store, result)
+    return result, report_with_truth(tiny_store, result)
 
 
 def test_graph_is_consistent_and_as_accurate_as_gnss_allows(clean):
@@ -40,7 +47,7 @@ def test_graph_is_consistent_and_as_accurate_as_gnss_allows(clean):
 def test_loops_are_what_makes_the_passes_agree(tiny_store, clean):
     _, with_loops = clean
     cfg = dataclasses.replace(CFG, loops=dataclasses.replace(CFG.loops, enabled=False))
-    without = graph_report(tiny_store, build_self_consistent_graph(tiny_store, cfg))
+    without = report_with_truth(tiny_store, build_self_consistent_graph(tiny_store, cfg))
     assert without["consistency_rms_m"] > 3 * with_loops["consistency_rms_m"]
 
 
@@ -50,7 +57,7 @@ def test_false_loops_and_a_gnss_outage_do_not_wreck_the_graph(tiny_store, clean)
     cfg = dataclasses.replace(CFG, gnss_outage=(run, 10.0, 30.0),
                               loops=dataclasses.replace(CFG.loops, inject_false_fraction=0.10))
     result2 = build_self_consistent_graph(tiny_store, cfg)
-    report = graph_report(tiny_store, result2)
+    report = report_with_truth(tiny_store, result2)
     injected = [i for i, lc in enumerate(result2.loops) if lc.injected]
     assert injected and set(injected) <= set(result2.pruned)  # every false loop was found and dropped
     assert report["consistency_rms_m"] <= 2 * clean_report["consistency_rms_m"] + 0.005
@@ -66,22 +73,32 @@ def test_false_loops_and_a_gnss_outage_do_not_wreck_the_graph(tiny_store, clean)
 def test_stage_writes_poses_loops_reports_and_trajectories(tiny_store, tmp_path, monkeypatch, copy_store):
     store = copy_store(tiny_store, tmp_path / "copy")
     cfg = dataclasses.replace(CFG, node_every=4)
-    report = run_graph_stage(store, cfg, NullProgress())
-    out = store.stage_dir("graphs", "self_consistent")
-    for name in ("poses.parquet", "loop_closures.parquet", "report.json", "meta.json", "graph.png"):
+    outcome = run_graph_stage(store, cfg, NullProgress(), judge=truth_judge("graph", store))
+    report, out = outcome.report, outcome.out
+    assert not outcome.reused and out == store.stage_dir("graphs", "self_consistent")
+    for name in ("poses.parquet", "loop_closures.parquet", "report.json", "meta.json", "config.yaml", "graph.png",
+                 "graph_truth.png"):
         assert (out / name).is_file(), name
     for key in ("consistency_rms_m", "consistency_rms_deg", "abs_error_rms_m", "abs_error_map_rms_m", "nodes",
                 "loop_closures_accepted", "loop_closures_rejected"):
         assert key in report
-    poses = read_graph_poses(store)
-    assert sum(len(p["t"]) for p in poses.values()) == report["nodes"]
-    tum = np.loadtxt(out / "tum" / f"{store.run_names[0]}.txt")
-    np.testing.assert_allclose(tum[:, 1:4], poses[store.run_names[0]]["T"][:, :3, 3], atol=1e-5)
+    poses = read_trajectories(store)
+    assert sum(len(p) for p in poses) == report["nodes"]
+    run = store.run_names[0]
+    tum = np.loadtxt(out / "tum" / f"{run}.txt")
+    np.testing.assert_allclose(tum[:, 1:4], poses[run].T[:, :3, 3], atol=1e-5)
+    # the truth at the same times beside it, for evo: its horizontal RMS is the report's, pooled over runs
+    errors = []
+    for r in store.run_names:
+        est, true = np.loadtxt(out / "tum" / f"{r}.txt"), np.loadtxt(out / "tum" / "truth_world" / f"{r}.txt")
+        np.testing.assert_allclose(est[:, 0], true[:, 0])
+        errors.append(np.linalg.norm(est[:, 1:3] - true[:, 1:3], axis=1))
+    assert np.sqrt(np.mean(np.concatenate(errors) ** 2)) == pytest.approx(report["abs_error_rms_m"], abs=2e-6)
     kitti = np.loadtxt(out / "kitti" / f"{store.run_names[0]}.txt")
     assert kitti.shape == (len(tum), 12)
     # a second run with the same inputs does nothing
     mtime = (out / "poses.parquet").stat().st_mtime_ns
-    run_graph_stage(store, cfg, NullProgress())
+    assert run_graph_stage(store, cfg, NullProgress()).reused
     assert (out / "poses.parquet").stat().st_mtime_ns == mtime
 
 
@@ -140,29 +157,67 @@ def test_odometry_scale_is_recovered_from_a_track():
     s = np.linspace(0, 800, 400)
     track = np.column_stack([s, 40 * np.sin(s / 90.0), np.zeros_like(s)])  # a wiggly 800 m drive
     c, si = np.cos(0.7), np.sin(0.7)
-    odo = (track @ np.array([[c, si, 0], [-si, c, 0], [0, 0, 1]])) / 1.006 + [5.0, -3.0, 0.0]
-    gnss = track + rng.normal(0, 0.3, track.shape)
+    odo_shrink = 1.006  # the odometry measures every distance 1/1.006 of the true one ...
+    odo = (track @ np.array([[c, si, 0], [-si, c, 0], [0, 0, 1]])) / odo_shrink + [5.0, -3.0, 0.0]
+    gnss_sigma = 0.3
+    gnss = track + rng.normal(0, gnss_sigma, track.shape)
     scale = odometry_scale(odo, gnss)
-    assert scale == pytest.approx(1.006, abs=3e-4)
+    # ... so the factor that maps it onto GNSS is odo_shrink. The fit's noise is about
+    # gnss_sigma / sqrt(sum |xy - mean|^2) = 0.3 m / (~230 m spread * sqrt(400)) ~ 7e-5: 3e-4 is ~4 sigma
+    assert scale == pytest.approx(odo_shrink, abs=3e-4)
     odo[:, :2] *= scale
     T = rigid_2d_fit(odo, gnss)
     placed = odo @ T[:3, :3].T + T[:3, 3]
     assert np.sqrt(np.mean(np.sum((placed[:, :2] - track[:, :2]) ** 2, axis=1))) < 0.1
 
 
-def test_each_runs_odometry_scale_is_fitted_to_the_truth(tiny_store, clean):
-    """The refined scales against the scale each run's odometry truly has (its increments against
-    the true poses'). Loops tie the runs' scales to each other tightly; GNSS alone sets their
-    common scale (bias ~0.5 m over a 0.5 km run: ~0.1 %)."""
-    from geoalign.graph.nodes import fitted_scale, run_nodes
-    from geoalign.sim.truth import SimTruth
+@pytest.fixture(scope="module")
+def drawn_odometry_scales(tiny_store, tmp_path_factory) -> dict[str, float]:
+    """The per-run scale factor 1 + N(0, scale_error_sigma) the simulator drew for each run of the
+    tiny world (simulate_odometry's first draw from the runs' shared RNG). truth/ does not store it,
+    and the draw comes after each earlier run's GNSS and LiDAR draws from that RNG, so the tiny world
+    is simulated again (same preset, same seed: the same draws, ~10 s) with simulate_odometry
+    wrapped to record what it drew. The replay must have written the very odometry tiny_store holds."""
+    import geoalign.sim.world as world
+    from geoalign.config import load_sim_preset
 
+    cfg = load_sim_preset("tiny")
+    assert cfg.seed == tiny_store.meta.provenance["seed"]
+    drawn = []
+    simulate_odometry = world.simulate_odometry
+
+    def recording(*args, **kwargs):
+        odo = simulate_odometry(*args, **kwargs)
+        drawn.append(odo.scale)
+        return odo
+
+    replay = tmp_path_factory.mktemp("replay") / "world"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(world, "simulate_odometry", recording)
+        world.simulate(cfg, replay)
+    again = DatasetStore.open(replay)
+    assert again.run_names == tiny_store.run_names and len(drawn) == len(tiny_store.run_names)
+    for run in tiny_store.run_names:
+        np.testing.assert_array_equal(again.read_odometry(run).T_odom_vehicle,
+                                      tiny_store.read_odometry(run).T_odom_vehicle)
+    return dict(zip(tiny_store.run_names, drawn))
+
+
+def test_each_runs_odometry_scale_is_fitted_to_the_truth(clean, drawn_odometry_scales):
+    """The refined scales against the scale the simulator drew for each run. The simulator
+    multiplies every true increment by its draw s (odometry = s * truth), and the graph's scale
+    multiplies the odometry to fit the world, so it should be 1 / s.
+
+    Tolerances: GNSS alone sets the runs' common scale. Its bias (stationary sigma 0.5 m per axis,
+    300 s time constant) drifts by 0.5 * sqrt(2 * (1 - exp(-60 / 300))) ~ 0.3 m per axis over a
+    ~60 s run, i.e. 0.3 m / ~0.5 km ~ 0.06 % per axis, ~0.1 % in the plane (what the tiny world
+    shows: 0.13 % and 0.10 %); 0.002 allows that with margin while the draws (sigma 0.5 %) are far
+    wider. The odometry's random walk (0.002 m/sqrt(m)) moves the best-fitting scale away from the
+    drawn one by only ~0.002 / sqrt(500 m) ~ 1e-4. Loops tie the runs' scales to each other, which
+    cancels most of the common GNSS part: their ratio is held to 0.0005 (the tiny world: ~0.0003),
+    less than the drawn ratio's distance from 1, so a graph that fitted no scale fails."""
     result, _ = clean
-    truth = SimTruth.of(tiny_store)
-    true = []
-    for run in result.runs:
-        raw = run_nodes(tiny_store, run.run, CFG)
-        true.append(fitted_scale(raw.T_odom, truth.world_poses_at(run.run, raw.t)))
+    true = [1.0 / drawn_odometry_scales[run.run] for run in result.runs]
     fitted = [run.scale for run in result.runs]
     assert len(fitted) >= 2 and all(abs(f - t) < 0.002 for f, t in zip(fitted, true))
     relative_true, relative_fitted = true[0] / true[1], fitted[0] / fitted[1]

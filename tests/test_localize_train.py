@@ -15,13 +15,10 @@ from geoalign.io.tables import poses_to_columns, write_table
 from geoalign.localize import se2
 from geoalign.localize.baseline import NCCBaseline
 from geoalign.localize.config import localizer_preset
-from geoalign.localize.evaluate import evaluate
+from geoalign.evaluate.localizer import evaluate
+from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
 from geoalign.localize.infer import load_localizer, localization_figure
-from geoalign.localize.labels import (
-    labels_from_poses_parquet,
-    truth_labels,
-    world_truth_labels,
-)
+from geoalign.localize.labels import labels_from_poses_parquet
 from geoalign.localize.matching import localization_loss
 from geoalign.localize.model import Localizer
 from geoalign.localize.samples import (
@@ -150,9 +147,10 @@ def test_empty_spins_are_a_clear_error(tiny_store, labels, cfg, monkeypatch) -> 
 
 
 def test_commands_write_reports_and_reject_bad_names(tiny_store, tmp_path) -> None:
-    from geoalign.localize.commands import evaluate_command, resolve_labels
+    from geoalign.api import evaluate_localizer, resolve_labels
 
-    res = evaluate_command(tiny_store.root, "baseline", preset="tiny", max_samples=4, out=tmp_path, name="ncc")
+    res = evaluate_localizer(store=tiny_store.root, model="baseline", modality="dsm", preset="tiny", max_samples=4,
+                             out=tmp_path, name="ncc")
     assert (tmp_path / "ncc.json").is_file() and "| ncc |" in (tmp_path / "ncc.md").read_text()
     assert res.metrics["n"] == 4
     with pytest.raises(GeoalignError, match="unknown labels"):
@@ -160,15 +158,34 @@ def test_commands_write_reports_and_reject_bad_names(tiny_store, tmp_path) -> No
     with pytest.raises(GeoalignError, match="modality"):
         resolve_labels(tiny_store, "truth", "lidar")
     with pytest.raises(GeoalignError, match="no trained model"):
-        evaluate_command(tiny_store.root, str(tmp_path / "missing"), preset="tiny")
+        evaluate_localizer(store=tiny_store.root, model=tmp_path / "missing", preset="tiny")
+    with pytest.raises(GeoalignError, match="baseline needs a modality"):
+        evaluate_localizer(store=tiny_store, model="baseline", preset="tiny")
 
 
 def test_a_checkpoint_from_before_a_new_config_field_still_resumes() -> None:
-    from geoalign.localize.train import _compatible
+    from geoalign.localize.train import checkpoint_compatible
 
     cfg = localizer_preset("tiny")
     old = {k: v for k, v in cfg.to_dict().items() if k not in ("yaw_representation", "polar_min_radius_m")}
     ck = {"config": old, "modality": "dsm", "labels": "abc"}
-    assert _compatible(ck, cfg, "dsm", "abc")  # a field it lacks means that field's default
-    assert not _compatible(ck, dataclasses.replace(cfg, yaw_representation="polar"), "dsm", "abc")
-    assert not _compatible(ck, cfg, "rgb", "abc") and not _compatible(ck, cfg, "dsm", "other")
+    assert checkpoint_compatible(ck, cfg, "dsm", "abc")  # a field it lacks means that field's default
+    assert not checkpoint_compatible(ck, dataclasses.replace(cfg, yaw_representation="polar"), "dsm", "abc")
+    assert not checkpoint_compatible(ck, cfg, "rgb", "abc") and not checkpoint_compatible(ck, cfg, "dsm", "other")
+
+
+def test_a_trained_tiny_model_beats_its_prior(tiny_store, tmp_path) -> None:
+    """The end-to-end answer: trained on the truth labels, the model moves held-out priors
+    (uniform within ±1 m / ±3°) closer to the truth than they started, in position and in yaw."""
+    from geoalign.evaluate.metrics import vehicle_frame_errors
+
+    cfg = localizer_preset("tiny", steps=600, val_every=600, checkpoint_every=600)
+    labels = truth_labels(tiny_store, "dsm")
+    trained = train(tiny_store, labels, "dsm", cfg, tmp_path / "model")
+    res = evaluate(tiny_store, load_localizer(trained.model_path.parent), labels, "dsm", cfg, max_samples=40)
+    prior = vehicle_frame_errors(res.truth, res.prior)
+    prior_rms = float(np.sqrt(np.mean(prior[:, 0] ** 2 + prior[:, 1] ** 2)))
+    assert prior_rms == pytest.approx(res.info["prior_error"]["rms_m"])
+    # measured 0.62 m against the prior's 0.83 m, 1.48 deg against 1.74 deg (600 steps, 40 samples)
+    assert res.metrics["horizontal"]["rms_m"] < 0.85 * prior_rms
+    assert res.metrics["yaw"]["rms_deg"] < np.degrees(np.sqrt(np.mean(prior[:, 2] ** 2)))

@@ -25,7 +25,8 @@ from geoalign.align.warp import warp_raster
 from geoalign.errors import GeoalignError
 from geoalign.graph.config import GraphConfig
 from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
-from geoalign.graph.stage import run_graph_stage
+from geoalign.evaluate.truth import truth_judge
+from geoalign.graph.stage import read_trajectories, run_graph_stage
 from geoalign.io.raster import Raster, read_raster
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
@@ -111,7 +112,7 @@ def test_tiles_without_data_are_filled_from_their_neighbours():
 def staged(tiny_store, tmp_path_factory, copy_store):
     store = copy_store(tiny_store, tmp_path_factory.mktemp("m2v") / "world")
     run_graph_stage(store, GraphConfig(node_every=2), NullProgress())
-    return store, run_map_to_vehicle_stage(store, CFG, NullProgress())
+    return store, run_map_to_vehicle_stage(store, CFG, NullProgress(), judge=truth_judge("map-to-vehicle", store)).report
 
 
 def test_the_warped_map_agrees_with_the_vehicle_frame(staged):
@@ -151,12 +152,15 @@ def test_outputs_are_warped_consistently(staged):
     assert rgb.data.dtype == np.uint8 and rgb.shape == store.read_rgb().shape
     tiles = read_table(out / "tiles.parquet")
     assert set(tiles["status"]) <= {"accepted", "rejected", "no data"}
-    assert np.isfinite(np.asarray(tiles["residual_rms_m"], dtype=float)).sum() >= 10
-    for name in ("dsm.laz", "warp_field.tif", "correction_field.png", "overlay.png", "meta.json"):
+    residuals = read_table(out / "tile_residuals.parquet")  # the truth evaluation's, beside the tiles
+    assert len(residuals["tile"]) == len(tiles["tile"])
+    assert np.isfinite(np.asarray(residuals["residual_rms_m"], dtype=float)).sum() >= 10
+    for name in ("dsm.laz", "warp_field.tif", "correction_field.png", "overlay.png", "truth_field.png", "meta.json",
+                 "config.yaml"):
         assert (out / name).is_file(), name
     # the same inputs again: nothing recomputed
     mtime = (out / "meta.json").stat().st_mtime_ns
-    run_map_to_vehicle_stage(store, CFG, NullProgress())
+    assert run_map_to_vehicle_stage(store, CFG, NullProgress()).reused
     assert (out / "meta.json").stat().st_mtime_ns == mtime
 
 
@@ -194,15 +198,14 @@ def test_an_empty_vehicle_map_is_a_clear_error(tiny_store):
 
 
 def test_bad_config_is_refused():
-    with pytest.raises(GeoalignError):
+    with pytest.raises(GeoalignError, match="invalid MapToVehicleConfig: sizes must be positive"):
         MapToVehicleConfig(tile_m=0)
-    with pytest.raises(GeoalignError):
+    with pytest.raises(GeoalignError, match="map-to-vehicle sigmas must be positive"):
         MapToVehicleConfig(smoothness_sigma_m=-1)
 
 
 def test_map_to_vehicle_labels_pair_the_graph_poses_with_the_warped_rasters(staged):
-    from geoalign.graph.stage import read_graph_poses
-    from geoalign.localize.commands import resolve_labels
+    from geoalign.api import resolve_labels
 
     store, _ = staged
     source = resolve_labels(store, "map-to-vehicle", "rgb+dsm")
@@ -210,7 +213,7 @@ def test_map_to_vehicle_labels_pair_the_graph_poses_with_the_warped_rasters(stag
     assert np.array_equal(source.dsm.data, read_raster(out / "dsm.tif").data, equal_nan=True)
     assert source.rgb is not None and source.truth_frame == "self-consistent"
     run = store.run_names[0]
-    assert np.allclose(source.run(run).T_map_vehicle, read_graph_poses(store)[run]["T"])
+    assert np.allclose(source.run(run).T_map_vehicle, read_trajectories(store)[run].T)
 
 
 def test_missing_graph_is_a_clear_error(tiny_store, tmp_path, copy_store):

@@ -299,7 +299,7 @@ def test_calibrate_covariance_scale_recovers_the_factor():
     e = np.einsum("kij,kj->ki", L, rng.normal(size=(K, 6)))
     assert calibrate_covariance_scale(e, covs) == pytest.approx(9.0, rel=0.08)
     assert calibrate_covariance_scale(e, covs, robust=False) == pytest.approx(9.0, rel=0.08)
-    with pytest.raises(GeoalignError):
+    with pytest.raises(GeoalignError, match=r"need errors \(K,6\) and covariances \(K,6,6\), got \(4000, 3\)"):
         calibrate_covariance_scale(e[:, :3], covs)
 
 

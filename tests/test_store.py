@@ -48,7 +48,6 @@ from geoalign.io import (
 )
 from geoalign.sim.mesh import MeshBuilder, SceneMesh, SurfaceClass
 
-REAL = Path("/work/shared/data/real")
 CRS = "EPSG:32632"
 ORIGIN = (691000.0, 5334000.0, 520.0)
 
@@ -64,7 +63,7 @@ def test_atomic_write_replaces_on_success_and_cleans_up_on_error(tmp_path):
     target = tmp_path / "sub" / "a.txt"
     atomic_write_text(target, "one")
     assert target.read_text() == "one"
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="^boom$"):
         with atomic_write(target) as tmp:
             assert tmp.parent == target.parent and ".partial-" in tmp.name
             tmp.write_text("two")
@@ -75,7 +74,7 @@ def test_atomic_write_replaces_on_success_and_cleans_up_on_error(tmp_path):
 
 def test_atomic_dir_leaves_nothing_on_exception(tmp_path):
     final = tmp_path / "store"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^simulated failure$"):
         with atomic_dir(final) as tmp:
             (tmp / "x").mkdir()
             (tmp / "x" / "f.bin").write_bytes(b"123")
@@ -205,8 +204,8 @@ def test_read_raster_errors(tmp_path):
         read_raster(tmp_path / "nocrs.tif")
 
 
-def test_read_real_ahn_dsm():
-    r = read_raster(REAL / "ahn_dsm_0p5m.tif")
+def test_read_real_ahn_dsm(real_data):
+    r = read_raster(real_data / "ahn_dsm_0p5m.tif")
     assert r.crs == "EPSG:7415"
     assert r.data.shape == (1, 840, 963)  # 840 rows (H), 963 columns (W)
     assert r.shape == (840, 963)
@@ -257,11 +256,11 @@ def test_laz_errors(tmp_path):
     assert not (tmp_path / "x.laz").exists()
 
 
-def test_read_real_ply():
-    xyz = read_ply_xyz(REAL / "small_gicp_source.ply")
+def test_read_real_ply(real_data):
+    xyz = read_ply_xyz(real_data / "small_gicp_source.ply")
     assert xyz.shape == (69792, 3) and xyz.dtype == np.float64
     assert np.isfinite(xyz).all() and np.ptp(xyz[:, 0]) > 10.0
-    props = read_ply(REAL / "small_gicp_source.ply")
+    props = read_ply(real_data / "small_gicp_source.ply")
     assert list(props) == ["x", "y", "z", "scalar_intensity"]
 
 
@@ -445,10 +444,10 @@ def _yaml_with(**changes) -> str:
 
 
 def test_meta_validation_messages():
-    with pytest.raises(GeoalignError) as e:
+    with pytest.raises(GeoalignError, match="missing key 'crs'") as e:
         DatasetMeta.from_yaml(_yaml_with(crs=None))
     assert str(e.value) == "dataset.yaml: missing key 'crs'"
-    with pytest.raises(GeoalignError) as e:
+    with pytest.raises(GeoalignError, match="schema version 0 is not supported") as e:
         DatasetMeta.from_yaml(_yaml_with(schema_version=0))
     assert str(e.value) == f"schema version 0 is not supported (this geoalign reads version {SCHEMA_VERSION})"
     with pytest.raises(GeoalignError, match="invalid crs 'EPSG:999999'"):
@@ -461,7 +460,7 @@ def test_meta_validation_messages():
         DatasetMeta.from_yaml(_yaml_with(T_vehicle_lidar=sheared.tolist()))
     with pytest.raises(GeoalignError, match="T_vehicle_lidar is not a rigid 4x4"):
         DatasetMeta.from_yaml(_yaml_with(T_vehicle_lidar=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]))
-    with pytest.raises(GeoalignError) as e:  # several problems, one error
+    with pytest.raises(GeoalignError, match="unknown key 'bogus'") as e:  # several problems, one error
         DatasetMeta.from_yaml(_yaml_with(crs=None, origin=[1, 2], bogus=1))
     assert str(e.value).splitlines() == [
         "dataset.yaml: unknown key 'bogus'",
@@ -582,8 +581,8 @@ def test_store_writes_are_deterministic(tmp_path):
             assert pa_.read_bytes() == pb.read_bytes(), rel
 
 
-def test_store_with_real_ahn_dsm(tmp_path):
-    real = read_raster(REAL / "ahn_dsm_0p5m.tif")
+def test_store_with_real_ahn_dsm(tmp_path, real_data):
+    real = read_raster(real_data / "ahn_dsm_0p5m.tif")
     x0, y0, _, _ = real.bounds()
     meta = dataclasses.replace(_meta(runs=(), aerial=("dsm",)), crs="EPSG:7415", origin=(x0, y0, 0.0))
     with atomic_dir(tmp_path / "real") as tmp:
@@ -642,7 +641,7 @@ def test_open_lists_every_missing_file(tmp_path):
     (tmp_path / "ds" / "runs" / "r1" / "odometry.parquet").unlink()
     (tmp_path / "ds" / "runs" / "r0" / "spins" / "points.bin").unlink()
     (tmp_path / "ds" / "aerial" / "rgb.tif").unlink()
-    with pytest.raises(GeoalignError) as e:
+    with pytest.raises(GeoalignError, match="^invalid dataset store .*missing") as e:
         DatasetStore.open(tmp_path / "ds")
     head, _, rest = str(e.value).partition(": ")
     assert head == f"invalid dataset store {tmp_path / 'ds'}" and "\n" not in str(e.value)
@@ -670,7 +669,7 @@ def test_open_corrupt_parquet_and_truncated_spins(tmp_path):
     (tmp_path / "ds" / "runs" / "r0" / "gnss.parquet").write_bytes(b"PAR1 definitely not parquet PAR1")
     pts = tmp_path / "ds" / "runs" / "r1" / "spins" / "points.bin"
     pts.write_bytes(pts.read_bytes()[:-18])
-    with pytest.raises(GeoalignError) as e:
+    with pytest.raises(GeoalignError, match="not a readable Parquet file") as e:
         DatasetStore.open(tmp_path / "ds")
     msg = str(e.value)
     assert "runs/r0/gnss.parquet: not a readable Parquet file" in msg
@@ -682,7 +681,7 @@ def test_open_wrong_columns_and_dsm_crs(tmp_path):
     write_table(tmp_path / "ds" / "runs" / "r0" / "gnss.parquet", {"t": np.zeros(2), "easting": np.zeros(2)})
     r = read_raster(tmp_path / "ds" / "aerial" / "dsm.tif")
     write_raster(tmp_path / "ds" / "aerial" / "dsm.tif", dataclasses.replace(r, crs="EPSG:32633"))
-    with pytest.raises(GeoalignError) as e:
+    with pytest.raises(GeoalignError, match=r"missing column\(s\) northing") as e:
         DatasetStore.open(tmp_path / "ds")
     msg = str(e.value)
     assert "runs/r0/gnss.parquet: missing column(s) northing, height, sigma_e, sigma_n, sigma_u" in msg

@@ -11,8 +11,10 @@ import geoalign.align.vehicle_to_map as v2m
 from geoalign.align.vehicle_to_map import VehicleToMapConfig
 from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
+from geoalign.evaluate.truth import truth_judge
+from geoalign.evaluate.truth.vehicle_to_map import near_flagged, v2m_truth_report
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.stage import read_graph_poses, run_graph_stage
+from geoalign.graph.stage import load_self_consistent, read_trajectories, run_graph_stage
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
 
@@ -24,7 +26,7 @@ CFG = VehicleToMapConfig(every=10)
 def aligned(tiny_store, tmp_path_factory, copy_store):
     store = copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
     run_graph_stage(store, GRAPH, NullProgress())
-    return store, run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress())
+    return store, run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress(), judge=truth_judge("vehicle-to-map", store)).report
 
 
 def test_map_consistent_poses_agree_with_the_map(aligned):
@@ -66,14 +68,15 @@ def test_a_submap_degenerate_at_the_short_range_is_registered_again_at_the_long_
 def test_outputs_and_sigmas(aligned):
     store, report = aligned
     out = store.stage_dir("aligned", "vehicle_to_map")
-    for name in ("poses.parquet", "nodes.parquet", "report.json", "meta.json", "overlay.png", "corrections_and_error.png"):
+    for name in ("poses.parquet", "nodes.parquet", "report.json", "meta.json", "config.yaml", "overlay.png",
+                 "corrections.png", "error_vs_truth.png"):
         assert (out / name).is_file(), name
-    mc = read_graph_poses(store, "vehicle_to_map", kind="aligned")
-    sc = read_graph_poses(store)
+    mc = read_trajectories(store, "vehicle-to-map")
+    sc = read_trajectories(store)
     for run in store.run_names:
-        assert len(mc[run]["t"]) == len(sc[run]["t"])
+        assert len(mc[run]) == len(sc[run])
         # the DSM unaries make the poses far more certain than GNSS alone
-        assert np.median(mc[run]["sigma"][:, 3:5]) < np.median(sc[run]["sigma"][:, 3:5])
+        assert np.median(mc[run].sigma[:, 3:5]) < np.median(sc[run].sigma[:, 3:5])
 
 
 def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
@@ -89,13 +92,13 @@ def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(v2m, "register_node", flaky)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt, match=r"^$"):  # flaky's bare Ctrl-C, passed through unwrapped
         run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True)
     # the finished stage from before is untouched, and 25 results were kept for resuming
     assert (store.stage_dir("aligned", "vehicle_to_map") / "poses.parquet").is_file()
     calls["n"] = 0
     monkeypatch.setattr(v2m, "register_node", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1])
-    resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True)
+    resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True).report
     total = resumed["registered"]
     assert calls["n"] == total - 25
     assert not (store.root / "aligned" / ".vehicle_to_map.work").exists()
@@ -108,8 +111,6 @@ def test_missing_graph_is_a_clear_error(tiny_store, tmp_path, copy_store):
 
 
 def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and_after():
-    from geoalign.align.vehicle_to_map_stage import near_flagged
-
     xyz = np.zeros((50, 3))
     xyz[:, 0] = np.arange(50) * 10.0  # a node every 10 m
     flagged = np.zeros(50, dtype=bool)
@@ -121,25 +122,18 @@ def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and
 @pytest.fixture(scope="module")
 def first_pass(aligned):
     """The stage's inputs and its registrations before the degenerate nodes are run again."""
-    from geoalign.align.vehicle_to_map_stage import _nodes_like_saved
-    from geoalign.graph.stage import read_loop_closures
-
     store, report = aligned
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, GRAPH, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    return store, report, runs, T_sc, read_loop_closures(store), v2m.register_all(store, runs, T_sc, CFG)
+    sc = load_self_consistent(store, GRAPH)
+    return store, report, sc, v2m.register_all(store, sc, CFG)
 
 
 def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_pass):
-    from geoalign.align.vehicle_to_map_stage import _truth
-
-    store, report, runs, T_sc, loops, results = first_pass
+    store, report, sc, results = first_pass
     truth = {}
     for unaries in ("pose", "field"):
         cfg = dataclasses.replace(CFG, unaries=unaries)
-        poses, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, loops, results, GRAPH, cfg)
-        truth[unaries] = _truth(store, runs, T_sc, poses, results, cfg.tau_s, sigmas)
+        poses, sigmas, _ = v2m.map_consistent_graph(sc, results, GRAPH, cfg)
+        truth[unaries] = v2m_truth_report(store, sc.runs, sc.T, poses, results, cfg.tau_s, sigmas)
     # the arterial's trees 20-40 m off the road report the map there, not at the car
     assert truth["field"]["map_consistent_rms_m"] < 0.7 * truth["pose"]["map_consistent_rms_m"]
     assert truth["field"]["map_consistent_rms_m_at_degenerate"] < 0.7 * truth["pose"]["map_consistent_rms_m_at_degenerate"]
@@ -147,14 +141,14 @@ def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_
 
 
 def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_less_of_their_start(first_pass):
-    from geoalign.align.vehicle_to_map_stage import _truth
     from geoalign.sim.truth import SimTruth
 
-    store, report, runs, T_sc, loops, results = first_pass
+    store, report, sc, results = first_pass
+    runs = sc.runs
     off = dataclasses.replace(CFG, reregister_degenerate=False)
-    assert v2m.with_degenerate_reregistered(store, runs, T_sc, loops, results, GRAPH, off) == (results, [])
-    poses, _, _ = v2m.map_consistent_graph(runs, T_sc, loops, results, GRAPH, CFG, with_sigmas=False)
-    again, redone = v2m.reregister_degenerate(store, runs, T_sc, results, poses, CFG)
+    assert v2m.with_degenerate_reregistered(store, sc, results, GRAPH, off) == (results, [])
+    poses, _, _ = v2m.map_consistent_graph(sc, results, GRAPH, CFG, with_sigmas=False)
+    again, redone = v2m.reregister_degenerate(store, sc, results, poses, CFG)
     candidates = [i for i, u in enumerate(results) if u.degenerate and u.accepted]
     assert set(redone) <= set(candidates) and len(redone) > 0.8 * len(candidates)  # most reruns are kept
     assert all(again[i] is results[i] for i in range(len(results)) if i not in redone)
@@ -169,9 +163,9 @@ def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_le
     # map-consistent one a few cm (here 0.145 -> 0.137 m; the rest is the place's own bias, which no
     # start removes: bench/experiments/v2m_floor.py)
     assert centre_rms(again) < 0.99 * centre_rms(results)
-    final, sigmas, _ = v2m.map_consistent_graph(runs, T_sc, loops, again, GRAPH, CFG)
-    after = _truth(store, runs, T_sc, final, results, CFG.tau_s, sigmas)  # the first pass's degenerate places
+    final, sigmas, _ = v2m.map_consistent_graph(sc, again, GRAPH, CFG)
+    after = v2m_truth_report(store, runs, sc.T, final, results, CFG.tau_s, sigmas)  # the first pass's degenerate places
     # what the stage did (small_gicp sums over 2 threads: not bit-identical run to run)
     assert after["map_consistent_rms_m"] == pytest.approx(report["map_consistent_rms_m"], rel=0.05)
-    before = _truth(store, runs, T_sc, poses, results, CFG.tau_s)
+    before = v2m_truth_report(store, runs, sc.T, poses, results, CFG.tau_s)
     assert after["map_consistent_rms_m_at_degenerate"] < before["map_consistent_rms_m_at_degenerate"]

@@ -1,5 +1,5 @@
 """Vehicle-to-map alignment: per-node LiDAR submaps registered to the DSM enter the
-self-consistent graph, which re-optimised gives the map-consistent graph (DESIGN §7).
+self-consistent graph, which re-optimised gives the map-consistent graph.
 
 For every ``every``-th node k of every run: the spins in [t_k, t_k + τ] placed with the
 self-consistent poses, in the vehicle frame of node k; GICP against the DSM target (built once
@@ -21,16 +21,17 @@ import numpy as np
 
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
 from geoalign.registration.dsm_target import build_dsm_target
-from geoalign.registration import PreparedCloud, RegistrationConfig, RegistrationResult, prepare, register
+from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
 from geoalign.registration.submaps import accumulate_spins
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key, robust_gaussian
-from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes
 from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
+from geoalign.graph.stage import SelfConsistentGraph
+from geoalign.align.node_result import NodeResult
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
 
@@ -80,33 +81,6 @@ class VehicleToMapConfig:
                                 f"got {self.submap_ranges_m}")
 
 
-@dataclass(frozen=True)
-class NodeResult:
-    """What the map-consistent graph and the per-node report need of one node's registration."""
-
-    run: int
-    node: int
-    T_map_vehicle: np.ndarray  # (4,4) the registration's estimate of the node pose
-    covariance: np.ndarray  # (6,6) body frame, [rx ry rz tx ty tz]
-    accepted: bool
-    reason: str
-    degenerate: bool
-    weak_axes: str  # e.g. "tx" or "tx,rz"; "" when well constrained
-    inlier_ratio: float
-    plane_rmse_m: float
-    jump_m: float
-    sigma_xy_m: float  # sqrt of the larger horizontal variance about the submap centre
-    range_m: float  # the submap range this result was registered with
-    feature_centre: np.ndarray  # (3,) vehicle frame: where it measures the map (registration.horizontal_centre)
-
-    @staticmethod
-    def of(run: int, node: int, r: RegistrationResult, range_m: float) -> "NodeResult":
-        return NodeResult(run, node, r.T_target_source, r.covariance, r.accepted, r.reason, r.degenerate,
-                          ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), float(r.jump_m),
-                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))), float(range_m),
-                          np.asarray(r.feature_centre, dtype=np.float64))
-
-
 def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
     """The DSM (with walls) over the drives' extent, prepared once for every node."""
     xy = np.vstack([T[:, :2, 3] for T in poses])
@@ -127,28 +101,28 @@ def node_submap(store: DatasetStore, run: str, t_nodes: np.ndarray, T_nodes: np.
                             max_range=max_range_m or max(cfg.submap_ranges_m))
 
 
-def register_node(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], r: int, k: int,
-                  target: PreparedCloud, cfg: VehicleToMapConfig) -> NodeResult:
+def register_node(store: DatasetStore, sc: SelfConsistentGraph, r: int, k: int, target: PreparedCloud,
+                  cfg: VehicleToMapConfig) -> NodeResult:
     """The shortest submap range that registers well constrained; else the longest accepted one."""
     results = []
     for range_m in sorted(cfg.submap_ranges_m):
-        results.append(_register_from(store, runs, T_sc, r, k, range_m, T_sc[r][k], target, cfg, cfg.registration))
+        results.append(register_from(store, sc, r, k, range_m=range_m, start=sc.T[r][k], target=target, cfg=cfg,
+                                     reg=cfg.registration))
         if results[-1].accepted and not results[-1].degenerate:
             return results[-1]
     accepted = [u for u in results if u.accepted]
     return (accepted or results)[-1]
 
 
-def _register_from(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], r: int, k: int, range_m: float,
-                   start: np.ndarray, target: PreparedCloud, cfg: VehicleToMapConfig,
-                   reg: RegistrationConfig) -> NodeResult:
-    """Node k's submap (placed with ``T_sc``, out to ``range_m``) registered to ``target`` from
-    ``start`` with ``reg``."""
-    source = prepare(node_submap(store, runs[r].run, runs[r].t, T_sc[r], k, cfg, range_m), reg)
+def register_from(store: DatasetStore, sc: SelfConsistentGraph, r: int, k: int, *, range_m: float, start: np.ndarray,
+                  target: PreparedCloud, cfg: VehicleToMapConfig, reg: RegistrationConfig) -> NodeResult:
+    """Node k's submap (placed with the self-consistent poses, out to ``range_m``) registered to
+    ``target`` from ``start`` with ``reg``."""
+    source = prepare(node_submap(store, sc.runs[r].run, sc.runs[r].t, sc.T[r], k, cfg, range_m), reg)
     return NodeResult.of(r, k, register(source, target, start, reg), range_m)
 
 
-def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], results: list[NodeResult],
+def reregister_degenerate(store: DatasetStore, sc: SelfConsistentGraph, results: list[NodeResult],
                           poses: list[np.ndarray], cfg: VehicleToMapConfig,
                           progress: Progress | None = None) -> tuple[list[NodeResult], list[int]]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
@@ -159,10 +133,11 @@ def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[
     reg = dataclasses.replace(cfg.registration, max_jump_m=cfg.rerun_max_jump_m)
     out, replaced = list(results), []
     with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
-        target = dsm_target_for(store, T_sc, cfg) if todo else None
+        target = dsm_target_for(store, sc.T, cfg) if todo else None
         for i in todo:
             u = results[i]
-            again = _register_from(store, runs, T_sc, u.run, u.node, u.range_m, poses[u.run][u.node], target, cfg, reg)
+            again = register_from(store, sc, u.run, u.node, range_m=u.range_m, start=poses[u.run][u.node], target=target,
+                                  cfg=cfg, reg=reg)
             if again.accepted:
                 out[i] = again
                 replaced.append(i)
@@ -170,51 +145,49 @@ def reregister_degenerate(store: DatasetStore, runs: list[RunNodes], T_sc: list[
     return out, replaced
 
 
-def with_degenerate_reregistered(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray],
-                                 loops: list[LoopClosure], results: list[NodeResult], graph_cfg: GraphConfig,
-                                 cfg: VehicleToMapConfig, progress: Progress | None = None
+def with_degenerate_reregistered(store: DatasetStore, sc: SelfConsistentGraph, results: list[NodeResult],
+                                 graph_cfg: GraphConfig, cfg: VehicleToMapConfig, progress: Progress | None = None
                                  ) -> tuple[list[NodeResult], list[int]]:
     """``results`` as the final graph takes them, and the indices registered again: with
     ``cfg.reregister_degenerate``, the degenerate nodes registered again from a first
     map-consistent solve."""
     if not cfg.reregister_degenerate:
         return results, []
-    first, _, _ = map_consistent_graph(runs, T_sc, loops, results, graph_cfg, cfg, with_sigmas=False)
-    return reregister_degenerate(store, runs, T_sc, results, first, cfg, progress)
+    first, _, _ = map_consistent_graph(sc, results, graph_cfg, cfg, with_sigmas=False)
+    return reregister_degenerate(store, sc, results, first, cfg, progress)
 
 
-def map_consistent_base(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
-                        graph_cfg: GraphConfig, cfg: VehicleToMapConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+def map_consistent_base(sc: SelfConsistentGraph, graph_cfg: GraphConfig,
+                        cfg: VehicleToMapConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """What the registrations are added to: odometry, weak GNSS and the saved loop closures, with
     the self-consistent poses as the initial estimate."""
     weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
-    graph, _ = base_graph(runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
-    for lc in loops:
+    graph, _ = base_graph(sc.runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
+    for lc in sc.loops:
         graph.add(loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b,
                               lc.covariance, "cauchy", graph_cfg.loops.cauchy_k))
     initial = gtsam.Values()
-    for r, T in enumerate(T_sc):
+    for r, T in enumerate(sc.T):
         for k in range(len(T)):
             initial.insert(node_key(r, k), gtsam.Pose3(T[k]))
     return graph, initial
 
 
-def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure],
-                         unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig,
-                         with_sigmas: bool = True):
+def map_consistent_graph(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg: GraphConfig,
+                         cfg: VehicleToMapConfig, with_sigmas: bool = True):
     """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
     solved from the self-consistent poses: as measurements of the correction field where their
     features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
     per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node))."""
-    keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(T_sc)]
+    keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(sc.T)]
     use = [u for u in unaries if u.accepted]
     if cfg.unaries == "field":
-        final, values, grid, pruned = field_solution(runs, T_sc, loops, use, graph_cfg, cfg)
+        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg)
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb)
                   for k in keys] if with_sigmas else None
         return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
-    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
+    graph, initial = map_consistent_base(sc, graph_cfg, cfg)
     final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg)
     poses = [pose_matrices(values, k) for k in keys]
     sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb)
@@ -222,12 +195,11 @@ def map_consistent_graph(runs: list[RunNodes], T_sc: list[np.ndarray], loops: li
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
 
 
-def field_solution(runs: list[RunNodes], T_sc: list[np.ndarray], loops: list[LoopClosure], unaries: list[NodeResult],
-                   graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+def field_solution(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
     """The base graph plus the accepted registrations as field measurements, solved: (final graph,
     values, field grid, pruned indices into the accepted)."""
-    graph, initial = map_consistent_base(runs, T_sc, loops, graph_cfg, cfg)
-    return solve_with_field(graph, initial, [u for u in unaries if u.accepted], T_sc, cfg.correction,
+    graph, initial = map_consistent_base(sc, graph_cfg, cfg)
+    return solve_with_field(graph, initial, [u for u in unaries if u.accepted], sc.T, cfg.correction,
                             (cfg.huber_k, cfg.cauchy_k), cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb,
                             max(cfg.submap_ranges_m))
 
@@ -266,20 +238,20 @@ def correction(T_sc: np.ndarray, T_mc: np.ndarray) -> np.ndarray:
                             wrap_angle(yaw_of(T_mc) - yaw_of(T_sc))])
 
 
-def register_all(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], cfg: VehicleToMapConfig,
+def register_all(store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig, *,
                  done: dict[tuple[int, int], NodeResult] | None = None, progress: Progress | None = None,
                  on_result: Callable[[NodeResult], None] | None = None) -> list[NodeResult]:
     """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
     (an interrupted run resumes); small_gicp runs each alignment on all cores."""
     progress = progress or NullProgress()
     done = dict(done or {})
-    todo = [(r, k) for r, run in enumerate(runs) for k in range(0, len(run), cfg.every)]
+    todo = [(r, k) for r, run in enumerate(sc.runs) for k in range(0, len(run), cfg.every)]
     target = None
     with progress.stage("vehicle-to-map GICP", len(todo)) as stage:
         for r, k in todo:
             if (r, k) not in done:
-                target = target or dsm_target_for(store, T_sc, cfg)
-                done[(r, k)] = register_node(store, runs, T_sc, r, k, target, cfg)
+                target = target or dsm_target_for(store, sc.T, cfg)
+                done[(r, k)] = register_node(store, sc, r, k, target, cfg)
                 if on_result is not None:
                     on_result(done[(r, k)])
             stage.advance()

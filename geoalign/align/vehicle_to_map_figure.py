@@ -1,4 +1,5 @@
-"""Figures of the vehicle-to-map stage: overlay before/after, correction vectors, error vs truth."""
+"""Figures of the vehicle-to-map stage (no truth needed): correction vectors and their size along
+the runs, and a submap over the DSM before and after the alignment."""
 
 from __future__ import annotations
 
@@ -6,36 +7,31 @@ from pathlib import Path
 
 import numpy as np
 
-from geoalign.align.vehicle_to_map import NodeResult, VehicleToMapConfig, node_submap
+from geoalign.align.node_result import NodeResult
+from geoalign.align.vehicle_to_map import VehicleToMapConfig, node_submap
+from geoalign.figures import pyplot, save_png
 from geoalign.geometry import transform_points
-from geoalign.figures import save_png
+from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
 
 
-def draw_vehicle_to_map(store: DatasetStore, runs, T_sc, poses, results: list[NodeResult], cfg: VehicleToMapConfig,
-                        out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from geoalign.sim.truth import SimTruth
-
-    truth = SimTruth.of(store)
-    fig, (ax_q, ax_e) = plt.subplots(1, 2, figsize=(17, 7.5))
-    for r, run in enumerate(runs):
+def draw_vehicle_to_map(store: DatasetStore, sc: SelfConsistentGraph, poses: list[np.ndarray], results: list[NodeResult],
+                        cfg: VehicleToMapConfig, out: Path) -> None:
+    """``corrections.png`` (per-node correction, where registrations were rejected or degenerate)
+    and ``overlay.png`` (a submap on the DSM before and after): both without truth."""
+    plt = pyplot()
+    T_sc = sc.T
+    fig, (ax_q, ax_c) = plt.subplots(1, 2, figsize=(17, 7.5))
+    for r, run in enumerate(sc.runs):
         ax_q.plot(poses[r][:, 0, 3], poses[r][:, 1, 3], color=f"C{r}", lw=0.8)
-        T_map = truth.map_poses_at(run.run, run.t)
         ts = run.t - run.t[0]
-        ax_e.plot(ts, np.linalg.norm(T_sc[r][:, :2, 3] - T_map[:, :2, 3], axis=1), color=f"C{r}", lw=0.8, ls=":",
-                  label=f"{run.run} self-consistent")
-        ax_e.plot(ts, np.linalg.norm(poses[r][:, :2, 3] - T_map[:, :2, 3], axis=1), color=f"C{r}", lw=1.2,
-                  label=f"{run.run} map-consistent")
+        ax_c.plot(ts, np.linalg.norm(poses[r][:, :2, 3] - T_sc[r][:, :2, 3], axis=1), color=f"C{r}", lw=1.0,
+                  label=f"{run.run}")
         deg = [u.node for u in results if u.run == r and u.degenerate]
-        ax_e.plot(ts[deg], np.full(len(deg), 0.006), "|", color="k", ms=8)
+        ax_c.plot(ts[deg], np.zeros(len(deg)), "|", color="k", ms=8)
     ok = [u for u in results if u.accepted]
-    p = np.array([T_sc[u.run][u.node][:2, 3] for u in ok])
-    d = np.array([poses[u.run][u.node][:2, 3] - T_sc[u.run][u.node][:2, 3] for u in ok])
+    p = np.array([T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
+    d = np.array([poses[u.run][u.node][:2, 3] - T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
     q = ax_q.quiver(p[:, 0], p[:, 1], d[:, 0], d[:, 1], np.linalg.norm(d, axis=1), angles="xy", scale_units="xy",
                     scale=0.02, cmap="viridis", width=0.003)
     fig.colorbar(q, ax=ax_q, label="correction (m)")
@@ -44,22 +40,24 @@ def draw_vehicle_to_map(store: DatasetStore, runs, T_sc, poses, results: list[No
     ax_q.set_aspect("equal")
     ax_q.legend(fontsize=8)
     ax_q.set_title("per-node correction, self-consistent -> map-consistent (arrows x50)")
-    ax_e.set_title("horizontal error against the map-frame truth (| : degenerate registration)")
-    ax_e.set_xlabel("time since run start (s)")
-    ax_e.set_ylabel("m")
-    ax_e.set_yscale("log")
-    ax_e.legend(fontsize=7, ncol=2)
+    ax_c.set_title("size of the correction along each run (| : degenerate registration)")
+    ax_c.set_xlabel("time since run start (s)")
+    ax_c.set_ylabel("m")
+    ax_c.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    save_png(fig, Path(out) / "corrections_and_error.png")
-    _overlay(store, runs, T_sc, poses, results, cfg, Path(out) / "overlay.png")
+    save_png(fig, Path(out) / "corrections.png")
+    _overlay(store, sc, poses, results, cfg, Path(out) / "overlay.png")
 
 
-def _overlay(store, runs, T_sc, poses, results: list[NodeResult], cfg, path: Path) -> None:
-    """DSM height with the LiDAR submap's points above 2 m, before and after alignment."""
-    import matplotlib.pyplot as plt
-
-    u = max((u for u in results if u.accepted and not u.degenerate), key=lambda u: u.inlier_ratio)
-    run = runs[u.run]
+def _overlay(store: DatasetStore, sc: SelfConsistentGraph, poses: list[np.ndarray], results: list[NodeResult],
+             cfg: VehicleToMapConfig, path: Path) -> None:
+    """DSM height with the LiDAR submap's points above 2.5 m, before and after alignment."""
+    plt = pyplot()
+    good = [u for u in results if u.accepted and not u.degenerate] or [u for u in results if u.accepted]
+    if not good:
+        return  # nothing registered: nothing to show
+    u = max(good, key=lambda u: u.inlier_ratio)
+    run, T_sc = sc.runs[u.run], sc.T
     pts = node_submap(store, run.run, run.t, T_sc[u.run], u.node, cfg, u.range_m)
     pts = pts[pts[:, 2] > 2.5]  # walls and roofs: what the DSM edges show
     dsm = store.read_dsm()

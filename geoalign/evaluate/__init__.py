@@ -1,1 +1,1 @@
-"""Metrics, tables, figures and the ablation benchmark (later issues)."""
+"""Evaluation: localization and trajectory metrics, truth evaluation of every stage (``truth/``), the localizer evaluation and the ablation benchmark."""

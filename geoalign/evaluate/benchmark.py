@@ -1,4 +1,4 @@
-"""The ablation benchmark (DESIGN §8): alignment method × aerial modality, one command.
+"""The ablation benchmark: alignment method × aerial modality, one command.
 
 simulate (or reuse) -> self-consistent graph -> vehicle-to-map and map-to-vehicle -> one localizer
 per (label source, modality) -> evaluation on the held-out region -> tables and figures.
@@ -17,121 +17,40 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from geoalign.errors import GeoalignError
-from geoalign.io.atomic import atomic_write
+from geoalign import api
+from geoalign.config import load_sim_preset
+from geoalign.configs import StageConfigs
+from geoalign.evaluate.benchmark_plan import BASELINE, BenchmarkPlan, BenchmarkResult, ModelOutcome, model_name
+from geoalign.evaluate.benchmark_report import write_report
+from geoalign.io.atomic import atomic_write, atomic_write_text
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
-
-METHODS = ("none", "map-to-vehicle", "vehicle-to-map")
-MODALITIES = ("rgb", "dsm", "rgb+dsm")
-BASELINE = "ncc-baseline"
-
-
-@dataclass(frozen=True)
-class BenchmarkPlan:
-    world: str = "demo"  # simulator preset of the world (reused if the store exists)
-    localizer: str = "demo"  # localizer preset (city: the reference's 0.2 m grid, GPU)
-    methods: tuple[str, ...] = METHODS
-    modalities: tuple[str, ...] = MODALITIES
-    steps: int | None = None  # training steps (default: the localizer preset's)
-    max_eval_samples: int | None = None
-    baseline: bool = True
-    seed: int = 0
-    device: str | None = None
-    jobs: int = 1  # models trained side by side, one process each (one torch thread each on CPU)
-
-    def __post_init__(self) -> None:
-        bad = [m for m in self.methods if m not in METHODS] + [m for m in self.modalities if m not in MODALITIES]
-        if bad:
-            raise GeoalignError(f"unknown method/modality {', '.join(bad)}; methods: {', '.join(METHODS)}; "
-                                f"modalities: {', '.join(MODALITIES)}")
-        if not self.methods or not self.modalities:
-            raise GeoalignError("a benchmark needs at least one method and one modality")
-        if self.jobs < 1:
-            raise GeoalignError(f"jobs must be >= 1, got {self.jobs}")
-
-    def models(self) -> list[tuple[str, str]]:
-        return [(m, mod) for m in self.methods for mod in self.modalities]
-
-
-def default_localizer(world: str) -> str:
-    """The localizer preset for a world preset: its namesake, but ``city`` (0.2 m, 20k steps) only
-    on a GPU; on CPU the ``demo`` localizer (0.4 m grid) keeps the city benchmark to hours."""
-    if world == "city":
-        import torch
-
-        return "city" if torch.cuda.is_available() else "demo"
-    return world if world in ("tiny", "demo") else "demo"
-
-
-def default_jobs() -> int:
-    """Two models side by side on a multi-core CPU machine (each trains on one thread: measured
-    faster than one model on two threads, docs/localizer.md); one at a time on a GPU."""
-    import os
-
-    import torch
-
-    return 1 if torch.cuda.is_available() else max(1, min(2, os.cpu_count() or 1))
-
-
-def model_name(method: str, modality: str) -> str:
-    return f"{method}-{modality.replace('+', '_')}"
-
-
-@dataclass
-class ModelOutcome:
-    method: str
-    modality: str
-    metrics: dict[str, Any]
-    info: dict[str, Any]
-    train_seconds: float | None
-    errors_path: Path
-    seconds: float = 0.0  # wall time of this model's training and evaluation in this call
-
-
-@dataclass
-class BenchmarkResult:
-    out: Path
-    plan: BenchmarkPlan
-    alignment: dict[str, dict[str, float]]  # label source -> its error against truth
-    models: list[ModelOutcome] = field(default_factory=list)
-    seconds: dict[str, float] = field(default_factory=dict)
-
+from geoalign.sim.world import simulate
 
 def open_or_simulate(path: Path, world: str, progress: Progress) -> DatasetStore:
     """The store at ``path``, simulated from preset ``world`` first if it does not exist."""
-    from geoalign.config import load_sim_preset
-    from geoalign.sim.world import simulate
-
     if not (path / "dataset.yaml").is_file():
         simulate(load_sim_preset(world), path, progress)
     return DatasetStore.open(path)
 
 
-def align_all(store: DatasetStore, methods: tuple[str, ...], progress: Progress, seconds: dict[str, float]) -> dict[str, dict]:
+def align_all(store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress,
+              seconds: dict[str, float]) -> dict[str, dict]:
     """The graph and the alignments the methods need (each skipped when current); their reports."""
-    from geoalign.align.map_to_vehicle import MapToVehicleConfig
-    from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
-    from geoalign.align.vehicle_to_map import VehicleToMapConfig
-    from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
-    from geoalign.graph.config import GraphConfig
-    from geoalign.graph.stage import run_graph_stage
-
+    stages = [("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress))]
+    for method in ("vehicle-to-map", "map-to-vehicle"):
+        if method in methods:
+            stages.append((method, lambda m=method: api.align(store=store, method=m, graph_config=configs.graph,
+                                                               config=configs.for_method(m), progress=progress)))
     reports = {}
-    stages = [("none", lambda: run_graph_stage(store, GraphConfig(), progress))]
-    if "vehicle-to-map" in methods:
-        stages.append(("vehicle-to-map", lambda: run_vehicle_to_map_stage(store, GraphConfig(), VehicleToMapConfig(), progress)))
-    if "map-to-vehicle" in methods:
-        stages.append(("map-to-vehicle", lambda: run_map_to_vehicle_stage(store, MapToVehicleConfig(), progress)))
     for name, run in stages:
         t0 = time.perf_counter()
-        reports[name] = run()
+        reports[name] = run().report
         seconds[f"align {name}"] = time.perf_counter() - t0
     return reports
 
@@ -158,19 +77,19 @@ def _digest(path: Path) -> str:
 def train_and_evaluate(store: DatasetStore, out: Path, plan: BenchmarkPlan, method: str, modality: str,
                        progress: Progress) -> ModelOutcome:
     """Train (or resume, or reuse) the model of (method, modality), then evaluate it (or reuse)."""
-    from geoalign.localize.commands import evaluate_command, train_command
-
     name = model_name(method, modality)
     model_dir, results = out / "models" / name, out / "results"
     t0 = time.perf_counter()
-    trained = train_command(store.root, method, modality, model_dir, plan.steps, plan.localizer, None, plan.device,
-                            False, progress)
+    config = api.localizer_config(preset=plan.localizer, overrides=plan.localizer_overrides, steps=plan.steps)
+    trained = api.train_localizer(store=store, labels=method, modality=modality, out=model_dir, config=config,
+                                  device=plan.device, progress=progress)
     train_seconds = _training_seconds(model_dir)
     digest = _digest(trained.model_path)
     cached = _cached_result(results / f"{name}.json", digest)
     if cached is None:
-        result = evaluate_command(store.root, str(model_dir), "truth", modality, results, name, plan.localizer,
-                                  plan.max_eval_samples, plan.seed, plan.device, progress)
+        result = api.evaluate_localizer(store=store, model=model_dir, labels="truth", modality=modality, out=results,
+                                        name=name, preset=plan.localizer, max_samples=plan.max_eval_samples,
+                                        seed=plan.seed, device=plan.device, progress=progress)
         _save_errors(results / f"{name}.npz", result)
         _stamp(results / f"{name}.json", digest, time.perf_counter() - t0)
         cached = _cached_result(results / f"{name}.json", digest)
@@ -210,15 +129,14 @@ def train_all(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Pro
 
 
 def evaluate_baseline(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Progress) -> ModelOutcome:
-    from geoalign.localize.commands import evaluate_command
-
     results = out / "results"
     path = results / f"{BASELINE}.json"
     key = hashlib.sha256(json.dumps([plan.localizer, plan.max_eval_samples, plan.seed]).encode()).hexdigest()[:16]
     cached = _cached_result(path, key)
     if cached is None:
-        result = evaluate_command(store.root, "baseline", "truth", "dsm", results, BASELINE, plan.localizer,
-                                  plan.max_eval_samples, plan.seed, plan.device, progress)
+        result = api.evaluate_localizer(store=store, model="baseline", labels="truth", modality="dsm", out=results,
+                                        name=BASELINE, preset=plan.localizer, max_samples=plan.max_eval_samples,
+                                        seed=plan.seed, device=plan.device, progress=progress)
         _save_errors(results / f"{BASELINE}.npz", result)
         _stamp(path, key, 0.0)
         cached = _cached_result(path, key)
@@ -237,8 +155,6 @@ def _cached_result(path: Path, digest: str) -> dict[str, Any] | None:
 
 
 def _stamp(path: Path, digest: str, seconds: float) -> None:
-    from geoalign.io.atomic import atomic_write_text
-
     data = json.loads(path.read_text())
     data.update({"model_digest": digest, "seconds": seconds})
     atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
@@ -252,19 +168,18 @@ def _save_errors(path: Path, result) -> None:
                  sigma=result.sigma, run=np.asarray(result.run, dtype=str), spin=np.asarray(result.spin))
 
 
-def run_benchmark(out: str | Path, plan: BenchmarkPlan, progress: Progress | None = None,
-                  also_align: tuple[str, ...] = ()) -> BenchmarkResult:
+def run_benchmark(out: str | Path, plan: BenchmarkPlan, *, configs: StageConfigs | None = None,
+                  progress: Progress | None = None, also_align: tuple[str, ...] = ()) -> BenchmarkResult:
     """The whole ablation into ``out`` (world/, models/, results/, benchmark.md|csv|json, figures/).
 
-    ``also_align``: alignments to run (and tabulate) without training models on them."""
-    from geoalign.evaluate.benchmark_report import write_report
-
+    ``configs``: the graph and alignment settings (default: their defaults); ``also_align``:
+    alignments to run (and tabulate) without training models on them."""
     out, progress = Path(out), progress or NullProgress()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     store = open_or_simulate(out / "world", plan.world, progress)
     seconds["simulate"] = time.perf_counter() - t0
-    reports = align_all(store, tuple(plan.methods) + tuple(also_align), progress, seconds)
+    reports = align_all(store, tuple(plan.methods) + tuple(also_align), configs or StageConfigs(), progress, seconds)
     result = BenchmarkResult(out, plan, alignment_errors(reports), seconds=seconds)
     t1 = time.perf_counter()
     result.models = train_all(store, out, plan, progress)

@@ -14,12 +14,20 @@ from typing import Any
 
 import numpy as np
 
-from geoalign.evaluate.benchmark import BenchmarkResult, ModelOutcome, model_name
+from geoalign.evaluate.benchmark_plan import BenchmarkResult, ModelOutcome, model_name
+from geoalign.evaluate.metrics import vehicle_frame_errors
+from geoalign.evaluate.truth.labels import truth_labels
+from geoalign.evaluate.truth.places import failure_places
+from geoalign.figures import pyplot, save_png
 from geoalign.io.atomic import atomic_write_text
 from geoalign.io.store import DatasetStore
+from geoalign.localize import se2
+from geoalign.localize.infer import load_localizer, localization_figure, localize_window
+from geoalign.localize.raster import AerialMaps
+from geoalign.localize.samples import OnlineRasterBuilder
 from geoalign.progress import Progress
 
-# DESIGN §1: the reference's Table I (proprietary 1600 km, 0.2 m grid), what it states per row.
+# the reference's Table I (proprietary 1600 km, 0.2 m grid), what it states per row.
 # (lateral, longitudinal, yaw) for RMS, P50, P99; None where the reference gives no number here.
 REFERENCE: dict[tuple[str, str], dict[str, tuple]] = {
     ("vehicle-to-map", "rgb+dsm"): {"rms": (0.187, 0.206, 0.376), "p50": (0.125, 0.135, 0.184), "p99": (0.471, 0.532, 1.377)},
@@ -140,13 +148,7 @@ def write_report(store: DatasetStore, result: BenchmarkResult, progress: Progres
 
 def error_cdfs(result: BenchmarkResult, path: Path) -> None:
     """Horizontal and yaw error CDFs, one column per modality, one curve per label source."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from geoalign.figures import save_png
-
+    plt = pyplot()
     mods = list(dict.fromkeys(m.modality for m in result.models if m.method != "baseline")) or ["dsm"]
     fig, axes = plt.subplots(2, len(mods), figsize=(5.5 * len(mods), 8), squeeze=False)
     colours = {"none": "C3", "map-to-vehicle": "C1", "vehicle-to-map": "C2", "baseline": "0.4"}
@@ -187,44 +189,9 @@ def _candidate_spins(store: DatasetStore, labels, every: int = 5) -> tuple[list[
     return keys, np.concatenate(poses)
 
 
-def _places(store: DatasetStore, xy: np.ndarray) -> dict[str, tuple[int, str]]:
-    """The spin index per failure mode, with a note on how it was chosen (anywhere in the world:
-    the held-out region need not hold the overpass)."""
-    from geoalign.sim.truth import SimTruth
-
-    obj = SimTruth.of(store).objects
-    kind = obj["kind_name"]
-    centres = np.column_stack([obj["x"], obj["y"]])  # world frame = the local frame's axes
-
-    def distances(mask: np.ndarray) -> np.ndarray:
-        return np.min(np.linalg.norm(xy[:, None, :] - centres[mask][None], axis=2), axis=1)
-
-    out = {}
-    if (kind == "overpass").any():
-        d = distances(kind == "overpass")
-        out["underpass"] = (int(np.argmin(d)), f"{d.min():.0f} m from the overpass")
-    building = kind == "building"
-    if building.any():
-        d = distances(building)
-        out["feature-poor arterial"] = (int(np.argmax(d)), f"{d.max():.0f} m from the nearest building")
-    changed = (np.asarray(obj["in_drive"]) != np.asarray(obj["in_aerial"])) & building
-    if changed.any():
-        d = distances(changed)
-        out["changed scene"] = (int(np.argmin(d)), f"{d.min():.0f} m from a building that differs between "
-                                                   "the drives and the aerial capture")
-    return out
-
-
 def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: Path) -> None:
     """Fig. 5-style figures of the best model: at each failure-mode place (localized from a prior
     off by ``EXAMPLE_PRIOR_OFFSET``) and at its median-error held-out sample."""
-    from geoalign.evaluate.metrics import vehicle_frame_errors
-    from geoalign.localize import se2
-    from geoalign.localize.infer import load_localizer, localization_figure, localize
-    from geoalign.localize.labels import truth_labels
-    from geoalign.localize.raster import AerialMaps, aerial_patch
-    from geoalign.localize.samples import OnlineRasterBuilder
-
     learned = [m for m in result.models if m.method != "baseline"]
     if not learned:
         return
@@ -236,7 +203,7 @@ def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: 
     keys, T = _candidate_spins(store, labels)
     offset = np.array([EXAMPLE_PRIOR_OFFSET[0], EXAMPLE_PRIOR_OFFSET[1], np.radians(EXAMPLE_PRIOR_OFFSET[2])])
     shots = {name: (keys[k], T[k], se2.compose(se2.from_se3(T[k]), offset), why)
-             for name, (k, why) in _places(store, T[:, :2, 3]).items()}
+             for name, (k, why) in failure_places(store, T[:, :2, 3]).items()}
     data = np.load(best.errors_path)
     h = np.hypot(data["errors"][:, 0], data["errors"][:, 1])
     k = int(np.argsort(h)[len(h) // 2])
@@ -244,11 +211,10 @@ def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: 
     T_k, _, _ = labels.run(run).at(store.spins(run).timestamps[[spin]])
     shots["typical"] = ((run, spin), T_k[0], data["prior"][k], "median held-out error")
     for name, ((run, spin), T_true, prior, why) in shots.items():
-        patch = aerial_patch(maps, prior, float(T_true[2, 3]), best.modality, model.cfg, strict=False)
-        online = builder.build(run, spin)
-        est = localize(model, online, patch)
-        e = vehicle_frame_errors(se2.from_se3(T_true[None]), se2.compose(prior, np.array(est[:3]))[None])[0]
+        shot = localize_window(model, builder=builder, maps=maps, run=run, spin=spin, prior=prior, z=float(T_true[2, 3]),
+                               strict=False)
+        e = vehicle_frame_errors(se2.from_se3(T_true[None]), shot.pose[None])[0]
         region = "held-out" if store.in_eval_region(T_true[None, :2, 3])[0] else "training region"
         title = (f"{name} ({why}; {region}): {best.method} {best.modality}, {run} spin {spin}; error lon {e[0]:+.2f} m, "
                  f"lat {e[1]:+.2f} m, yaw {np.degrees(e[2]):+.2f}°")
-        localization_figure(model, online, patch, folder / f"{name.replace(' ', '_')}.png", title=title)
+        localization_figure(model, shot.online, shot.patch, folder / f"{name.replace(' ', '_')}.png", title=title)

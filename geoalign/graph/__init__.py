@@ -1,1 +1,1 @@
-"""The self-consistent factor graph of every drive (next issue)."""
+"""The self-consistent factor graph of every drive: GNSS + odometry + LiDAR loop closures (docs/graph.md)."""

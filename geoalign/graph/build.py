@@ -24,6 +24,7 @@ from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
 from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
+from geoalign.types import TrajectorySet
 
 
 @dataclass
@@ -38,6 +39,10 @@ class GraphResult:
     @property
     def nodes(self) -> int:
         return sum(len(r) for r in self.runs)
+
+    def trajectories(self) -> TrajectorySet:
+        return TrajectorySet.of([r.run for r in self.runs], [r.t for r in self.runs], self.T, self.sigma,
+                                [r.spin for r in self.runs])
 
 
 def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:

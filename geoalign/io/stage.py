@@ -1,19 +1,105 @@
-"""Stage outputs: written whole into a temp folder and renamed, with a ``meta.json`` that records
-config, input digests, versions and timings, so a finished stage with the same inputs is skipped."""
+"""The stage skeleton, written once: input digests -> compute -> one atomic write -> meta.
+
+Every stage output is written whole into a temp folder and renamed, with a ``meta.json`` that
+records config, input digests, versions and timings, and a ``config.yaml`` with the effective
+config, so a finished stage with the same inputs is skipped. ``STAGES`` names every stage and
+where its output lives in a store.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import platform
+import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Generic, Iterator, TypeVar
+
+import numpy as np
+import yaml
 
 import geoalign
-from geoalign.io.atomic import atomic_dir
+from geoalign.io.atomic import atomic_dir, atomic_write_text
+
+R = TypeVar("R")
 
 META_JSON = "meta.json"
+CONFIG_YAML = "config.yaml"
+REPORT_JSON = "report.json"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage's name on the command line, its output folder in a store and its title."""
+
+    name: str
+    kind: str  # top-level store folder: graphs, aligned
+    folder: str
+    title: str
+
+    @property
+    def relative(self) -> Path:
+        return Path(self.kind) / self.folder
+
+
+STAGES = {
+    "graph": StageSpec("graph", "graphs", "self_consistent", "self-consistent graph"),
+    "vehicle-to-map": StageSpec("vehicle-to-map", "aligned", "vehicle_to_map", "vehicle-to-map (map-consistent graph)"),
+    "map-to-vehicle": StageSpec("map-to-vehicle", "aligned", "map_to_vehicle", "map-to-vehicle (warped aerial map)"),
+}
+
+# what a truth evaluation adds to a finished stage: (stage result, its temp output folder) ->
+# extra report entries; it may also write truth figures and tables into that folder
+Judge = Callable[[Any, Path], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    report: dict[str, Any]
+    reused: bool  # True when a current output was found and nothing was computed
+    out: Path
+
+
+@dataclass(frozen=True)
+class Stage(Generic[R]):
+    """One run of a stage: how to compute its result and how to write it."""
+
+    out: Path  # the output folder
+    inputs: dict[str, str]  # input digests (config included): the freshness key
+    config: dict[str, Any]  # the effective config, written beside the output
+    compute: Callable[[], R]
+    write: Callable[[R, Path], dict[str, Any]]  # writes the files, returns the report
+
+    def run(self, *, force: bool = False, judge: Judge | None = None) -> StageOutcome:
+        """Skip when current (unless ``force``); else compute, write atomically with report and meta."""
+        if not force and is_current(self.out, self.inputs):
+            return StageOutcome(read_stage_meta(self.out)["report"], True, self.out)
+        t0 = time.perf_counter()
+        result = self.compute()
+        with stage_output(self.out) as tmp:
+            report = self.write(result, tmp)
+            if judge is not None:
+                report.update(judge(result, tmp))
+            write_json(tmp / REPORT_JSON, report)
+            atomic_write_text(tmp / CONFIG_YAML, yaml.safe_dump(_plain_tree(self.config), sort_keys=False))
+            meta = stage_meta(self.config, self.inputs, {"total": time.perf_counter() - t0})
+            write_json(tmp / META_JSON, {**meta, "report": report})
+        return StageOutcome(report, False, self.out)
+
+
+def _plain_tree(v: Any) -> Any:
+    """Tuples as lists, numpy scalars as numbers: what YAML writes plainly."""
+    if isinstance(v, dict):
+        return {str(k): _plain_tree(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain_tree(x) for x in v]
+    if isinstance(v, np.generic):  # np.float64 is a float, but YAML's safe dumper refuses it
+        return v.item()
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    return _plain(v)
 
 
 def digest_files(paths: list[Path]) -> str:
@@ -79,8 +165,6 @@ def _lib_versions() -> dict[str, str]:
 
 
 def _plain(v: Any) -> Any:
-    import numpy as np
-
     if isinstance(v, np.generic):
         return v.item()
     if isinstance(v, np.ndarray):

@@ -1,4 +1,4 @@
-"""The learned localizer: samples, model, matching, training, inference, baseline, evaluation.
+"""The learned localizer: samples, model, matching, training, inference, NCC baseline.
 
 See docs/localizer.md. Submodules import torch; this package file imports nothing heavy.
 """

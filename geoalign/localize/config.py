@@ -1,7 +1,8 @@
 """Configuration of the learned localizer: grid, search window, network widths, training.
 
 ``LocalizerConfig`` is frozen; presets ``tiny`` (tests), ``demo`` (2 CPU cores, minutes) and
-``city`` (GPU, the reference's 0.2 m grid) differ only in the fields listed in ``PRESETS``.
+``city`` (GPU, the reference's 0.2 m grid) list only the fields that differ from its defaults, in
+``geoalign/presets/localizer_<name>.yaml``.
 Derived sizes (pixels, yaw candidates) are properties, so a config never disagrees with itself.
 """
 
@@ -12,9 +13,11 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass
+from importlib import resources
 from typing import Any
 
 import numpy as np
+import yaml
 
 from geoalign.errors import GeoalignError
 
@@ -172,25 +175,15 @@ def _polar_problems(c: LocalizerConfig) -> list[str]:
     return []
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # tests: seconds on one core
-    "tiny": {"grid_m": 0.8, "extent_m": 32.0, "search_m": 2.4, "yaw_candidates": 5, "widths": (4, 8),
-             "embed_dim": 4, "steps": 20, "batch": 2, "val_every": 10, "val_samples": 4, "checkpoint_every": 10,
-             "sample_stride": 4, "workers": 0},
-    # the README demo: about 4-5 minutes per model on 2 CPU cores
-    "demo": {"steps": 300, "val_every": 100, "checkpoint_every": 100},
-    # the benchmark: the reference's 0.2 m grid, on a GPU
-    "city": {"grid_m": 0.2, "extent_m": 51.2, "search_m": 2.0, "yaw_candidates": 13, "yaw_range_deg": 4.0,
-             "widths": (16, 32, 64, 64), "embed_dim": 16, "steps": 20000, "batch": 16, "val_every": 1000,
-             "val_samples": 256, "checkpoint_every": 1000, "sample_stride": 1, "workers": 4, "cpu_threads": 0},
-}
+PRESETS = ("tiny", "demo", "city")  # geoalign/presets/localizer_<name>.yaml
 
 
 def localizer_preset(name: str, **overrides: Any) -> LocalizerConfig:
     """The preset ``name`` (tiny, demo, city) with optional field overrides."""
     if name not in PRESETS:
         raise GeoalignError(f"unknown localizer preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return LocalizerConfig.from_dict({**PRESETS[name], **overrides})
+    text = resources.files("geoalign.presets").joinpath(f"localizer_{name}.yaml").read_text()
+    return LocalizerConfig.from_dict({**(yaml.safe_load(text) or {}), **overrides})
 
 
 def check_modality(modality: str) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -16,10 +17,12 @@ import numpy as np
 import torch
 
 from geoalign.errors import GeoalignError
-from geoalign.figures import save_png
+from geoalign.figures import pyplot, save_png
 from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.model import Localizer
-from geoalign.localize.raster import ONLINE_CHANNELS, AerialPatch, aerial_channels
+from geoalign.localize import se2
+from geoalign.localize.raster import ONLINE_CHANNELS, AerialMaps, AerialPatch, aerial_channels, aerial_patch
+from geoalign.localize.samples import OnlineRasterBuilder
 
 
 class Estimate(NamedTuple):
@@ -80,6 +83,33 @@ def localize(model: torch.nn.Module, online_raster, aerial_patch) -> Estimate:
     return Estimate(*(float(v) for v in mu), *(float(v) for v in sigma))
 
 
+@dataclass(frozen=True)
+class WindowLocalization:
+    """One window localized: the estimate in the prior frame, the prior and the pose (SE(2), local
+    map frame), the model's inputs, and the figure's path when one was drawn."""
+
+    estimate: Estimate
+    prior: np.ndarray
+    pose: np.ndarray
+    online: np.ndarray  # the online raster
+    patch: AerialPatch
+    figure: Path | None = None
+
+
+def localize_window(model: torch.nn.Module, *, builder: OnlineRasterBuilder, maps: AerialMaps, run: str, spin: int,
+                    prior: np.ndarray, z: float, figure: str | os.PathLike | None = None, title: str = "",
+                    strict: bool = True) -> WindowLocalization:
+    """Localize the window ending at ``spin`` of ``run`` from the SE(2) ``prior`` (vehicle height
+    ``z``): online raster, aerial patch around the prior, the model; optionally its figure.
+    ``strict=False`` lets a patch reach past the aerial map (missing cells empty)."""
+    patch = aerial_patch(maps, prior, z, model.modality, model.cfg, strict=strict)
+    online = builder.build(run, spin)
+    est = localize(model, online, patch)
+    pose = se2.compose(prior, np.array(est[:3]))
+    drawn = localization_figure(model, online, patch, figure, title=title) if figure is not None else None
+    return WindowLocalization(est, np.asarray(prior, dtype=np.float64), pose, online, patch, drawn)
+
+
 def _pca_rgb(emb: np.ndarray) -> np.ndarray:
     """(H, W, 3) image of the first three principal components of a (D, H, W) embedding."""
     d, h, w = emb.shape
@@ -100,11 +130,7 @@ def _view(a: np.ndarray) -> np.ndarray:
 def localization_figure(model: torch.nn.Module, online_raster, aerial_patch, path: str | os.PathLike,
                         title: str = "") -> Path:
     """A PNG like the reference's Fig. 5: inputs, embeddings (first 3 PCA components), cost volume."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     on, ae = prepare_inputs(model, online_raster, aerial_patch)
     with torch.no_grad():
         out = model.eval()(on, ae)

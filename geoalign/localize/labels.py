@@ -24,8 +24,6 @@ from geoalign.io.store import DatasetStore
 from geoalign.io.tables import POSE_COLUMNS, columns_to_poses, read_table
 from geoalign.localize.config import check_modality
 
-# Truth labels are exact; this small sigma only feeds the sigma target (which is floored anyway).
-TRUTH_SIGMA = (0.05, 0.05, math.radians(0.1))
 SIGMA_COLUMNS = ("sigma_x", "sigma_y", "sigma_yaw")
 
 
@@ -62,7 +60,7 @@ class LabelSource:
     runs: dict[str, RunLabels]
     dsm: Raster
     rgb: Raster | None = None
-    # The SimTruth frame estimates are judged in: "map" (aerial data as stored), "world", or
+    # The truth frame estimates are judged in: "map" (aerial data as stored), "world", or
     # "self-consistent" (map-to-vehicle: rasters warped to the graph's frame, which has no truth of
     # its own: such models are evaluated with the truth labels on the aerial map as delivered).
     truth_frame: str = "map"
@@ -85,52 +83,18 @@ class LabelSource:
         return h.hexdigest()[:12]
 
 
-def _rasters(store: DatasetStore, modality: str) -> tuple[Raster, Raster | None]:
+def store_rasters(store: DatasetStore, modality: str) -> tuple[Raster, Raster | None]:
     """The store's DSM and, when the modality needs it, its orthophoto."""
     check_modality(modality)
     rgb = store.read_rgb() if "rgb" in modality else None
     return store.read_dsm(), rgb
 
 
-def truth_modality(modality: str) -> str:
-    """Which misregistration field the truth of ``modality`` follows (rgb+dsm: the DSM's)."""
-    return "rgb" if check_modality(modality) == "rgb" else "dsm"
-
-
-def truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, float, float] = TRUTH_SIGMA) -> LabelSource:
-    """The simulator's truth in the map frame (``SimTruth.map_poses``) with a small fixed sigma."""
-    from geoalign.sim.truth import SimTruth
-
-    truth = SimTruth.of(store)
-    runs = {}
-    for run in store.run_names:
-        t, T = truth.map_poses(run, truth_modality(modality))
-        runs[run] = RunLabels(t, T, np.tile(np.asarray(sigma, dtype=np.float64), (len(t), 1)))
-    dsm, rgb = _rasters(store, modality)
-    return LabelSource(f"truth-{truth_modality(modality)}", runs, dsm, rgb, "map", tuple(store.origin))
-
-
-def world_truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, float, float] = TRUTH_SIGMA) -> LabelSource:
-    """True world poses against the unaligned aerial data: perfect vehicle poses, *no alignment*.
-
-    For experiments: they differ from the map-frame truth by exactly the misregistration.
-    """
-    from geoalign.sim.truth import SimTruth
-
-    truth = SimTruth.of(store)
-    runs = {}
-    for run in store.run_names:
-        t, T = truth.world_poses(run)
-        runs[run] = RunLabels(t, T, np.tile(np.asarray(sigma, dtype=np.float64), (len(t), 1)))
-    dsm, rgb = _rasters(store, modality)
-    return LabelSource("world-truth", runs, dsm, rgb, "map", tuple(store.origin), "no alignment")
-
-
 def labels_from_poses(store: DatasetStore, name: str, poses: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
                       modality: str, default_sigma: tuple[float, float, float] = (0.1, 0.1, math.radians(0.2)),
                       dsm: Raster | None = None, rgb: Raster | None = None, truth_frame: str = "map") -> LabelSource:
     """A label source from in-memory poses ``{run: (t, T_map_vehicle, sigma or None)}``."""
-    store_dsm, store_rgb = (dsm, rgb) if dsm is not None else _rasters(store, modality)
+    store_dsm, store_rgb = (dsm, rgb) if dsm is not None else store_rasters(store, modality)
     if "rgb" in modality and store_rgb is None:
         raise GeoalignError(f"modality {modality!r} needs an RGB raster")
     runs = {}

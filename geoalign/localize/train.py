@@ -162,7 +162,7 @@ def _save(path: Path, obj: Any) -> None:
         torch.save(obj, tmp)
 
 
-def _compatible(ck: dict[str, Any], cfg: LocalizerConfig, modality: str, digest: str) -> bool:
+def checkpoint_compatible(ck: dict[str, Any], cfg: LocalizerConfig, modality: str, digest: str) -> bool:
     # through from_dict: a field added since the checkpoint was written reads as its default
     saved = LocalizerConfig.from_dict(ck["config"]).to_dict()
     a = {k: v for k, v in saved.items() if k not in _RESUMABLE}
@@ -240,7 +240,7 @@ def _maybe_resume(run: _Run, path: Path, cfg: LocalizerConfig, modality: str, di
         ck = torch.load(path, map_location=run.device, weights_only=False)
     except Exception as exc:  # a damaged checkpoint: say so rather than silently restarting
         raise GeoalignError(f"{path}: unreadable checkpoint ({exc}); delete it or use --force") from exc
-    if not _compatible(ck, cfg, modality, digest):
+    if not checkpoint_compatible(ck, cfg, modality, digest):
         raise GeoalignError(f"{path} belongs to another config, modality or label source; "
                             "use another output folder or --force to start over")
     run.load(ck)

@@ -1,1 +1,1 @@
-"""The synthetic world: scene, aerial products, misregistration, drives, sensors (DESIGN §6)."""
+"""The synthetic world: scene, aerial products, misregistration, drives, sensors (docs/simulator.md)."""

@@ -1,8 +1,9 @@
 """Evaluation of a localizer (learned or the NCC baseline) on the held-out region.
 
 Priors come from ``labels_for_prior`` perturbed by a fixed seeded draw (same distribution as in
-training); estimates are judged against the simulator's truth in the map frame (``SimTruth``,
-the field of the modality: rgb -> the orthophoto's, otherwise the DSM's), never against labels.
+training); estimates are judged against the simulator's truth in the map frame (the field of the
+modality: rgb -> the orthophoto's, otherwise the DSM's; evaluate/truth/labels.py), never against
+labels.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from geoalign.evaluate.metrics import (
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig, check_modality
-from geoalign.localize.labels import LabelSource, truth_modality
+from geoalign.evaluate.truth.labels import truth_se2
+from geoalign.localize.labels import LabelSource
 from geoalign.localize.samples import LocalizerDataset, build_sample_set, fixed_keys
 from geoalign.localize.train import torch_threads
 from geoalign.progress import NullProgress, Progress
@@ -66,23 +68,6 @@ def _check_geometry(model: torch.nn.Module, cfg: LocalizerConfig, modality: str)
         raise GeoalignError(f"the model uses modality {model.modality!r}, not {modality!r}")
 
 
-def _truth(store: DatasetStore, labels: LabelSource, modality: str, runs: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """SE(2) truth at the sample times: map frame (or world frame for warped rasters)."""
-    from geoalign.geometry import interpolate_poses
-    from geoalign.sim.truth import SimTruth
-
-    if labels.truth_frame not in ("map", "world"):
-        raise GeoalignError(f"labels {labels.name!r} live in the {labels.truth_frame} frame, which has no truth to "
-                            "score against: evaluate with --labels truth (the aerial map as delivered)")
-    truth = SimTruth.of(store)
-    out = np.zeros((len(t), 3))
-    for run in np.unique(runs):
-        m = runs == run
-        tt, T = truth.world_poses(run) if labels.truth_frame == "world" else truth.map_poses(run, truth_modality(modality))
-        out[m] = se2.from_se3(interpolate_poses(t[m], tt, T))
-    return out
-
-
 def _predict(model: torch.nn.Module, dataset: LocalizerDataset, keys: np.ndarray, dev: torch.device, batch: int,
              threads: int, progress: Progress, modality: str) -> tuple[np.ndarray, np.ndarray, float]:
     """(mu, sigma) per key in the prior frame, and the model's seconds per frame."""
@@ -101,7 +86,7 @@ def _predict(model: torch.nn.Module, dataset: LocalizerDataset, keys: np.ndarray
 
 
 def evaluate(store: DatasetStore, model: torch.nn.Module, labels_for_prior: LabelSource, modality: str,
-             cfg: LocalizerConfig, progress: Progress | None = None, seed: int = 0, max_samples: int | None = None,
+             cfg: LocalizerConfig, *, progress: Progress | None = None, seed: int = 0, max_samples: int | None = None,
              device: str | None = None, batch: int = 16) -> EvalResult:
     """Localize every held-out sample from a perturbed prior and score it against the truth."""
     check_modality(modality)
@@ -118,7 +103,7 @@ def evaluate(store: DatasetStore, model: torch.nn.Module, labels_for_prior: Labe
     idx = keys[:, 0].astype(int)
     prior = np.stack([dataset.prior(k)[0] for k in keys])
     estimate = se2.compose(prior, mu)
-    truth = _truth(store, labels_for_prior, modality, samples.index.run[idx], samples.index.t[idx])
+    truth = truth_se2(store, labels_for_prior, modality, samples.index.run[idx], samples.index.t[idx])
     info = {"labels": labels_for_prior.name, "modality": modality, "samples": len(keys), "seed": seed,
             "dropped": samples.dropped, "truth_frame": labels_for_prior.truth_frame, "model": type(model).__name__,
             "device": str(dev), "seconds_per_frame": per_frame,

@@ -1,0 +1,214 @@
+"""The library API: keyword-only functions that the command line and the benchmark both call.
+
+Stages: ``build_graph``, ``align`` (with the truth evaluation attached when the store has truth).
+Localizer: ``train_localizer``, ``evaluate_localizer``, ``localize_spin``. Each opens nothing it
+is not given, prints nothing, and raises ``GeoalignError`` on bad input.
+
+Label specs (``labels=``): ``truth`` (simulator truth in the map frame), ``world`` (true world
+poses against the unaligned aerial data: "no alignment" with perfect vehicle poses), ``none``
+(the self-consistent graph), ``vehicle-to-map``, ``map-to-vehicle``, a path to a pose table
+(``.parquet``), or the folder name of a later stage's output (``aligned/<name>/poses.parquet``
+or ``graphs/<name>/poses.parquet`` in the store).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoalign.errors import GeoalignError
+from geoalign.evaluate.truth import truth_judge
+from geoalign.graph.config import GraphConfig
+from geoalign.io.stage import STAGES, StageOutcome
+from geoalign.io.store import DatasetStore
+from geoalign.localize import se2
+from geoalign.localize.config import LocalizerConfig, check_modality, localizer_preset
+from geoalign.localize.labels import LabelSource, labels_from_poses_parquet
+from geoalign.progress import NullProgress, Progress
+
+# the label-source names -> the stage that holds their poses
+LABEL_SOURCES = {"none": "graph", "vehicle-to-map": "vehicle-to-map"}
+StoreLike = DatasetStore | str | os.PathLike
+
+
+def open_store(store: StoreLike) -> DatasetStore:
+    return store if isinstance(store, DatasetStore) else DatasetStore.open(store)
+
+
+# --- stages ------------------------------------------------------------------------------------
+
+
+def build_graph(*, store: StoreLike, config: GraphConfig | None = None, progress: Progress | None = None,
+                force: bool = False) -> StageOutcome:
+    """The self-consistent graph into ``graphs/self_consistent/`` (skipped when current)."""
+    from geoalign.graph.stage import run_graph_stage
+
+    s = open_store(store)
+    return run_graph_stage(s, config or GraphConfig(), progress or NullProgress(), force=force,
+                           judge=truth_judge("graph", s))
+
+
+def align(*, store: StoreLike, method: str, graph_config: GraphConfig | None = None, config=None,
+          progress: Progress | None = None, force: bool = False) -> StageOutcome:
+    """One alignment (``vehicle-to-map`` or ``map-to-vehicle``) into ``aligned/<method>/``;
+    ``config`` is that method's config (default: its defaults)."""
+    s, progress = open_store(store), progress or NullProgress()
+    if method == "vehicle-to-map":
+        from geoalign.align.vehicle_to_map import VehicleToMapConfig
+        from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
+
+        return run_vehicle_to_map_stage(s, graph_config or GraphConfig(), config or VehicleToMapConfig(), progress,
+                                        force=force, judge=truth_judge(method, s))
+    if method == "map-to-vehicle":
+        from geoalign.align.map_to_vehicle import MapToVehicleConfig
+        from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
+
+        return run_map_to_vehicle_stage(s, config or MapToVehicleConfig(), progress, force=force,
+                                        judge=truth_judge(method, s))
+    raise GeoalignError(f"unknown method {method!r}; use vehicle-to-map or map-to-vehicle")
+
+
+# --- labels ------------------------------------------------------------------------------------
+
+
+def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource:
+    """The label source named by ``spec`` (see the module docstring)."""
+    from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
+
+    check_modality(modality)
+    if spec == "truth":
+        return truth_labels(store, modality)
+    if spec == "world":
+        return world_truth_labels(store, modality)
+    if spec == "map-to-vehicle":
+        return warped_map_labels(store, modality)
+    if spec in LABEL_SOURCES:
+        path = store.root / STAGES[LABEL_SOURCES[spec]].relative / "poses.parquet"
+        if not path.is_file():
+            raise GeoalignError(f"labels {spec!r} need {path}: run the {LABEL_SOURCES[spec]} stage first")
+        return labels_from_poses_parquet(store, path, modality, name=STAGES[LABEL_SOURCES[spec]].folder)
+    path = Path(spec)
+    if path.suffix == ".parquet":
+        if not path.is_file():
+            raise GeoalignError(f"pose table not found: {path}")
+        return labels_from_poses_parquet(store, path, modality)
+    for kind in ("aligned", "graphs"):
+        candidate = store.stage_dir(kind, spec) / "poses.parquet"
+        if candidate.is_file():
+            return labels_from_poses_parquet(store, candidate, modality, name=spec)
+    raise GeoalignError(f"unknown labels {spec!r}: use truth, world, none, vehicle-to-map, map-to-vehicle, a .parquet "
+                        f"pose table, or a name under {store.root}/aligned or /graphs that holds poses.parquet")
+
+
+def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
+    """Map-to-vehicle labels: the self-consistent poses with the aerial rasters warped to them."""
+    from geoalign.io.raster import read_raster
+
+    warped = store.root / STAGES["map-to-vehicle"].relative
+    poses = store.root / STAGES["graph"].relative / "poses.parquet"
+    if not (warped / "dsm.tif").is_file() or not poses.is_file():
+        raise GeoalignError(f"map-to-vehicle labels need {poses} and {warped}/dsm.tif: run `geoalign graph` "
+                            "and `geoalign align --method map-to-vehicle` first")
+    rgb = read_raster(warped / "rgb.tif") if "rgb" in modality else None
+    return labels_from_poses_parquet(store, poses, modality, name="map-to-vehicle", dsm=read_raster(warped / "dsm.tif"),
+                                     rgb=rgb, truth_frame="self-consistent")
+
+
+# --- the localizer -----------------------------------------------------------------------------
+
+
+def safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_.-") or "model"
+
+
+def default_model_dir(store: DatasetStore, labels: str, modality: str) -> Path:
+    return store.stage_dir("models", safe_name(f"{Path(labels).stem}-{modality}"))
+
+
+def localizer_config(*, preset: str = "demo", overrides: dict[str, Any] | None = None, steps: int | None = None,
+                     seed: int | None = None, yaw: str | None = None) -> LocalizerConfig:
+    """The localizer ``preset`` with ``overrides`` (e.g. a config file's ``localizer`` section) and
+    then the given fields (``yaw``: the yaw representation, "rotated" or "polar") on top."""
+    if steps is not None and steps < 1:
+        raise GeoalignError(f"steps must be >= 1, got {steps}")
+    given = {k: v for k, v in (("steps", steps), ("seed", seed), ("yaw_representation", yaw)) if v is not None}
+    return localizer_preset(preset, **{**(overrides or {}), **given})
+
+
+def train_localizer(*, store: StoreLike, labels: str = "truth", modality: str = "dsm", out: str | os.PathLike | None = None,
+                    config: LocalizerConfig | None = None, device: str | None = None, force: bool = False,
+                    progress: Progress | None = None):
+    """Train a localizer on a label source with ``config`` (default: the ``demo`` preset); returns
+    the ``TrainResult`` (model in ``out`` or ``models/<labels>-<modality>``)."""
+    from geoalign.localize.train import train
+
+    s = open_store(store)
+    source = resolve_labels(s, labels, modality)
+    out_dir = Path(out) if out is not None else default_model_dir(s, labels, modality)
+    return train(s, source, modality, config or localizer_preset("demo"), out_dir, progress or NullProgress(),
+                 device=device, force=force)
+
+
+def load_model(model: str | os.PathLike, *, modality: str | None = None, preset: str = "demo"):
+    """(model, its config, its modality) for a trained-model folder or ``baseline`` (NCC, which
+    needs ``modality`` and takes its geometry from the localizer ``preset``)."""
+    if str(model) == "baseline":
+        from geoalign.localize.baseline import NCCBaseline
+
+        if modality is None:
+            raise GeoalignError("the NCC baseline needs a modality (--modality dsm, rgb or rgb+dsm)")
+        cfg = localizer_preset(preset)
+        return NCCBaseline(cfg, check_modality(modality)), cfg, modality
+    from geoalign.localize.infer import load_localizer
+
+    loaded = load_localizer(model)
+    if modality is not None and check_modality(modality) != loaded.modality:
+        raise GeoalignError(f"{model} was trained on {loaded.modality!r}, not {modality!r}")
+    return loaded, loaded.cfg, loaded.modality
+
+
+def evaluate_localizer(*, store: StoreLike, model: str | os.PathLike, labels: str = "truth", modality: str | None = None,
+                       out: str | os.PathLike | None = None, name: str | None = None, preset: str = "demo",
+                       max_samples: int | None = None, seed: int = 0, device: str | None = None,
+                       progress: Progress | None = None):
+    """Evaluate a trained model (folder) or ``baseline`` on the held-out region against the truth;
+    writes ``<name>.json`` and ``<name>.md`` (default: the store's reports/) and returns the
+    ``EvalResult``."""
+    from geoalign.evaluate.localizer import evaluate
+
+    s = open_store(store)
+    net, cfg, modality = load_model(model, modality=modality, preset=preset)
+    source = resolve_labels(s, labels, modality)
+    result = evaluate(s, net, source, modality, cfg, progress=progress or NullProgress(), seed=seed,
+                      max_samples=max_samples, device=device)
+    label = name or safe_name(f"localize-{Path(model).name}-{Path(labels).stem}-{modality}")
+    result.write(Path(out) if out is not None else s.stage_dir("reports"), label)
+    return result
+
+
+def localize_spin(*, store: StoreLike, model: str | os.PathLike, run: str, spin: int, labels: str = "truth",
+                  modality: str | None = None, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                  figure: str | os.PathLike | None = None, preset: str = "demo"):
+    """Localize the window ending at spin ``spin`` of ``run`` from the label pose moved by
+    ``offset`` (m, m, deg); returns the ``WindowLocalization`` (estimate in the prior frame,
+    prior and pose in the local map frame, figure)."""
+    from geoalign.localize.infer import localize_window
+    from geoalign.localize.raster import AerialMaps
+    from geoalign.localize.samples import OnlineRasterBuilder
+
+    s = open_store(store)
+    net, cfg, modality = load_model(model, modality=modality, preset=preset)
+    source = resolve_labels(s, labels, modality)
+    t_spin = s.spins(run).timestamps
+    if not 0 <= spin < len(t_spin):
+        raise GeoalignError(f"spin {spin} out of range: run {run} has {len(t_spin)} spins")
+    T, _, inside = source.run(run).at(t_spin[[spin]])
+    if not inside[0]:
+        raise GeoalignError(f"run {run} spin {spin} lies outside the labels' time span")
+    prior = se2.compose(se2.from_se3(T[0]), np.array([offset[0], offset[1], np.radians(offset[2])]))
+    return localize_window(net, builder=OnlineRasterBuilder(s, source, cfg), maps=AerialMaps(source.dsm, source.rgb, source.origin),
+                           run=run, spin=spin, prior=prior, z=float(T[0][2, 3]), figure=figure)

@@ -1,0 +1,83 @@
+"""The stage skeleton (geoalign/io/stage.py): a stage is skipped only when every input digest and
+its config are unchanged, writes all or nothing, and records report, config and meta."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from geoalign.io.stage import STAGES, Stage, digest_config, digest_files
+
+
+def make_stage(tmp_path, calls: list[str], inputs: dict[str, str], config: dict, fail: bool = False) -> Stage:
+    def compute() -> int:
+        calls.append("compute")
+        return 41
+
+    def write(result: int, folder) -> dict:
+        (folder / "result.txt").write_text(str(result + 1))
+        if fail:
+            raise RuntimeError("disk on fire")
+        return {"answer": result + 1}
+
+    return Stage(out=tmp_path / "out", inputs=inputs, config=config, compute=compute, write=write)
+
+
+def test_a_current_stage_is_reused_and_a_changed_input_or_config_rebuilds(tmp_path) -> None:
+    data = tmp_path / "input.bin"
+    data.write_bytes(b"a" * 1000)
+    calls: list[str] = []
+
+    def inputs(config: dict) -> dict[str, str]:
+        return {"data": digest_files([data]), "config": digest_config(config)}
+
+    config = {"section": {"k": 1}}
+    first = make_stage(tmp_path, calls, inputs(config), config).run()
+    assert not first.reused and first.report == {"answer": 42} and calls == ["compute"]
+    again = make_stage(tmp_path, calls, inputs(config), config).run()
+    assert again.reused and again.report == {"answer": 42} and calls == ["compute"]
+    data.write_bytes(b"a" * 500 + b"b" + b"a" * 499)  # same size, one byte changed
+    assert not make_stage(tmp_path, calls, inputs(config), config).run().reused
+    other = {"section": {"k": 2}}
+    assert not make_stage(tmp_path, calls, inputs(other), other).run().reused
+    assert make_stage(tmp_path, calls, inputs(other), other).run().reused
+    assert not make_stage(tmp_path, calls, inputs(other), other).run(force=True).reused
+    assert calls == ["compute"] * 4
+
+
+def test_outputs_report_config_meta_and_the_judge(tmp_path) -> None:
+    config = {"graph": {"node_every": 2, "sizes": (1.0, 2.0)}}
+    stage = make_stage(tmp_path, [], {"config": digest_config(config)}, config)
+    outcome = stage.run(judge=lambda result, folder: {"truth_error": result / 1000})
+    out = outcome.out
+    assert (out / "result.txt").read_text() == "42"
+    assert json.loads((out / "report.json").read_text()) == {"answer": 42, "truth_error": 0.041}
+    assert yaml.safe_load((out / "config.yaml").read_text()) == {"graph": {"node_every": 2, "sizes": [1.0, 2.0]}}
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["report"]["truth_error"] == 0.041 and meta["inputs"] == stage.inputs and "numpy" in meta["versions"]
+
+
+def test_a_failed_write_leaves_the_previous_output_alone(tmp_path) -> None:
+    config: dict = {}
+    make_stage(tmp_path, [], {"v": "1"}, config).run()
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        make_stage(tmp_path, [], {"v": "2"}, config, fail=True).run()
+    assert json.loads((tmp_path / "out" / "meta.json").read_text())["inputs"] == {"v": "1"}
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no half-written folder beside it
+
+
+def test_every_stage_has_one_place_in_a_store() -> None:
+    places = [spec.relative for spec in STAGES.values()]
+    assert len(set(places)) == len(places) == 3
+    assert {spec.kind for spec in STAGES.values()} == {"graphs", "aligned"}
+
+
+def test_numpy_values_in_a_config_are_written_as_plain_yaml(tmp_path) -> None:
+    import numpy as np
+
+    config = {"registration": {"sigma_floor_rot_rad": np.deg2rad(0.05), "counts": np.array([1, 2])}}
+    out = make_stage(tmp_path, [], {}, config).run().out
+    assert yaml.safe_load((out / "config.yaml").read_text()) == {
+        "registration": {"sigma_floor_rot_rad": pytest.approx(np.deg2rad(0.05)), "counts": [1, 2]}}
