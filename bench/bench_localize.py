@@ -111,7 +111,7 @@ def bench_samples(path: str, cfg) -> None:
     """Online raster (5 spins) and aerial patch from a store, per sample."""
     from geoalign.io.store import DatasetStore
     from geoalign.localize import se2
-    from geoalign.localize.labels import truth_labels
+    from geoalign.evaluate.truth.labels import truth_labels
     from geoalign.localize.raster import AerialMaps, aerial_patch
     from geoalign.localize.samples import OnlineRasterBuilder, select_samples
 

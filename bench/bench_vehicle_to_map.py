@@ -26,10 +26,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoalign.align.vehicle_to_map import VehicleToMapConfig, dsm_target_for, register_node
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved
-from geoalign.graph.config import GraphConfig
+from geoalign.api import build_graph
 from geoalign.evaluate.trajectory_metrics import rms
-from geoalign.graph.stage import read_graph_poses, run_graph_stage
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.stage import load_self_consistent
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress
 
@@ -42,7 +42,7 @@ def _store(argv: list[str], tmp: str) -> DatasetStore:
 
     simulate(load_sim_preset("tiny"), Path(tmp) / "world")
     store = DatasetStore.open(Path(tmp) / "world")
-    run_graph_stage(store, GraphConfig(), NullProgress())
+    build_graph(store=store, config=GraphConfig(), progress=NullProgress())
     return store
 
 
@@ -50,14 +50,13 @@ def main(argv: list[str]) -> None:
     n_nodes = int(argv[argv.index("--nodes") + 1]) if "--nodes" in argv else 80
     with tempfile.TemporaryDirectory() as tmp:
         store = _store(argv, tmp)
-        sc = read_graph_poses(store)
-        runs = _nodes_like_saved(store, GraphConfig(), sc)
-        T_sc = [sc[r.run]["T"] for r in runs]
+        sc = load_self_consistent(store, GraphConfig())
+        runs = sc.runs
         cfg = VehicleToMapConfig()
         todo = [(r, k) for r, run in enumerate(runs) for k in range(0, len(run), cfg.every)]
         picked = [todo[i] for i in np.unique(np.linspace(0, len(todo) - 1, min(n_nodes, len(todo))).astype(int))]
         t0 = time.perf_counter()
-        target = dsm_target_for(store, T_sc, cfg)
+        target = dsm_target_for(store, sc.T, cfg)
         target_s = time.perf_counter() - t0
         truth = None
         if store.has_truth:
@@ -68,7 +67,7 @@ def main(argv: list[str]) -> None:
         for name, c in (("ranges 30 m, then 60 m (stage)", cfg),
                         ("one range, 60 m (peer)", dataclasses.replace(cfg, submap_ranges_m=(60.0,)))):
             t1 = time.perf_counter()
-            results = [register_node(store, runs, T_sc, r, k, target, c) for r, k in picked]
+            results = [register_node(store, sc, r, k, target, c) for r, k in picked]
             seconds = time.perf_counter() - t1
             row = {"setting": name, "nodes": len(results), "nodes_per_s": len(results) / seconds,
                    "accepted": sum(u.accepted for u in results), "degenerate": sum(u.degenerate for u in results)}

@@ -42,18 +42,27 @@ def open_store(store: StoreLike) -> DatasetStore:
 # --- stages ------------------------------------------------------------------------------------
 
 
-def build_graph(*, store: StoreLike, config: GraphConfig | None = None, progress: Progress | None = None,
-                force: bool = False) -> StageOutcome:
+def build_graph(
+    *, store: StoreLike, config: GraphConfig | None = None, progress: Progress | None = None, force: bool = False
+) -> StageOutcome:
     """The self-consistent graph into ``graphs/self_consistent/`` (skipped when current)."""
     from geoalign.graph.stage import run_graph_stage
 
     s = open_store(store)
-    return run_graph_stage(s, config or GraphConfig(), progress or NullProgress(), force=force,
-                           judge=truth_judge("graph", s))
+    return run_graph_stage(
+        s, config or GraphConfig(), progress or NullProgress(), force=force, judge=truth_judge("graph", s)
+    )
 
 
-def align(*, store: StoreLike, method: str, graph_config: GraphConfig | None = None, config=None,
-          progress: Progress | None = None, force: bool = False) -> StageOutcome:
+def align(
+    *,
+    store: StoreLike,
+    method: str,
+    graph_config: GraphConfig | None = None,
+    config=None,
+    progress: Progress | None = None,
+    force: bool = False,
+) -> StageOutcome:
     """One alignment (``vehicle-to-map`` or ``map-to-vehicle``) into ``aligned/<method>/``;
     ``config`` is that method's config (default: its defaults)."""
     s, progress = open_store(store), progress or NullProgress()
@@ -61,14 +70,21 @@ def align(*, store: StoreLike, method: str, graph_config: GraphConfig | None = N
         from geoalign.align.vehicle_to_map import VehicleToMapConfig
         from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 
-        return run_vehicle_to_map_stage(s, graph_config or GraphConfig(), config or VehicleToMapConfig(), progress,
-                                        force=force, judge=truth_judge(method, s))
+        return run_vehicle_to_map_stage(
+            s,
+            graph_config or GraphConfig(),
+            config or VehicleToMapConfig(),
+            progress,
+            force=force,
+            judge=truth_judge(method, s),
+        )
     if method == "map-to-vehicle":
         from geoalign.align.map_to_vehicle import MapToVehicleConfig
         from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
 
-        return run_map_to_vehicle_stage(s, config or MapToVehicleConfig(), progress, force=force,
-                                        judge=truth_judge(method, s))
+        return run_map_to_vehicle_stage(
+            s, config or MapToVehicleConfig(), progress, force=force, judge=truth_judge(method, s)
+        )
     raise GeoalignError(f"unknown method {method!r}; use vehicle-to-map or map-to-vehicle")
 
 
@@ -100,8 +116,10 @@ def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource
         candidate = store.stage_dir(kind, spec) / "poses.parquet"
         if candidate.is_file():
             return labels_from_poses_parquet(store, candidate, modality, name=spec)
-    raise GeoalignError(f"unknown labels {spec!r}: use truth, world, none, vehicle-to-map, map-to-vehicle, a .parquet "
-                        f"pose table, or a name under {store.root}/aligned or /graphs that holds poses.parquet")
+    raise GeoalignError(
+        f"unknown labels {spec!r}: use truth, world, none, vehicle-to-map, map-to-vehicle, a .parquet "
+        f"pose table, or a name under {store.root}/aligned or /graphs that holds poses.parquet"
+    )
 
 
 def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
@@ -111,11 +129,20 @@ def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
     warped = store.root / STAGES["map-to-vehicle"].relative
     poses = store.root / STAGES["graph"].relative / "poses.parquet"
     if not (warped / "dsm.tif").is_file() or not poses.is_file():
-        raise GeoalignError(f"map-to-vehicle labels need {poses} and {warped}/dsm.tif: run `geoalign graph` "
-                            "and `geoalign align --method map-to-vehicle` first")
+        raise GeoalignError(
+            f"map-to-vehicle labels need {poses} and {warped}/dsm.tif: run `geoalign graph` "
+            "and `geoalign align --method map-to-vehicle` first"
+        )
     rgb = read_raster(warped / "rgb.tif") if "rgb" in modality else None
-    return labels_from_poses_parquet(store, poses, modality, name="map-to-vehicle", dsm=read_raster(warped / "dsm.tif"),
-                                     rgb=rgb, truth_frame="self-consistent")
+    return labels_from_poses_parquet(
+        store,
+        poses,
+        modality,
+        name="map-to-vehicle",
+        dsm=read_raster(warped / "dsm.tif"),
+        rgb=rgb,
+        truth_frame="self-consistent",
+    )
 
 
 # --- the localizer -----------------------------------------------------------------------------
@@ -129,8 +156,14 @@ def default_model_dir(store: DatasetStore, labels: str, modality: str) -> Path:
     return store.stage_dir("models", safe_name(f"{Path(labels).stem}-{modality}"))
 
 
-def localizer_config(*, preset: str = "demo", overrides: dict[str, Any] | None = None, steps: int | None = None,
-                     seed: int | None = None, yaw: str | None = None) -> LocalizerConfig:
+def localizer_config(
+    *,
+    preset: str = "demo",
+    overrides: dict[str, Any] | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    yaw: str | None = None,
+) -> LocalizerConfig:
     """The localizer ``preset`` with ``overrides`` (e.g. a config file's ``localizer`` section) and
     then the given fields (``yaw``: the yaw representation, "rotated" or "polar") on top."""
     if steps is not None and steps < 1:
@@ -139,9 +172,17 @@ def localizer_config(*, preset: str = "demo", overrides: dict[str, Any] | None =
     return localizer_preset(preset, **{**(overrides or {}), **given})
 
 
-def train_localizer(*, store: StoreLike, labels: str = "truth", modality: str = "dsm", out: str | os.PathLike | None = None,
-                    config: LocalizerConfig | None = None, device: str | None = None, force: bool = False,
-                    progress: Progress | None = None):
+def train_localizer(
+    *,
+    store: StoreLike,
+    labels: str = "truth",
+    modality: str = "dsm",
+    out: str | os.PathLike | None = None,
+    config: LocalizerConfig | None = None,
+    device: str | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+):
     """Train a localizer on a label source with ``config`` (default: the ``demo`` preset); returns
     the ``TrainResult`` (model in ``out`` or ``models/<labels>-<modality>``)."""
     from geoalign.localize.train import train
@@ -149,8 +190,16 @@ def train_localizer(*, store: StoreLike, labels: str = "truth", modality: str = 
     s = open_store(store)
     source = resolve_labels(s, labels, modality)
     out_dir = Path(out) if out is not None else default_model_dir(s, labels, modality)
-    return train(s, source, modality, config or localizer_preset("demo"), out_dir, progress or NullProgress(),
-                 device=device, force=force)
+    return train(
+        s,
+        source,
+        modality,
+        config or localizer_preset("demo"),
+        out_dir,
+        progress or NullProgress(),
+        device=device,
+        force=force,
+    )
 
 
 def load_model(model: str | os.PathLike, *, modality: str | None = None, preset: str = "demo"):
@@ -171,10 +220,20 @@ def load_model(model: str | os.PathLike, *, modality: str | None = None, preset:
     return loaded, loaded.cfg, loaded.modality
 
 
-def evaluate_localizer(*, store: StoreLike, model: str | os.PathLike, labels: str = "truth", modality: str | None = None,
-                       out: str | os.PathLike | None = None, name: str | None = None, preset: str = "demo",
-                       max_samples: int | None = None, seed: int = 0, device: str | None = None,
-                       progress: Progress | None = None):
+def evaluate_localizer(
+    *,
+    store: StoreLike,
+    model: str | os.PathLike,
+    labels: str = "truth",
+    modality: str | None = None,
+    out: str | os.PathLike | None = None,
+    name: str | None = None,
+    preset: str = "demo",
+    max_samples: int | None = None,
+    seed: int = 0,
+    device: str | None = None,
+    progress: Progress | None = None,
+):
     """Evaluate a trained model (folder) or ``baseline`` on the held-out region against the truth;
     writes ``<name>.json`` and ``<name>.md`` (default: the store's reports/) and returns the
     ``EvalResult``."""
@@ -183,16 +242,34 @@ def evaluate_localizer(*, store: StoreLike, model: str | os.PathLike, labels: st
     s = open_store(store)
     net, cfg, modality = load_model(model, modality=modality, preset=preset)
     source = resolve_labels(s, labels, modality)
-    result = evaluate(s, net, source, modality, cfg, progress=progress or NullProgress(), seed=seed,
-                      max_samples=max_samples, device=device)
+    result = evaluate(
+        s,
+        net,
+        source,
+        modality,
+        cfg,
+        progress=progress or NullProgress(),
+        seed=seed,
+        max_samples=max_samples,
+        device=device,
+    )
     label = name or safe_name(f"localize-{Path(model).name}-{Path(labels).stem}-{modality}")
     result.write(Path(out) if out is not None else s.stage_dir("reports"), label)
     return result
 
 
-def localize_spin(*, store: StoreLike, model: str | os.PathLike, run: str, spin: int, labels: str = "truth",
-                  modality: str | None = None, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                  figure: str | os.PathLike | None = None, preset: str = "demo"):
+def localize_spin(
+    *,
+    store: StoreLike,
+    model: str | os.PathLike,
+    run: str,
+    spin: int,
+    labels: str = "truth",
+    modality: str | None = None,
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    figure: str | os.PathLike | None = None,
+    preset: str = "demo",
+):
     """Localize the window ending at spin ``spin`` of ``run`` from the label pose moved by
     ``offset`` (m, m, deg); returns the ``WindowLocalization`` (estimate in the prior frame,
     prior and pose in the local map frame, figure)."""
@@ -210,5 +287,13 @@ def localize_spin(*, store: StoreLike, model: str | os.PathLike, run: str, spin:
     if not inside[0]:
         raise GeoalignError(f"run {run} spin {spin} lies outside the labels' time span")
     prior = se2.compose(se2.from_se3(T[0]), np.array([offset[0], offset[1], np.radians(offset[2])]))
-    return localize_window(net, builder=OnlineRasterBuilder(s, source, cfg), maps=AerialMaps(source.dsm, source.rgb, source.origin),
-                           run=run, spin=spin, prior=prior, z=float(T[0][2, 3]), figure=figure)
+    return localize_window(
+        net,
+        builder=OnlineRasterBuilder(s, source, cfg),
+        maps=AerialMaps(source.dsm, source.rgb, source.origin),
+        run=run,
+        spin=spin,
+        prior=prior,
+        z=float(T[0][2, 3]),
+        figure=figure,
+    )

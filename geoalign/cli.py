@@ -7,15 +7,17 @@ from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import typer
 
 from geoalign.errors import GeoalignError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Global geo-alignment of vehicle drives and aerial data.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Global geo-alignment of vehicle drives and aerial data."
+)
 
 
 def _fail(message: str) -> None:
@@ -101,7 +103,9 @@ CONFIG_HELP = "A stage config file (YAML, sections graph / vehicle_to_map / map_
 def graph(
     dataset: Path = typer.Argument(..., help="Dataset store."),
     force: bool = typer.Option(False, "--force", help="Rebuild even if a current graph exists."),
-    node_every: int = typer.Option(None, "--node-every", help="One pose node per this many spins (default: the config's, 1)."),
+    node_every: int = typer.Option(
+        None, "--node-every", help="One pose node per this many spins (default: the config's, 1)."
+    ),
     no_loops: bool = typer.Option(False, "--no-loops", help="GNSS + odometry only."),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
@@ -125,10 +129,15 @@ def align(
     dataset: Path = typer.Argument(..., help="Dataset store with a self-consistent graph."),
     method: str = typer.Option("vehicle-to-map", "--method", help="vehicle-to-map | map-to-vehicle."),
     force: bool = typer.Option(False, "--force", help="Recompute even if current."),
-    every: int = typer.Option(None, "--every", help="vehicle-to-map: register every n-th graph node against the DSM (default 10)."),
-    unaries: str = typer.Option(None, "--unaries",
-                                help="vehicle-to-map: field (measurements of the map's correction field where the "
-                                     "features are; default) | pose (the reference's pose prior at the node)."),
+    every: int = typer.Option(
+        None, "--every", help="vehicle-to-map: register every n-th graph node against the DSM (default 10)."
+    ),
+    unaries: str = typer.Option(
+        None,
+        "--unaries",
+        help="vehicle-to-map: field (measurements of the map's correction field where the "
+        "features are; default) | pose (the reference's pose prior at the node).",
+    ),
     tile: float = typer.Option(None, "--tile", help="map-to-vehicle: tile size in metres (default 32)."),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
@@ -142,22 +151,32 @@ def align(
     stage_cfg = configs.for_method(method)
     given = {"vehicle-to-map": {"every": every, "unaries": unaries}, "map-to-vehicle": {"tile_m": tile}}[method]
     stage_cfg = dataclasses.replace(stage_cfg, **{k: v for k, v in given.items() if v is not None})
-    _run_stage(f"{method} alignment", lambda p: api.align(store=dataset, method=method, graph_config=configs.graph,
-                                                          config=stage_cfg, progress=p, force=force))
+    _run_stage(
+        f"{method} alignment",
+        lambda p: api.align(
+            store=dataset, method=method, graph_config=configs.graph, config=stage_cfg, progress=p, force=force
+        ),
+    )
 
 
 @app.command()
 @friendly_errors
 def train(
     dataset: Path = typer.Argument(..., help="Dataset store."),
-    labels: str = typer.Option("vehicle-to-map", "--labels", help="none | map-to-vehicle | vehicle-to-map | truth | world | a poses.parquet."),
+    labels: str = typer.Option(
+        "vehicle-to-map", "--labels", help="none | map-to-vehicle | vehicle-to-map | truth | world | a poses.parquet."
+    ),
     modality: str = typer.Option("dsm", "--modality", help="rgb | dsm | rgb+dsm."),
     out: Path = typer.Option(None, "--out", help="Model folder (default models/<labels>-<modality>)."),
     steps: int = typer.Option(None, "--steps", help="Training steps (default from the preset)."),
     preset: str = typer.Option("demo", "--preset", help="Localizer preset: tiny | demo | city."),
     device: str = typer.Option(None, "--device", help="cpu or cuda (default: cuda if available)."),
     force: bool = typer.Option(False, "--force", help="Retrain even if a finished model exists."),
-    yaw: str = typer.Option(None, "--yaw", help="Yaw candidates by 'rotated' templates or the 'polar' representation (default from the preset)."),
+    yaw: str = typer.Option(
+        None,
+        "--yaw",
+        help="Yaw candidates by 'rotated' templates or the 'polar' representation (default from the preset).",
+    ),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP + " Its localizer section overrides the preset."),
 ) -> None:
     """Train the learned localizer on a label source and aerial modality (resumes if interrupted)."""
@@ -168,8 +187,16 @@ def train(
     cfg = api.localizer_config(preset=preset, overrides=read_config_file(config).localizer, steps=steps, yaw=yaw)
     progress = RichProgress()
     with progress.running():
-        result = api.train_localizer(store=dataset, labels=labels, modality=modality, out=out, config=cfg,
-                                     device=device, force=force, progress=progress)
+        result = api.train_localizer(
+            store=dataset,
+            labels=labels,
+            modality=modality,
+            out=out,
+            config=cfg,
+            device=device,
+            force=force,
+            progress=progress,
+        )
     typer.echo(f"wrote {result.model_path} ({result.steps} steps, {result.seconds:.0f} s)")
 
 
@@ -180,7 +207,9 @@ def evaluate(
     model: str = typer.Option(..., "--model", help="A model folder, or 'baseline' (NCC, no learning)."),
     labels: str = typer.Option("vehicle-to-map", "--labels", help="Label source of the priors (as for train)."),
     modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
-    preset: str = typer.Option("demo", "--preset", help="The baseline's sample geometry: localizer preset tiny | demo | city."),
+    preset: str = typer.Option(
+        "demo", "--preset", help="The baseline's sample geometry: localizer preset tiny | demo | city."
+    ),
     max_samples: int = typer.Option(None, "--max-samples"),
 ) -> None:
     """RMS / P50 / P99 lateral, longitudinal, yaw error on the held-out region, vs map-frame truth."""
@@ -190,8 +219,15 @@ def evaluate(
 
     progress = RichProgress()
     with progress.running():
-        result = api.evaluate_localizer(store=dataset, model=model, labels=labels, modality=modality, preset=preset,
-                                        max_samples=max_samples, progress=progress)
+        result = api.evaluate_localizer(
+            store=dataset,
+            model=model,
+            labels=labels,
+            modality=modality,
+            preset=preset,
+            max_samples=max_samples,
+            progress=progress,
+        )
     typer.echo(markdown_table({str(model): result.metrics}))
 
 
@@ -210,11 +246,14 @@ def localize(
     """Localize one spin window from a perturbed prior: x, y, theta and their sigmas."""
     from geoalign import api
 
-    shot = api.localize_spin(store=dataset, model=model, run=run, spin=spin, labels=labels, modality=modality,
-                             offset=offset, figure=figure)
+    shot = api.localize_spin(
+        store=dataset, model=model, run=run, spin=spin, labels=labels, modality=modality, offset=offset, figure=figure
+    )
     est = shot.estimate
-    typer.echo(f"estimate in the prior frame: x {est[0]:+.3f} m, y {est[1]:+.3f} m, theta {np.degrees(est[2]):+.3f} deg "
-               f"(sigma {est[3]:.3f} m, {est[4]:.3f} m, {np.degrees(est[5]):.3f} deg)")
+    typer.echo(
+        f"estimate in the prior frame: x {est[0]:+.3f} m, y {est[1]:+.3f} m, theta {np.degrees(est[2]):+.3f} deg "
+        f"(sigma {est[3]:.3f} m, {est[4]:.3f} m, {np.degrees(est[5]):.3f} deg)"
+    )
     if figure is not None:
         typer.echo(f"wrote {figure}")
 
@@ -232,7 +271,9 @@ def _run_stage(title: str, run: Callable) -> None:
     report, out = outcome.report, outcome.out
     console = Console()
     if outcome.reused:
-        console.print(f"[yellow]current:[/] {out} was made from the same inputs; its report (use --force to recompute):")
+        console.print(
+            f"[yellow]current:[/] {out} was made from the same inputs; its report (use --force to recompute):"
+        )
     console.print(_report_table(title, report))
     for key, rows in report.items():
         if isinstance(rows, list) and rows and isinstance(rows[0], dict):
@@ -273,12 +314,18 @@ def _rows_table(title: str, rows: list[dict]):
 def benchmark(
     preset: str = typer.Option("demo", "--preset", help="World preset: tiny | demo | city."),
     out: Path = typer.Option(..., "--out", help="Benchmark folder (the world is simulated into OUT/world, or reused)."),
-    localizer: str = typer.Option(None, "--localizer", help="Localizer preset (default: the world's; city on CPU: demo)."),
-    methods: str = typer.Option("none,map-to-vehicle,vehicle-to-map", "--methods", help="Label sources, comma-separated."),
+    localizer: str = typer.Option(
+        None, "--localizer", help="Localizer preset (default: the world's; city on CPU: demo)."
+    ),
+    methods: str = typer.Option(
+        "none,map-to-vehicle,vehicle-to-map", "--methods", help="Label sources, comma-separated."
+    ),
     modalities: str = typer.Option("rgb,dsm,rgb+dsm", "--modalities", help="Aerial modalities, comma-separated."),
     steps: int = typer.Option(None, "--steps", help="Training steps per model (default: the localizer preset's)."),
     max_samples: int = typer.Option(None, "--max-samples", help="Held-out samples per evaluation (default: all)."),
-    jobs: int = typer.Option(None, "--jobs", help="Models trained side by side (default: 2 on >= 2 CPUs without a GPU)."),
+    jobs: int = typer.Option(
+        None, "--jobs", help="Models trained side by side (default: 2 on >= 2 CPUs without a GPU)."
+    ),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
 ) -> None:
     """The ablation: {none, map-to-vehicle, vehicle-to-map} x {rgb, dsm, rgb+dsm}, resumable."""
@@ -286,8 +333,16 @@ def benchmark(
     from geoalign.evaluate.benchmark_plan import BenchmarkPlan, default_jobs, default_localizer
 
     configs = read_config_file(config)
-    plan = BenchmarkPlan(preset, localizer or default_localizer(preset), _names(methods), _names(modalities), steps,
-                         max_samples, jobs=jobs or default_jobs(), localizer_overrides=configs.localizer)
+    plan = BenchmarkPlan(
+        preset,
+        localizer or default_localizer(preset),
+        _names(methods),
+        _names(modalities),
+        steps,
+        max_samples,
+        jobs=jobs or default_jobs(),
+        localizer_overrides=configs.localizer,
+    )
     _print_benchmark(_run_benchmark(out, plan, configs))
 
 
@@ -304,8 +359,9 @@ def demo(
     from geoalign.io.store import DatasetStore
     from geoalign.show import draw_dataset
 
-    plan = BenchmarkPlan(preset, default_localizer(preset), ("none", "vehicle-to-map"), ("rgb+dsm",), baseline=True,
-                         jobs=default_jobs())
+    plan = BenchmarkPlan(
+        preset, default_localizer(preset), ("none", "vehicle-to-map"), ("rgb+dsm",), baseline=True, jobs=default_jobs()
+    )
     result = _run_benchmark(out, plan, StageConfigs(), also_align=("map-to-vehicle",))
     draw_dataset(DatasetStore.open(result.out / "world"), result.out / "world.png")
     _print_benchmark(result)
@@ -340,8 +396,10 @@ def _print_benchmark(result) -> None:
     console.print(align)
     console.print(f"took {result.seconds.get('total', 0):.0f} s")
     console.print(f"[green]report:[/] {result.out / 'benchmark.md'} (+ .csv, .json)")
-    console.print(f"[green]figures:[/] {result.out / 'figures'}/, {result.out / 'world.png' if (result.out / 'world.png').exists() else ''} "
-                  f"and each stage's under {result.out / 'world' / 'graphs'}/ and {result.out / 'world' / 'aligned'}/")
+    console.print(
+        f"[green]figures:[/] {result.out / 'figures'}/, {result.out / 'world.png' if (result.out / 'world.png').exists() else ''} "
+        f"and each stage's under {result.out / 'world' / 'graphs'}/ and {result.out / 'world' / 'aligned'}/"
+    )
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -70,9 +70,11 @@ def read_config_file(path: str | os.PathLike | None) -> StageConfigs:
     if unknown:
         raise GeoalignError(f"{p}: unknown section(s) {unknown}; use {', '.join(SECTIONS)}")
     try:
-        return StageConfigs(graph=from_dict(GraphConfig, data.get("graph"), f"{p}: graph"),
-                            vehicle_to_map=from_dict(VehicleToMapConfig, data.get("vehicle_to_map"), f"{p}: vehicle_to_map"),
-                            map_to_vehicle=from_dict(MapToVehicleConfig, data.get("map_to_vehicle"), f"{p}: map_to_vehicle"),
-                            localizer=dict(data.get("localizer") or {}))
+        return StageConfigs(
+            graph=from_dict(GraphConfig, data.get("graph"), f"{p}: graph"),
+            vehicle_to_map=from_dict(VehicleToMapConfig, data.get("vehicle_to_map"), f"{p}: vehicle_to_map"),
+            map_to_vehicle=from_dict(MapToVehicleConfig, data.get("map_to_vehicle"), f"{p}: map_to_vehicle"),
+            localizer=dict(data.get("localizer") or {}),
+        )
     except TypeError as exc:  # a section that is not a mapping, or a value of the wrong shape
         raise GeoalignError(f"{p}: {exc}") from exc

@@ -2,22 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator, Protocol
+from typing import Protocol
 
 
 class Progress(Protocol):
-    def stage(self, name: str, total: int | None = None) -> "StageProgress": ...
+    def stage(self, name: str, total: int | None = None) -> StageProgress: ...
 
 
 class StageProgress(Protocol):
-    def __enter__(self) -> "StageProgress": ...
+    def __enter__(self) -> StageProgress: ...
     def __exit__(self, *exc) -> None: ...
     def advance(self, n: int = 1) -> None: ...
 
 
 class _NullStage:
-    def __enter__(self) -> "_NullStage":
+    def __enter__(self) -> _NullStage:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -39,17 +40,24 @@ class RichProgress:
 
     def __init__(self) -> None:
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress as _P, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import Progress as _P
 
-        self._progress = _P(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
-                            TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
+        self._progress = _P(
+            TextColumn("{task.description:<28}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+        )
 
     @contextmanager
-    def running(self) -> Iterator["RichProgress"]:
+    def running(self) -> Iterator[RichProgress]:
         with self._progress:
             yield self
 
-    def stage(self, name: str, total: int | None = None) -> "_RichStage":
+    def stage(self, name: str, total: int | None = None) -> _RichStage:
         return _RichStage(self._progress, name, total)
 
 
@@ -57,7 +65,7 @@ class _RichStage:
     def __init__(self, progress, name: str, total: int | None) -> None:
         self._p, self._name, self._total = progress, name, total
 
-    def __enter__(self) -> "_RichStage":
+    def __enter__(self) -> _RichStage:
         self._task = self._p.add_task(self._name, total=self._total or 1)
         return self
 

@@ -49,7 +49,13 @@ def draw_dataset(store: DatasetStore, out: Path) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(15, 14))
     ax_dsm, ax_rgb, ax_zoom, ax_err = axes.ravel()
     height = dsm.data[0] - np.nanmin(dsm.data[0])
-    im = ax_dsm.imshow(height, extent=_extent_local(dsm, origin), cmap="terrain", vmin=0, vmax=max(10.0, np.nanpercentile(height, 99.5)))
+    im = ax_dsm.imshow(
+        height,
+        extent=_extent_local(dsm, origin),
+        cmap="terrain",
+        vmin=0,
+        vmax=max(10.0, np.nanpercentile(height, 99.5)),
+    )
     fig.colorbar(im, ax=ax_dsm, fraction=0.04, label="DSM height above lowest point (m)")
     ax_rgb.imshow(np.moveaxis(rgb.data, 0, -1), extent=_extent_local(rgb, origin))
     for ax, title in ((ax_dsm, "DSM (airborne LiDAR, 0.5 m) and drives"), (ax_rgb, "orthophoto and held-out region")):

@@ -13,8 +13,10 @@ def dataset_summary(store: DatasetStore) -> dict[str, Any]:
     meta = store.meta
     dsm = store.read_dsm()
     region = np.asarray(meta.split.eval_region, dtype=float)
-    runs = [{"name": r.name, "spins": r.spins, "length_km": r.length_m / 1000.0,
-             "duration_s": r.t_end - r.t_start} for r in meta.runs]
+    runs = [
+        {"name": r.name, "spins": r.spins, "length_km": r.length_m / 1000.0, "duration_s": r.t_end - r.t_start}
+        for r in meta.runs
+    ]
     eval_share = _eval_share(store)
     return {
         "name": meta.name,
@@ -45,8 +47,14 @@ def summary_table(s: dict[str, Any]):
     t.add_column("value")
     e = s["extent_map"]
     t.add_row("CRS", f"{s['crs']}  origin E {s['origin'][0]:.1f} N {s['origin'][1]:.1f} H {s['origin'][2]:.1f}")
-    t.add_row("extent", f"E {e[0]:.1f}..{e[2]:.1f}  N {e[1]:.1f}..{e[3]:.1f}  ({(e[2]-e[0]):.0f} x {(e[3]-e[1]):.0f} m, DSM {s['dsm_resolution_m']} m)")
-    t.add_row("runs", f"{len(s['runs'])}: " + ", ".join(f"{r['name']} {r['length_km']:.2f} km/{r['spins']} spins" for r in s["runs"]))
+    t.add_row(
+        "extent",
+        f"E {e[0]:.1f}..{e[2]:.1f}  N {e[1]:.1f}..{e[3]:.1f}  ({(e[2] - e[0]):.0f} x {(e[3] - e[1]):.0f} m, DSM {s['dsm_resolution_m']} m)",
+    )
+    t.add_row(
+        "runs",
+        f"{len(s['runs'])}: " + ", ".join(f"{r['name']} {r['length_km']:.2f} km/{r['spins']} spins" for r in s["runs"]),
+    )
     t.add_row("total", f"{s['total_km']:.2f} km, {s['total_spins']} spins")
     t.add_row("split", f"held-out rectangle, {100 * s['eval_share_of_poses']:.1f}% of GNSS fixes inside")
     t.add_row("truth", "yes (simulator)" if s["has_truth"] else "no")

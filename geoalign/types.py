@@ -9,8 +9,8 @@ form is the ``poses.parquet`` schema of every graph-like stage (docs/data-format
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -34,16 +34,22 @@ class Trajectory:
     def __post_init__(self) -> None:
         n = len(self.t)
         if self.T.shape != (n, 4, 4) or self.sigma.shape != (n, 6) or self.spin.shape != (n,):
-            raise GeoalignError(f"run {self.run}: a trajectory needs t (N,), T (N,4,4), sigma (N,6), spin (N,); "
-                                f"got {n}, {self.T.shape}, {self.sigma.shape}, {self.spin.shape}")
+            raise GeoalignError(
+                f"run {self.run}: a trajectory needs t (N,), T (N,4,4), sigma (N,6), spin (N,); "
+                f"got {n}, {self.T.shape}, {self.sigma.shape}, {self.spin.shape}"
+            )
 
     def __len__(self) -> int:
         return len(self.t)
 
     def to_table(self) -> dict[str, np.ndarray]:
-        return {"run": np.full(len(self), self.run, dtype=object), "node": np.arange(len(self)),
-                "spin": np.asarray(self.spin, dtype=np.int64), **poses_to_columns(self.t, self.T),
-                **{c: self.sigma[:, i] for i, c in enumerate(SIGMA_COLUMNS)}}
+        return {
+            "run": np.full(len(self), self.run, dtype=object),
+            "node": np.arange(len(self)),
+            "spin": np.asarray(self.spin, dtype=np.int64),
+            **poses_to_columns(self.t, self.T),
+            **{c: self.sigma[:, i] for i, c in enumerate(SIGMA_COLUMNS)},
+        }
 
     @staticmethod
     def from_table(cols: dict[str, np.ndarray], run: str) -> Trajectory:
@@ -52,8 +58,9 @@ class Trajectory:
         order = np.argsort(np.asarray(cols["node"])[m], kind="stable")
         part = {k: np.asarray(v)[m][order] for k, v in cols.items()}
         t, T = columns_to_poses(part, where=f"run {run}")
-        return Trajectory(run, t, T, np.column_stack([part[c] for c in SIGMA_COLUMNS]).reshape(-1, 6),
-                          part["spin"].astype(np.int64))
+        return Trajectory(
+            run, t, T, np.column_stack([part[c] for c in SIGMA_COLUMNS]).reshape(-1, 6), part["spin"].astype(np.int64)
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,8 +106,17 @@ class TrajectorySet:
         return TrajectorySet.from_table(read_table(path, list(TRAJECTORY_COLUMNS)), runs)
 
     @staticmethod
-    def of(runs: Sequence[str], t: Sequence[np.ndarray], T: Sequence[np.ndarray], sigma: Sequence[np.ndarray],
-           spin: Sequence[np.ndarray]) -> TrajectorySet:
+    def of(
+        runs: Sequence[str],
+        t: Sequence[np.ndarray],
+        T: Sequence[np.ndarray],
+        sigma: Sequence[np.ndarray],
+        spin: Sequence[np.ndarray],
+    ) -> TrajectorySet:
         """From per-run arrays, as the graph solvers return them."""
-        return TrajectorySet(tuple(Trajectory(r, np.asarray(a), np.asarray(b), np.asarray(c), np.asarray(d, dtype=np.int64))
-                                   for r, a, b, c, d in zip(runs, t, T, sigma, spin, strict=True)))
+        return TrajectorySet(
+            tuple(
+                Trajectory(r, np.asarray(a), np.asarray(b), np.asarray(c), np.asarray(d, dtype=np.int64))
+                for r, a, b, c, d in zip(runs, t, T, sigma, spin, strict=True)
+            )
+        )

@@ -67,7 +67,9 @@ def test_an_interrupted_benchmark_resumes_at_the_unfinished_model(finished, monk
 
 def test_models_side_by_side_give_the_same_results(finished, tmp_path, tiny_store, copy_store):
     out, serial = finished
-    shutil.copytree(out / "world", tmp_path / "world", symlinks=True)  # with its graph and alignments: reused, not redone
+    shutil.copytree(
+        out / "world", tmp_path / "world", symlinks=True
+    )  # with its graph and alignments: reused, not redone
     parallel = run_benchmark(tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False))
     learned = [m for m in serial.models if m.method != "baseline"]
     assert len(parallel.models) == len(learned) == 3

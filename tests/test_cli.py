@@ -7,8 +7,8 @@ import yaml
 from typer.testing import CliRunner
 
 import geoalign.sim.world as world
-from geoalign.errors import GeoalignError
 from geoalign.cli import app
+from geoalign.errors import GeoalignError
 
 runner = CliRunner()
 
@@ -94,26 +94,72 @@ def test_train_evaluate_localize_from_the_command_line(tmp_path, tiny_store, cop
     model = tmp_path / "model"
     config = tmp_path / "stages.yaml"
     config.write_text("localizer:\n  steps: 3\n")  # over the tiny preset's 20
-    result = runner.invoke(app, ["train", str(store.root), "--labels", "truth", "--modality", "dsm", "--preset", "tiny",
-                                 "--config", str(config), "--out", str(model)])
+    result = runner.invoke(
+        app,
+        [
+            "train",
+            str(store.root),
+            "--labels",
+            "truth",
+            "--modality",
+            "dsm",
+            "--preset",
+            "tiny",
+            "--config",
+            str(config),
+            "--out",
+            str(model),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert (model / "model.pt").is_file() and "(3 steps" in result.output
-    result = runner.invoke(app, ["evaluate", str(store.root), "--model", str(model), "--labels", "truth",
-                                 "--preset", "tiny", "--max-samples", "6"])
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            str(store.root),
+            "--model",
+            str(model),
+            "--labels",
+            "truth",
+            "--preset",
+            "tiny",
+            "--max-samples",
+            "6",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "RMS lat" in result.output and "| 6 |" in result.output
     png = tmp_path / "loc.png"
-    result = runner.invoke(app, ["localize", str(store.root), "--model", str(model), "--run", store.run_names[0],
-                                 "--spin", "200", "--labels", "truth", "--figure", str(png)])
+    result = runner.invoke(
+        app,
+        [
+            "localize",
+            str(store.root),
+            "--model",
+            str(model),
+            "--run",
+            store.run_names[0],
+            "--spin",
+            "200",
+            "--labels",
+            "truth",
+            "--figure",
+            str(png),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "estimate in the prior frame" in result.output and png.stat().st_size > 10_000
-    line = _one_error_line(runner.invoke(app, ["train", str(store.root), "--labels", "vehicle-to-map", "--preset", "tiny"]))
+    line = _one_error_line(
+        runner.invoke(app, ["train", str(store.root), "--labels", "vehicle-to-map", "--preset", "tiny"])
+    )
     assert "vehicle_to_map" in line or "unknown labels" in line  # no alignment stage in this copy yet
 
 
 def test_bad_benchmark_and_align_arguments(tmp_path, tiny_store):
-    line = _one_error_line(runner.invoke(app, ["benchmark", "--preset", "tiny", "--out", str(tmp_path / "b"),
-                                               "--methods", "none,best"]))
+    line = _one_error_line(
+        runner.invoke(app, ["benchmark", "--preset", "tiny", "--out", str(tmp_path / "b"), "--methods", "none,best"])
+    )
     assert "unknown method/modality best" in line
     line = _one_error_line(runner.invoke(app, ["align", str(tiny_store.root), "--method", "sideways"]))
     assert "unknown method 'sideways'" in line

@@ -21,8 +21,11 @@ def test_the_template_preset_is_the_defaults() -> None:
 
 def test_a_written_config_reads_back_to_the_same_settings(tmp_path) -> None:
     configs = read_config_file(None)
-    sections = {"graph": to_dict(configs.graph), "vehicle_to_map": to_dict(configs.vehicle_to_map),
-                "map_to_vehicle": to_dict(configs.map_to_vehicle)}
+    sections = {
+        "graph": to_dict(configs.graph),
+        "vehicle_to_map": to_dict(configs.vehicle_to_map),
+        "map_to_vehicle": to_dict(configs.map_to_vehicle),
+    }
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(sections))
     assert read_config_file(path) == configs
@@ -34,7 +37,9 @@ def test_a_nested_section_starts_from_the_stage_default(tmp_path) -> None:
     configs = read_config_file(path)
     # vehicle-to-map's registration gate differs from RegistrationConfig's default (3 m, not 2 m)
     assert configs.vehicle_to_map.registration.num_threads == 1
-    assert configs.vehicle_to_map.registration.max_jump_m == StageConfigs().vehicle_to_map.registration.max_jump_m == 3.0
+    assert (
+        configs.vehicle_to_map.registration.max_jump_m == StageConfigs().vehicle_to_map.registration.max_jump_m == 3.0
+    )
     assert configs.map_to_vehicle.tile_m == 40.0 and configs.graph == StageConfigs().graph
 
 

@@ -6,11 +6,19 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from geoalign.align.correction_field import (FieldConfig, FieldGrid, map_pose_sigmas, map_poses, measurement,
-                                             measurement_error, measurement_factor, solve_with_field)
-from geoalign.registration import horizontal_centre
+from geoalign.align.correction_field import (
+    FieldConfig,
+    FieldGrid,
+    map_pose_sigmas,
+    map_poses,
+    measurement,
+    measurement_error,
+    measurement_factor,
+    solve_with_field,
+)
 from geoalign.align.vehicle_to_map import NodeResult
 from geoalign.graph.factors import node_key
+from geoalign.registration import horizontal_centre
 
 
 def test_the_feature_centre_is_where_each_horizontal_direction_is_measured():
@@ -20,8 +28,9 @@ def test_the_feature_centre_is_where_each_horizontal_direction_is_measured():
     wall_x = np.column_stack([np.full(300, 30.0), rng.uniform(-5, 5, 300), rng.uniform(0, 3, 300)])
     ground = np.column_stack([rng.uniform(-40, 40, 3000), rng.uniform(-40, 40, 3000), np.zeros(3000)])
     points = np.vstack([wall_y, wall_x, ground])
-    normals = np.vstack([np.tile([0.0, 1.0, 0.0], (300, 1)), np.tile([1.0, 0.0, 0.0], (300, 1)),
-                         np.tile([0.0, 0.0, 1.0], (3000, 1))])
+    normals = np.vstack(
+        [np.tile([0.0, 1.0, 0.0], (300, 1)), np.tile([1.0, 0.0, 0.0], (300, 1)), np.tile([0.0, 0.0, 1.0], (3000, 1))]
+    )
     c = horizontal_centre(points, normals)
     # x where the x-facing wall is, y where the y-facing wall is (not their mean, not the ground's)
     assert abs(c[0] - 30.0) < 0.5 and abs(c[1] - 20.0) < 0.5 and c[2] == 0.0
@@ -85,10 +94,16 @@ def _road_between_two_rows_of_features(shear: float, n: int = 80, every: int = 4
     for k in range(n):
         initial.insert(node_key(0, k), gtsam.Pose3(W_true[k]))
         if k:
-            graph.add(gtsam.BetweenFactorPose3(node_key(0, k - 1), node_key(0, k),
-                                               gtsam.Pose3(np.linalg.inv(W_true[k - 1]) @ W_true[k]), odo))
-    graph.add(gtsam.PriorFactorPose3(node_key(0, 0), gtsam.Pose3(W_true[0]),
-                                     gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3] * 3 + [2.0] * 3))))
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    node_key(0, k - 1), node_key(0, k), gtsam.Pose3(np.linalg.inv(W_true[k - 1]) @ W_true[k]), odo
+                )
+            )
+    graph.add(
+        gtsam.PriorFactorPose3(
+            node_key(0, 0), gtsam.Pose3(W_true[0]), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3] * 3 + [2.0] * 3))
+        )
+    )
     cov = np.diag([np.deg2rad(0.02) ** 2] * 3 + [0.02**2] * 3)
     unaries = []
     for k in range(0, n, every):
@@ -106,8 +121,9 @@ def test_a_map_sheared_across_the_road_is_followed_to_the_car_from_features_off_
     # shift where the features are, less the field's rotation carried back over the 30 m
     at_car = np.array([np.linalg.norm(u.T_map_vehicle[:2, 3] - X_true[u.node][:2, 3]) for u in unaries])
     assert np.allclose(at_car, 15 * shear, rtol=0.05)
-    final, values, grid, pruned = solve_with_field(graph, initial, unaries, T_sc, FieldConfig(), (3.0, 2.0), 30.0,
-                                                   100, 512, 60.0)
+    final, values, grid, pruned = solve_with_field(
+        graph, initial, unaries, T_sc, FieldConfig(), (3.0, 2.0), 30.0, 100, 512, 60.0
+    )
     assert pruned == []
     keys = [node_key(0, k) for k in range(len(X_true))]
     X = map_poses(values, grid, keys)

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from geoalign.errors import GeoalignError
+from geoalign.evaluate.truth import truth_judge
+from geoalign.evaluate.truth.graph import graph_truth_report
 from geoalign.graph.build import build_self_consistent_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.export import kitti_text, tum_text
-from geoalign.evaluate.truth import truth_judge
-from geoalign.evaluate.truth.graph import graph_truth_report
 from geoalign.graph.stage import graph_report, read_trajectories, run_graph_stage
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table, write_table
@@ -54,8 +54,9 @@ def test_loops_are_what_makes_the_passes_agree(tiny_store, clean):
 def test_false_loops_and_a_gnss_outage_do_not_wreck_the_graph(tiny_store, clean):
     result, clean_report = clean
     run = tiny_store.run_names[0]
-    cfg = dataclasses.replace(CFG, gnss_outage=(run, 10.0, 30.0),
-                              loops=dataclasses.replace(CFG.loops, inject_false_fraction=0.10))
+    cfg = dataclasses.replace(
+        CFG, gnss_outage=(run, 10.0, 30.0), loops=dataclasses.replace(CFG.loops, inject_false_fraction=0.10)
+    )
     result2 = build_self_consistent_graph(tiny_store, cfg)
     report = report_with_truth(tiny_store, result2)
     injected = [i for i, lc in enumerate(result2.loops) if lc.injected]
@@ -76,11 +77,25 @@ def test_stage_writes_poses_loops_reports_and_trajectories(tiny_store, tmp_path,
     outcome = run_graph_stage(store, cfg, NullProgress(), judge=truth_judge("graph", store))
     report, out = outcome.report, outcome.out
     assert not outcome.reused and out == store.stage_dir("graphs", "self_consistent")
-    for name in ("poses.parquet", "loop_closures.parquet", "report.json", "meta.json", "config.yaml", "graph.png",
-                 "graph_truth.png"):
+    for name in (
+        "poses.parquet",
+        "loop_closures.parquet",
+        "report.json",
+        "meta.json",
+        "config.yaml",
+        "graph.png",
+        "graph_truth.png",
+    ):
         assert (out / name).is_file(), name
-    for key in ("consistency_rms_m", "consistency_rms_deg", "abs_error_rms_m", "abs_error_map_rms_m", "nodes",
-                "loop_closures_accepted", "loop_closures_rejected"):
+    for key in (
+        "consistency_rms_m",
+        "consistency_rms_deg",
+        "abs_error_rms_m",
+        "abs_error_map_rms_m",
+        "nodes",
+        "loop_closures_accepted",
+        "loop_closures_rejected",
+    ):
         assert key in report
     poses = read_trajectories(store)
     assert sum(len(p) for p in poses) == report["nodes"]
@@ -198,8 +213,9 @@ def drawn_odometry_scales(tiny_store, tmp_path_factory) -> dict[str, float]:
     again = DatasetStore.open(replay)
     assert again.run_names == tiny_store.run_names and len(drawn) == len(tiny_store.run_names)
     for run in tiny_store.run_names:
-        np.testing.assert_array_equal(again.read_odometry(run).T_odom_vehicle,
-                                      tiny_store.read_odometry(run).T_odom_vehicle)
+        np.testing.assert_array_equal(
+            again.read_odometry(run).T_odom_vehicle, tiny_store.read_odometry(run).T_odom_vehicle
+        )
     return dict(zip(tiny_store.run_names, drawn))
 
 

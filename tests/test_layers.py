@@ -9,8 +9,18 @@ from pathlib import Path
 import geoalign
 
 ROOT = Path(geoalign.__file__).resolve().parent
-PIPELINE = ("geoalign.io", "geoalign.ingest", "geoalign.registration", "geoalign.graph", "geoalign.align",
-            "geoalign.localize", "geoalign.execution", "geoalign.types", "geoalign.geometry", "geoalign.displacement")
+PIPELINE = (
+    "geoalign.io",
+    "geoalign.ingest",
+    "geoalign.registration",
+    "geoalign.graph",
+    "geoalign.align",
+    "geoalign.localize",
+    "geoalign.execution",
+    "geoalign.types",
+    "geoalign.geometry",
+    "geoalign.displacement",
+)
 TRUTH = ("geoalign.sim", "geoalign.evaluate.truth")
 
 
@@ -27,7 +37,9 @@ def imports_of(path: Path, modules: set[str]) -> set[str]:
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             # `from pkg import name`: the submodule pkg.name if there is one, else pkg itself
-            names = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module for a in node.names]
+            names = [
+                f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module for a in node.names
+            ]
         else:
             continue
         out |= {n for n in names if n in modules}
@@ -59,7 +71,7 @@ def test_there_are_no_import_cycles() -> None:
         state[m] = 1
         for d in sorted(graph[m]):
             if state.get(d) == 1:
-                cycles.append(path[path.index(d):] + [d] if d in path else [m, d])
+                cycles.append(path[path.index(d) :] + [d] if d in path else [m, d])
             elif d not in state:
                 visit(d, path + [d])
         state[m] = 2

@@ -94,8 +94,9 @@ def _pair(cfg: LocalizerConfig, pose: tuple[float, float, float]) -> tuple[np.nd
 
 @pytest.mark.parametrize("correlation", ["fft", "conv"])
 def test_ncc_recovers_shift_and_rotation(correlation: str) -> None:
-    cfg = LocalizerConfig(grid_m=0.2, extent_m=25.6, search_m=1.6, yaw_candidates=9, yaw_range_deg=4.0,
-                          correlation=correlation)
+    cfg = LocalizerConfig(
+        grid_m=0.2, extent_m=25.6, search_m=1.6, yaw_candidates=9, yaw_range_deg=4.0, correlation=correlation
+    )
     pose = (0.7, -0.4, math.radians(2.0))
     online, aerial = _pair(cfg, pose)
     est = localize(NCCBaseline(cfg, "dsm", temperature=0.03), online, aerial)

@@ -38,8 +38,9 @@ def _texture(seed: int = 0):
 
 @pytest.mark.parametrize("pose", [(0.6, -0.4, 2.0), (-1.0, 0.8, -3.0), (0.2, 1.2, 0.0)])
 def test_polar_matching_recovers_a_known_shift_and_rotation(pose) -> None:
-    cfg = LocalizerConfig(grid_m=0.2, extent_m=25.6, search_m=1.6, yaw_candidates=9, yaw_range_deg=4.0,
-                          yaw_representation="polar")
+    cfg = LocalizerConfig(
+        grid_m=0.2, extent_m=25.6, search_m=1.6, yaw_candidates=9, yaw_range_deg=4.0, yaw_representation="polar"
+    )
     f = _texture()
     off = grid_offsets(cfg.patch_px, cfg.grid_m)
     X, Y = np.meshgrid(off, off, indexing="ij")

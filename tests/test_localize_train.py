@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from geoalign.errors import GeoalignError
+from geoalign.evaluate.localizer import evaluate
+from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
 from geoalign.io.spins import Spin, SpinReader
 from geoalign.io.tables import poses_to_columns, write_table
 from geoalign.localize import se2
 from geoalign.localize.baseline import NCCBaseline
 from geoalign.localize.config import localizer_preset
-from geoalign.evaluate.localizer import evaluate
-from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
 from geoalign.localize.infer import load_localizer, localization_figure
 from geoalign.localize.labels import labels_from_poses_parquet
 from geoalign.localize.matching import localization_loss
@@ -106,7 +106,8 @@ def test_resume_gives_the_same_next_step_loss(tiny_store, tmp_path) -> None:
         train(tiny_store, labels, "dsm", localizer_preset("tiny", sample_stride=25, lr=1e-2), tmp_path / "part")
     model = load_localizer(tmp_path / "full")
     item = LocalizerDataset(build_sample_set(tiny_store, labels, "dsm", cfg, "train"), labels, "dsm", cfg)[
-        np.array([0, 0.3, 0.2, 0.01])]
+        np.array([0, 0.3, 0.2, 0.01])
+    ]
     png = localization_figure(model, item["online"], item["aerial"], tmp_path / "fig.png")
     assert png.stat().st_size > 10_000
 
@@ -136,8 +137,13 @@ def test_labels_from_a_pose_table(tiny_store, tmp_path) -> None:
 
 def test_empty_spins_are_a_clear_error(tiny_store, labels, cfg, monkeypatch) -> None:
     def empty(self, k):
-        return Spin(float(self.timestamps[k]), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
-                    np.zeros(0, np.uint8), np.zeros(0, np.float32))
+        return Spin(
+            float(self.timestamps[k]),
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.uint8),
+            np.zeros(0, np.uint8),
+            np.zeros(0, np.float32),
+        )
 
     monkeypatch.setattr(SpinReader, "__getitem__", empty)
     with pytest.raises(GeoalignError, match="no LiDAR points"):
@@ -149,8 +155,9 @@ def test_empty_spins_are_a_clear_error(tiny_store, labels, cfg, monkeypatch) -> 
 def test_commands_write_reports_and_reject_bad_names(tiny_store, tmp_path) -> None:
     from geoalign.api import evaluate_localizer, resolve_labels
 
-    res = evaluate_localizer(store=tiny_store.root, model="baseline", modality="dsm", preset="tiny", max_samples=4,
-                             out=tmp_path, name="ncc")
+    res = evaluate_localizer(
+        store=tiny_store.root, model="baseline", modality="dsm", preset="tiny", max_samples=4, out=tmp_path, name="ncc"
+    )
     assert (tmp_path / "ncc.json").is_file() and "| ncc |" in (tmp_path / "ncc.md").read_text()
     assert res.metrics["n"] == 4
     with pytest.raises(GeoalignError, match="unknown labels"):

@@ -23,9 +23,9 @@ from geoalign.align.map_to_vehicle_stage import read_warp_field, run_map_to_vehi
 from geoalign.align.vehicle_map import VehicleMapConfig, build_vehicle_map
 from geoalign.align.warp import warp_raster
 from geoalign.errors import GeoalignError
-from geoalign.graph.config import GraphConfig
 from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.evaluate.truth import truth_judge
+from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import read_trajectories, run_graph_stage
 from geoalign.io.raster import Raster, read_raster
 from geoalign.io.tables import read_table
@@ -57,8 +57,13 @@ def test_a_known_constant_offset_of_the_dsm_is_recovered(tiny_store):
     poses = _truth_poses(tiny_store, "map")
     dsm = tiny_store.read_dsm()
     offset = np.array([0.8, -0.6, 0.3])
-    moved = Raster(dsm.data + np.float32(offset[2]), Affine.translation(offset[0], offset[1]) @ dsm.transform,
-                   dsm.crs, dsm.nodata, dsm.band_names)
+    moved = Raster(
+        dsm.data + np.float32(offset[2]),
+        Affine.translation(offset[0], offset[1]) @ dsm.transform,
+        dsm.crs,
+        dsm.nodata,
+        dsm.band_names,
+    )
     grid, tiles, K = _solve(tiny_store, moved, poses)
     assert sum(t.status == "accepted" for t in tiles) >= 20
     xyz = np.vstack([T[:, :3, 3] for _, T in poses.values()]) + offset  # where the moved DSM shows them
@@ -100,7 +105,9 @@ def test_tiles_without_data_are_filled_from_their_neighbours():
     def true_t(c: np.ndarray) -> np.ndarray:  # a smooth (linear) field across the grid
         return np.array([0.5 + 0.002 * c[0], -0.3 + 0.001 * c[1], 0.1])
 
-    tiles = [_tile(k, centers[k], None if divmod(k, grid.cols) in hole else true_t(centers[k])) for k in range(len(grid))]
+    tiles = [
+        _tile(k, centers[k], None if divmod(k, grid.cols) in hole else true_t(centers[k])) for k in range(len(grid))
+    ]
     K = solve_tile_graph(grid, tiles, CFG)
     for k in range(len(grid)):
         if divmod(k, grid.cols) in hole:
@@ -112,7 +119,9 @@ def test_tiles_without_data_are_filled_from_their_neighbours():
 def staged(tiny_store, tmp_path_factory, copy_store):
     store = copy_store(tiny_store, tmp_path_factory.mktemp("m2v") / "world")
     run_graph_stage(store, GraphConfig(node_every=2), NullProgress())
-    return store, run_map_to_vehicle_stage(store, CFG, NullProgress(), judge=truth_judge("map-to-vehicle", store)).report
+    return store, run_map_to_vehicle_stage(
+        store, CFG, NullProgress(), judge=truth_judge("map-to-vehicle", store)
+    ).report
 
 
 def test_the_warped_map_agrees_with_the_vehicle_frame(staged):
@@ -155,8 +164,15 @@ def test_outputs_are_warped_consistently(staged):
     residuals = read_table(out / "tile_residuals.parquet")  # the truth evaluation's, beside the tiles
     assert len(residuals["tile"]) == len(tiles["tile"])
     assert np.isfinite(np.asarray(residuals["residual_rms_m"], dtype=float)).sum() >= 10
-    for name in ("dsm.laz", "warp_field.tif", "correction_field.png", "overlay.png", "truth_field.png", "meta.json",
-                 "config.yaml"):
+    for name in (
+        "dsm.laz",
+        "warp_field.tif",
+        "correction_field.png",
+        "overlay.png",
+        "truth_field.png",
+        "meta.json",
+        "config.yaml",
+    ):
         assert (out / name).is_file(), name
     # the same inputs again: nothing recomputed
     mtime = (out / "meta.json").stat().st_mtime_ns

@@ -12,11 +12,9 @@ import small_gicp
 from affine import Affine
 from scipy.spatial.transform import Rotation
 
-from geoalign.registration.dsm_target import (
-    build_dsm_target,
-    dsm_points_in_bounds,
-    dsm_surface_points,
-)
+from geoalign.errors import GeoalignError
+from geoalign.io.pointcloud import read_ply_xyz
+from geoalign.io.raster import Raster, read_raster
 from geoalign.registration import (
     RegistrationConfig,
     calibrate_covariance_scale,
@@ -26,9 +24,11 @@ from geoalign.registration import (
     register,
     tangent_error,
 )
-from geoalign.errors import GeoalignError
-from geoalign.io.pointcloud import read_ply_xyz
-from geoalign.io.raster import Raster, read_raster
+from geoalign.registration.dsm_target import (
+    build_dsm_target,
+    dsm_points_in_bounds,
+    dsm_surface_points,
+)
 
 # The reference transform is a small_gicp result at 0.1 m voxels; other voxel sizes land up to
 # 0.7 deg away in roll (this pair's weakest axis), so the real-pair tests use the same settings.
@@ -117,8 +117,9 @@ def test_hessian_is_gtsam_order_with_right_perturbations(real_pair):
     shift = pose(0.0, (30.0, 0.0, 0.0))
     s, t = prepare(src + [30.0, 0.0, 0.0], cfg), prepare(tgt, cfg, "target")
     T0 = T_ref @ np.linalg.inv(shift)
-    raw = small_gicp.align(t.cloud, s.cloud, t.tree, init_T_target_source=T0, max_correspondence_distance=1.0,
-                           max_iterations=1)  # H is linearised at T0 exactly
+    raw = small_gicp.align(
+        t.cloud, s.cloud, t.tree, init_T_target_source=T0, max_correspondence_distance=1.0, max_iterations=1
+    )  # H is linearised at T0 exactly
     a, b, M = _correspondences(s, t, T0, 1.0)
     assert len(a) == raw.num_inliers
     H_right = _numeric_gn(a, b, M, T0, lambda P, d: P.retract(d))
@@ -213,14 +214,18 @@ def _plane(rng, origin, u, v, lu, lv, spacing=0.25):
 
 def _corridor(rng, with_features: bool) -> np.ndarray:
     """Ground and two 80 m walls along x; optionally end walls and a box: a scene with corners."""
-    parts = [_plane(rng, [-40, -5, 0], [1, 0, 0], [0, 1, 0], 80, 10),
-             _plane(rng, [-40, -5, 0], [1, 0, 0], [0, 0, 1], 80, 5),
-             _plane(rng, [-40, 5, 0], [1, 0, 0], [0, 0, 1], 80, 5)]
+    parts = [
+        _plane(rng, [-40, -5, 0], [1, 0, 0], [0, 1, 0], 80, 10),
+        _plane(rng, [-40, -5, 0], [1, 0, 0], [0, 0, 1], 80, 5),
+        _plane(rng, [-40, 5, 0], [1, 0, 0], [0, 0, 1], 80, 5),
+    ]
     if with_features:
-        parts += [_plane(rng, [-40, -5, 0], [0, 1, 0], [0, 0, 1], 10, 5),
-                  _plane(rng, [40, -5, 0], [0, 1, 0], [0, 0, 1], 10, 5),
-                  _plane(rng, [0, -5, 0], [0, 1, 0], [0, 0, 1], 3, 3),
-                  _plane(rng, [0, -2, 0], [1, 0, 0], [0, 0, 1], 4, 3)]
+        parts += [
+            _plane(rng, [-40, -5, 0], [0, 1, 0], [0, 0, 1], 10, 5),
+            _plane(rng, [40, -5, 0], [0, 1, 0], [0, 0, 1], 10, 5),
+            _plane(rng, [0, -5, 0], [0, 1, 0], [0, 0, 1], 3, 3),
+            _plane(rng, [0, -2, 0], [1, 0, 0], [0, 0, 1], 4, 3),
+        ]
     p = np.concatenate(parts)
     return p + rng.normal(0.0, 0.01, p.shape)
 
@@ -274,8 +279,9 @@ def test_covariance_about_a_far_centre_maps_back_to_the_origin():
     A = rng.normal(size=(6, 6))
     H = A @ A.T * 1e4 + np.eye(6) * 1e3
     center = np.array([120.0, -40.0, 3.0])
-    cfg = RegistrationConfig(covariance_scale=1.0, sigma_floor_rot_rad=0.0, sigma_floor_trans_m=0.0,
-                             degeneracy_ratio=1e-12)
+    cfg = RegistrationConfig(
+        covariance_scale=1.0, sigma_floor_rot_rad=0.0, sigma_floor_trans_m=0.0, degeneracy_ratio=1e-12
+    )
     cov_c, _, _ = covariance_from_hessian(H, center, 5.0, cfg)
     Ad = gtsam.Pose3(gtsam.Rot3(), center).AdjointMap()
     np.testing.assert_allclose(Ad @ cov_c @ Ad.T, np.linalg.inv(H), rtol=1e-6, atol=1e-12)
@@ -340,7 +346,7 @@ def test_dsm_surface_points_centres_and_nan():
 def test_dsm_surface_points_walls_on_the_box_edges_only():
     raster, origin = _box_raster()
     with_walls = dsm_surface_points(raster, origin)
-    walls = with_walls[len(dsm_surface_points(raster, origin, with_walls=False)):] - [0.0, 0.0, -100.0]
+    walls = with_walls[len(dsm_surface_points(raster, origin, with_walls=False)) :] - [0.0, 0.0, -100.0]
     x0, x1, y1, y0 = 5.0, 15.0, 15.0, 5.0  # box footprint: columns 10..29 → x 5..15, rows → y 15..5
     on_x = np.isclose(walls[:, 0], x0) | np.isclose(walls[:, 0], x1)
     on_y = np.isclose(walls[:, 1], y0) | np.isclose(walls[:, 1], y1)

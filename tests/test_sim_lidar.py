@@ -21,9 +21,7 @@ from geoalign.sim.raycast import RayCaster
 GREY = (120, 120, 120)
 
 
-def _ground(
-    b: MeshBuilder, half: float = 400.0, cls: SurfaceClass = SurfaceClass.GROUND, refl: float = 0.3
-) -> None:
+def _ground(b: MeshBuilder, half: float = 400.0, cls: SurfaceClass = SurfaceClass.GROUND, refl: float = 0.3) -> None:
     b.quad([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]], cls, -1, GREY, refl)
 
 
@@ -158,8 +156,18 @@ def _clutter_mesh() -> SceneMesh:
         c = rng.uniform(-60, 60, 2)
         if np.linalg.norm(c) < 8:
             continue
-        b.box(c, rng.uniform(2, 10, 2), rng.uniform(0, np.pi), 0.0, rng.uniform(3, 20),
-              SurfaceClass.WALL, SurfaceClass.ROOF, k, GREY, 0.5)
+        b.box(
+            c,
+            rng.uniform(2, 10, 2),
+            rng.uniform(0, np.pi),
+            0.0,
+            rng.uniform(3, 20),
+            SurfaceClass.WALL,
+            SurfaceClass.ROOF,
+            k,
+            GREY,
+            0.5,
+        )
     b.ellipsoid((12.0, 5.0, 5.0), (3.0, 3.0, 2.5), SurfaceClass.CANOPY, 99, GREY, 0.4)
     return b.build()
 

@@ -13,26 +13,32 @@ from scipy.ndimage import shift as ndi_shift
 from scipy.optimize import minimize
 
 from geoalign.config import load_sim_preset
+from geoalign.displacement import DisplacementField
 from geoalign.geometry import invert
 from geoalign.io.store import DatasetStore
-from geoalign.sim.lidar import lidar_mount
 from geoalign.sim.aerial import MapGrid, render_dsm, render_rgb
+from geoalign.sim.lidar import lidar_mount
 from geoalign.sim.mesh import SurfaceClass
-from geoalign.displacement import DisplacementField
 from geoalign.sim.raycast import RayCaster
 from geoalign.sim.truth import SimTruth
 from geoalign.sim.world import simulate
 
 
 def _digests(root) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _micro(seed: int = 3):
     cfg = load_sim_preset("tiny", seed=seed)
-    return dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, runs=1, run_length_m=120.0),
-                               lidar=dataclasses.replace(cfg.lidar, azimuth_resolution_deg=2.0))
+    return dataclasses.replace(
+        cfg,
+        drives=dataclasses.replace(cfg.drives, runs=1, run_length_m=120.0),
+        lidar=dataclasses.replace(cfg.lidar, azimuth_resolution_deg=2.0),
+    )
 
 
 def test_same_seed_gives_an_identical_store_and_another_seed_does_not(tmp_path):
@@ -121,8 +127,9 @@ def test_dsm_over_a_roof_equals_the_roof_height(tiny_store: DatasetStore):
     centres = np.column_stack([o["x"][b], o["y"][b]])
     where = truth.field_dsm.apply(np.column_stack([centres, np.zeros(len(b))]))  # map position, with dz
     grid = np.stack(np.meshgrid(np.linspace(-1, 1, 5), np.linspace(-1, 1, 5)), -1).reshape(-1, 2)
-    measured = np.array([np.median(dsm.sample(origin[0] + w[0] + grid[:, 0], origin[1] + w[1] + grid[:, 1]))
-                         for w in where])
+    measured = np.array(
+        [np.median(dsm.sample(origin[0] + w[0] + grid[:, 0], origin[1] + w[1] + grid[:, 1])) for w in where]
+    )
     expected = o["height"][b] + where[:, 2] + origin[2]
     assert len(b) >= 10
     np.testing.assert_allclose(measured, expected, atol=0.08)
@@ -159,7 +166,7 @@ def test_misregistration_field_moves_roofs_by_the_stored_amount(tiny_store: Data
         half = np.hypot(o["length"][i], o["width"][i]) / 2 + 4.0
         r0, c0 = (int(v) for v in raster.xy_to_rowcol(origin[0] + centre[0] - half, origin[1] + centre[1] + half))
         n = int(2 * half / res)
-        patch = raster.data[:, r0:r0 + n, c0:c0 + n].astype(float).mean(axis=0)
+        patch = raster.data[:, r0 : r0 + n, c0 : c0 + n].astype(float).mean(axis=0)
         x_left, y_top = (v - o_ for v, o_ in zip(raster.rowcol_to_xy(r0 - 0.5, c0 - 0.5), origin[:2]))
         grid = MapGrid(float(x_left), float(y_top), res, n, n)
         rng = np.random.default_rng(0)

@@ -80,4 +80,5 @@ def test_numpy_values_in_a_config_are_written_as_plain_yaml(tmp_path) -> None:
     config = {"registration": {"sigma_floor_rot_rad": np.deg2rad(0.05), "counts": np.array([1, 2])}}
     out = make_stage(tmp_path, [], {}, config).run().out
     assert yaml.safe_load((out / "config.yaml").read_text()) == {
-        "registration": {"sigma_floor_rot_rad": pytest.approx(np.deg2rad(0.05)), "counts": [1, 2]}}
+        "registration": {"sigma_floor_rot_rad": pytest.approx(np.deg2rad(0.05)), "counts": [1, 2]}
+    }

@@ -18,8 +18,8 @@ from affine import Affine
 from geoalign.errors import GeoalignError
 from geoalign.geometry import pose_from_xyz_rpy
 from geoalign.io import (
-    SPIN_POINT_DTYPE,
     SCHEMA_VERSION,
+    SPIN_POINT_DTYPE,
     DatasetMeta,
     DatasetStore,
     LidarInfo,
@@ -417,7 +417,13 @@ def _meta(runs=("r0", "r1"), aerial=("dsm", "rgb", "dsm_points")) -> DatasetMeta
         runs=tuple(RunInfo(r, 0.0, 0.9, 2, 9.0) for r in runs),
         aerial=aerial,
         split=Split(((0.0, 0.0), (20.0, 0.0), (20.0, 10.0), (0.0, 10.0)), 5.0),
-        provenance={"generator": "test", "version": "0.1.0", "preset": "tiny", "seed": np.int64(7), "config": {"a": (1, 2)}},
+        provenance={
+            "generator": "test",
+            "version": "0.1.0",
+            "preset": "tiny",
+            "seed": np.int64(7),
+            "config": {"a": (1, 2)},
+        },
     )
 
 
@@ -508,7 +514,10 @@ def _write_store(root: Path, runs=("r0", "r1")) -> dict:
                     sw.append(0.1 + 0.5 * k, *s)
             written["runs"][run] = (t, enh, sigma, T, spins)
         field = rng.normal(size=(3, 5, 5)).astype(np.float32)
-        w.write_truth_raster("misregistration_dsm", Raster(field, Affine(8, 0, ORIGIN[0], 0, -8, ORIGIN[1]), CRS, None, ("dx", "dy", "dz")))
+        w.write_truth_raster(
+            "misregistration_dsm",
+            Raster(field, Affine(8, 0, ORIGIN[0], 0, -8, ORIGIN[1]), CRS, None, ("dx", "dy", "dz")),
+        )
         w.write_truth_table("objects", {"id": np.arange(3), "moved": np.array([True, False, True])})
         _tiny_mesh().save_npz(w.truth_file("scene_drive.npz"))
         written["field"] = field

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from geoalign.errors import GeoalignError
 from geoalign.registration import RegistrationConfig, prepare, register
 from geoalign.registration.submaps import (
     accumulate_spins,
@@ -13,7 +14,6 @@ from geoalign.registration.submaps import (
     submap_at_time,
     voxel_downsample,
 )
-from geoalign.errors import GeoalignError
 from geoalign.sim.truth import SimTruth
 
 

@@ -93,8 +93,9 @@ def test_one_run_meets_itself_only_after_the_separation_time():
 
 def test_consistency_is_the_rms_of_the_relative_pose_errors():
     # truth: run 0 with three poses, run 1 with two
-    true0 = np.stack([pose(rot_z(10.0), (0.0, 0.0, 0.0)), pose(rot_z(95.0), (20.0, 5.0, 0.5)),
-                      pose(rot_z(-30.0), (3.0, 1.0, 0.0))])
+    true0 = np.stack(
+        [pose(rot_z(10.0), (0.0, 0.0, 0.0)), pose(rot_z(95.0), (20.0, 5.0, 0.5)), pose(rot_z(-30.0), (3.0, 1.0, 0.0))]
+    )
     true1 = np.stack([pose(rot_z(170.0), (50.0, 50.0, 1.0)), pose(rot_z(-80.0), (1.0, 2.0, 0.2))])
     # the estimate is the truth moved as a whole (which consistency must ignore), with two poses
     # further perturbed in their own frame:
@@ -141,20 +142,24 @@ def test_consistency_without_pairs_is_nan():
 
 
 def test_absolute_errors_are_horizontal_distance_and_wrapped_yaw():
-    T_true = np.stack([
-        pose(rot_z(40.0), (10.0, 20.0, 5.0)),
-        pose(rot_z(179.0), (0.0, 0.0, 0.0)),
-        pose(rot_z(-170.0), (1.0, 1.0, 1.0)),
-        pose(rot_z(-20.0), (0.0, 0.0, 0.0)),
-        pose(rot_z(90.0), (0.0, 0.0, 0.0)),
-    ])
-    T_est = np.stack([
-        pose(rot_z(40.0), (13.0, 24.0, 15.0)),  # 3-4-5 horizontally; the 10 m up does not count; yaw 0
-        pose(rot_z(-179.0), (0.6, -0.8, 0.0)),  # 1 m; -179 - 179 = -358 wraps to 2 deg
-        pose(rot_z(175.0), (1.0, 1.0, 1.0)),  # 0 m; 175 - (-170) = 345 wraps to -15 deg: 15
-        pose(rot_z(10.0) @ rot_y(3.0) @ rot_x(5.0), (0.0, 0.0, 0.0)),  # pitch and roll leave yaw: 30 deg
-        pose(rot_z(-90.0), (0.0, 0.0, 0.0)),  # a half turn: 180 deg
-    ])
+    T_true = np.stack(
+        [
+            pose(rot_z(40.0), (10.0, 20.0, 5.0)),
+            pose(rot_z(179.0), (0.0, 0.0, 0.0)),
+            pose(rot_z(-170.0), (1.0, 1.0, 1.0)),
+            pose(rot_z(-20.0), (0.0, 0.0, 0.0)),
+            pose(rot_z(90.0), (0.0, 0.0, 0.0)),
+        ]
+    )
+    T_est = np.stack(
+        [
+            pose(rot_z(40.0), (13.0, 24.0, 15.0)),  # 3-4-5 horizontally; the 10 m up does not count; yaw 0
+            pose(rot_z(-179.0), (0.6, -0.8, 0.0)),  # 1 m; -179 - 179 = -358 wraps to 2 deg
+            pose(rot_z(175.0), (1.0, 1.0, 1.0)),  # 0 m; 175 - (-170) = 345 wraps to -15 deg: 15
+            pose(rot_z(10.0) @ rot_y(3.0) @ rot_x(5.0), (0.0, 0.0, 0.0)),  # pitch and roll leave yaw: 30 deg
+            pose(rot_z(-90.0), (0.0, 0.0, 0.0)),  # a half turn: 180 deg
+        ]
+    )
     pos, yaw = absolute_errors(T_est, T_true)
     assert pos.shape == (5,) and yaw.shape == (5,)
     np.testing.assert_allclose(pos, [5.0, 1.0, 0.0, 0.0, 0.0], atol=1e-9)

@@ -26,7 +26,9 @@ CFG = VehicleToMapConfig(every=10)
 def aligned(tiny_store, tmp_path_factory, copy_store):
     store = copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
     run_graph_stage(store, GRAPH, NullProgress())
-    return store, run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress(), judge=truth_judge("vehicle-to-map", store)).report
+    return store, run_vehicle_to_map_stage(
+        store, GRAPH, CFG, NullProgress(), judge=truth_judge("vehicle-to-map", store)
+    ).report
 
 
 def test_map_consistent_poses_agree_with_the_map(aligned):
@@ -68,8 +70,16 @@ def test_a_submap_degenerate_at_the_short_range_is_registered_again_at_the_long_
 def test_outputs_and_sigmas(aligned):
     store, report = aligned
     out = store.stage_dir("aligned", "vehicle_to_map")
-    for name in ("poses.parquet", "nodes.parquet", "report.json", "meta.json", "config.yaml", "overlay.png",
-                 "corrections.png", "error_vs_truth.png"):
+    for name in (
+        "poses.parquet",
+        "nodes.parquet",
+        "report.json",
+        "meta.json",
+        "config.yaml",
+        "overlay.png",
+        "corrections.png",
+        "error_vs_truth.png",
+    ):
         assert (out / name).is_file(), name
     mc = read_trajectories(store, "vehicle-to-map")
     sc = read_trajectories(store)
@@ -97,7 +107,9 @@ def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
     # the finished stage from before is untouched, and 25 results were kept for resuming
     assert (store.stage_dir("aligned", "vehicle_to_map") / "poses.parquet").is_file()
     calls["n"] = 0
-    monkeypatch.setattr(v2m, "register_node", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1])
+    monkeypatch.setattr(
+        v2m, "register_node", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1]
+    )
     resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True).report
     total = resumed["registered"]
     assert calls["n"] == total - 25
@@ -136,7 +148,9 @@ def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_
         truth[unaries] = v2m_truth_report(store, sc.runs, sc.T, poses, results, cfg.tau_s, sigmas)
     # the arterial's trees 20-40 m off the road report the map there, not at the car
     assert truth["field"]["map_consistent_rms_m"] < 0.7 * truth["pose"]["map_consistent_rms_m"]
-    assert truth["field"]["map_consistent_rms_m_at_degenerate"] < 0.7 * truth["pose"]["map_consistent_rms_m_at_degenerate"]
+    assert (
+        truth["field"]["map_consistent_rms_m_at_degenerate"] < 0.7 * truth["pose"]["map_consistent_rms_m_at_degenerate"]
+    )
     assert truth["field"]["map_consistent_rms_deg"] < truth["pose"]["map_consistent_rms_deg"]
 
 
@@ -155,8 +169,12 @@ def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_le
     truth = SimTruth.of(store)
 
     def centre_rms(rs: list) -> float:  # where each registration measures the map
-        e = [truth.point_error(runs[rs[i].run].run, runs[rs[i].run].t[rs[i].node], rs[i].T_map_vehicle,
-                               rs[i].feature_centre) for i in redone]
+        e = [
+            truth.point_error(
+                runs[rs[i].run].run, runs[rs[i].run].t[rs[i].node], rs[i].T_map_vehicle, rs[i].feature_centre
+            )
+            for i in redone
+        ]
         return float(np.sqrt(np.mean(np.sum(np.square(e), axis=1))))
 
     # along weak directions GICP keeps part of its start: the self-consistent pose is ~1 m off, the

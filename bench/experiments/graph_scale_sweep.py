@@ -17,8 +17,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import geoalign.graph.build as build
+from geoalign.evaluate.truth.graph import graph_truth_report
 from geoalign.graph.config import GraphConfig, OdometryNoise
-from geoalign.graph.stage import read_loop_closures, truth_report
+from geoalign.graph.stage import read_loop_closures
 from geoalign.io.store import DatasetStore
 
 SWEEP = [(0, 0.01), (1, 0.002), (2, 0.002), (3, 0.002), (2, 0.001), (2, 0.003), (2, 0.005), (4, 0.001)]
@@ -33,7 +34,7 @@ def main(argv: list[str]) -> None:
         t0 = time.perf_counter()
         cfg = GraphConfig(scale_refinements=refinements, odometry_scaled=OdometryNoise(translation_per_m=along))
         result = build.build_self_consistent_graph(store, cfg)
-        rep = truth_report(store, [r.t for r in result.runs], result.T)
+        rep = graph_truth_report(store, [r.t for r in result.runs], result.T)
         print(f"refinements {refinements}, along-track {100 * along:.1f} %·d: consistency "
               f"{rep['consistency_rms_m']:.4f} m {rep['consistency_rms_deg']:.4f} deg, absolute "
               f"{rep['abs_error_rms_m']:.3f} m, loops {len(loops)} pruned {len(result.pruned)}, "

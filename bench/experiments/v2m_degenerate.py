@@ -27,12 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from geoalign.align.vehicle_to_map import (VehicleToMapConfig, degenerate_nodes, dsm_target_for, map_consistent_graph,
                                            register_all, register_node)
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+from geoalign.evaluate.trajectory_metrics import rms
+from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report
 from geoalign.geometry import arc_length
 from geoalign.graph.config import GraphConfig, OdometryNoise
-from geoalign.evaluate.trajectory_metrics import rms
 from geoalign.graph.nodes import rescaled
-from geoalign.graph.stage import read_graph_poses, read_loop_closures
+from geoalign.graph.stage import load_self_consistent
 from geoalign.io.store import DatasetStore
 from geoalign.sim.truth import SimTruth
 
@@ -65,17 +65,15 @@ def main(argv: list[str]) -> None:
     # these experiments predate the submap range ladder: one 60 m range, as they were measured
     # measured with the pose-prior unaries and one 60 m range, before the ladder and the field
     store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(submap_ranges_m=(60.0,), unaries="pose")
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, gcfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    loops = read_loop_closures(store)
+    sc = load_self_consistent(store, gcfg)
+    runs, T_sc = sc.runs, sc.T
     cache = root / ".v2m_experiment_nodes.pkl"
-    base = pickle.loads(cache.read_bytes()) if cache.is_file() else register_all(store, runs, T_sc, cfg)
+    base = pickle.loads(cache.read_bytes()) if cache.is_file() else register_all(store, sc, cfg)
     cache.write_bytes(pickle.dumps(base))
 
     def solve(results, graph_cfg=gcfg, c=cfg, rr=runs):
-        poses, _, _ = map_consistent_graph(rr, T_sc, loops, results, graph_cfg, c)
-        return poses, _truth(store, rr, T_sc, poses, base, cfg.tau_s)  # judged at the same degenerate nodes
+        poses, _, _ = map_consistent_graph(dataclasses.replace(sc, runs=rr), results, graph_cfg, c)
+        return poses, v2m_truth_report(store, rr, T_sc, poses, base, cfg.tau_s)  # judged at the same degenerate nodes
 
     if "--unaries" in argv:  # only what the degenerate registrations themselves say
         print_unaries(store, runs, base)
@@ -101,11 +99,11 @@ def main(argv: list[str]) -> None:
         c = dataclasses.replace(cfg, target_margin_m=margin, registration=dataclasses.replace(cfg.registration, **reg),
                                 **{k: v for k, v in change.items() if k != "weak_inflation"})
         target = dsm_target_for(store, T_sc, c)
-        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c) if u.degenerate else u for u in base]
+        redone = [register_node(store, sc, u.run, u.node, target, c) if u.degenerate else u for u in base]
         redone = [v if v.accepted else u for u, v in zip(base, redone)]
         show(f"{name} ({sum(v.degenerate for v in redone)} still degenerate)", solve(redone)[1])
     # 3. denser unaries
-    dense = register_all(store, runs, T_sc, dataclasses.replace(cfg, every=5), done={(u.run, u.node): u for u in base})
+    dense = register_all(store, sc, dataclasses.replace(cfg, every=5), done={(u.run, u.node): u for u in base})
     show("a unary every 5th node", solve(dense, c=dataclasses.replace(cfg, every=5))[1])
     # 4. interpolation instead of the graph
     poses, _ = solve(base)

@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from geoalign.align.correction_field import FieldConfig
 from geoalign.align.vehicle_to_map import VehicleToMapConfig, map_consistent_graph, register_all
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
+from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.stage import read_graph_poses, read_loop_closures
+from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent
 from geoalign.io.store import DatasetStore
 from geoalign.progress import RichProgress
 
@@ -41,38 +41,46 @@ def variant(spec: str) -> VehicleToMapConfig:
 
 @dataclass(frozen=True)
 class StageInputs:
-    """What the vehicle-to-map experiments re-solve from: the store, its graph nodes, the
-    self-consistent poses, the loop closures and the stage's first-pass registrations."""
+    """What the vehicle-to-map experiments re-solve from: the store, the saved self-consistent
+    graph (its nodes, poses and loop closures) and the stage's first-pass registrations."""
 
     store: DatasetStore
-    runs: list
-    T_sc: list
-    loops: list
+    sc: SelfConsistentGraph
     results: list
+
+    @property
+    def runs(self) -> list:
+        return self.sc.runs
+
+    @property
+    def T_sc(self) -> list:
+        return self.sc.T
+
+    @property
+    def loops(self) -> list:
+        return self.sc.loops
 
 
 def stage_inputs(root: Path, graph_cfg: GraphConfig) -> StageInputs:
     """The stage's inputs; its node registrations (default config) run once and cached in STORE."""
     store = DatasetStore.open(root)
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, graph_cfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
+    sc = load_self_consistent(store, graph_cfg)
     cache = root / ".v2m_ladder_nodes.pkl"
     if not cache.is_file():
         with RichProgress().running() as progress:
-            cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, VehicleToMapConfig(), progress=progress)))
-    return StageInputs(store, runs, T_sc, read_loop_closures(store), pickle.loads(cache.read_bytes()))
+            cache.write_bytes(pickle.dumps(register_all(store, sc, VehicleToMapConfig(), progress=progress)))
+    return StageInputs(store, sc, pickle.loads(cache.read_bytes()))
 
 
 def main(argv: list[str]) -> None:
     gcfg = GraphConfig()
     x = stage_inputs(Path(argv[0]), gcfg)
-    store, runs, T_sc, loops, results = x.store, x.runs, x.T_sc, x.loops, x.results
+    store, sc, results = x.store, x.sc, x.results
     for spec in argv[1:] or SWEEP:
         cfg = variant(spec)
         t0 = time.perf_counter()
-        poses, sigmas, pruned = map_consistent_graph(runs, T_sc, loops, results, gcfg, cfg)
-        t = _truth(store, runs, T_sc, poses, results, cfg.tau_s, sigmas)
+        poses, sigmas, pruned = map_consistent_graph(sc, results, gcfg, cfg)
+        t = v2m_truth_report(store, sc.runs, sc.T, poses, results, cfg.tau_s, sigmas)
         print(f"{spec:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
               f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
               f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f} | error/sigma {t['map_consistent_error_over_sigma']:.2f} "

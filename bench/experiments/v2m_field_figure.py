@@ -40,9 +40,10 @@ def main(root: Path, out: Path) -> None:
 
     gcfg, cfg = GraphConfig(), VehicleToMapConfig()
     x = stage_inputs(root, gcfg)
-    store, runs, T_sc, loops = x.store, x.runs, x.T_sc, x.loops
-    results, _ = with_degenerate_reregistered(store, runs, T_sc, loops, x.results, gcfg, cfg)
-    _, values, grid, _ = field_solution(runs, T_sc, loops, results, gcfg, cfg)
+    store, sc = x.store, x.sc
+    runs, T_sc = sc.runs, sc.T
+    results, _ = with_degenerate_reregistered(store, sc, x.results, gcfg, cfg)
+    _, values, grid, _ = field_solution(sc, results, gcfg, cfg)
     truth = SimTruth.of(store)
 
     drive = np.vstack([T[:, :2, 3] for T in T_sc])

@@ -32,12 +32,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from v2m_field import stage_inputs  # noqa: E402
 
-from geoalign.registration import prepare, register  # noqa: E402
-from geoalign.align.vehicle_to_map import (NodeResult, VehicleToMapConfig, dsm_target_for,  # noqa: E402
-                                           map_consistent_graph, node_submap, reregister_degenerate)
-from geoalign.align.vehicle_to_map_stage import _truth  # noqa: E402
-from geoalign.graph.config import GraphConfig  # noqa: E402
+from geoalign.align.node_result import NodeResult  # noqa: E402
+from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph,  # noqa: E402
+                                           node_submap, reregister_degenerate)
 from geoalign.evaluate.trajectory_metrics import rms  # noqa: E402
+from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report  # noqa: E402
+from geoalign.graph.config import GraphConfig  # noqa: E402
+from geoalign.registration import prepare, register  # noqa: E402
 from geoalign.sim.truth import SimTruth  # noqa: E402
 
 
@@ -56,9 +57,10 @@ def show(name: str, t: dict[str, float]) -> None:
 def main(root: Path) -> None:
     gcfg, cfg = GraphConfig(), VehicleToMapConfig()
     x = stage_inputs(root, gcfg)
-    store, runs, T_sc, loops, results = x.store, x.runs, x.T_sc, x.loops, x.results
+    store, sc, results = x.store, x.sc, x.results
+    runs, T_sc = sc.runs, sc.T
     truth = SimTruth.of(store)
-    poses, _, _ = map_consistent_graph(runs, T_sc, loops, results, gcfg, cfg, with_sigmas=False)
+    poses, _, _ = map_consistent_graph(sc, results, gcfg, cfg, with_sigmas=False)
     target = dsm_target_for(store, T_sc, cfg)
     rng = np.random.default_rng(0)
 
@@ -98,12 +100,12 @@ def main(root: Path) -> None:
               f"y {corr[1]:+.2f}")
 
     print("3. map-consistent graph (field), RMS at degenerate nodes against their neighbours:")
-    show("   first pass", _truth(store, runs, T_sc, poses, results, cfg.tau_s))
-    step5, _ = reregister_degenerate(store, runs, T_sc, results, poses, cfg)
+    show("   first pass", v2m_truth_report(store, runs, T_sc, poses, results, cfg.tau_s))
+    step5, _ = reregister_degenerate(store, sc, results, poses, cfg)
     for label, swapped in (("step 5 (the stage's rerun)", step5),
                            ("started from the truth (oracle)", [oracle.get((u.run, u.node), u) for u in results])):
-        p, _, _ = map_consistent_graph(runs, T_sc, loops, swapped, gcfg, cfg, with_sigmas=False)
-        show(f"   {label}", _truth(store, runs, T_sc, p, results, cfg.tau_s))
+        p, _, _ = map_consistent_graph(sc, swapped, gcfg, cfg, with_sigmas=False)
+        show(f"   {label}", v2m_truth_report(store, runs, T_sc, p, results, cfg.tau_s))
 
 
 if __name__ == "__main__":

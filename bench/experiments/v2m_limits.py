@@ -35,18 +35,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from geoalign.registration.dsm_target import dsm_surface_points
-from geoalign.registration import prepare
 from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, node_submap,
                                            register_all, register_node)
-from geoalign.align.vehicle_to_map_stage import _nodes_like_saved, _truth
-from geoalign.graph.config import GraphConfig
 from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.evaluate.trajectory_metrics import rms
+from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report
+from geoalign.graph.config import GraphConfig
 from geoalign.graph.nodes import rigid_2d_fit
-from geoalign.graph.stage import read_graph_poses, read_loop_closures
+from geoalign.graph.stage import load_self_consistent
 from geoalign.io.pointcloud import read_laz
 from geoalign.io.store import AERIAL_FILES, DatasetStore
+from geoalign.registration import prepare
+from geoalign.registration.dsm_target import dsm_surface_points
 from geoalign.sim.truth import SimTruth
 
 RANGES = (20.0, 25.0, 30.0, 40.0, 60.0)
@@ -70,16 +70,14 @@ def main(argv: list[str]) -> None:
     root = Path(argv[0])
     # the pose-prior unaries throughout: what this script measured (v2m_field.py compares the field)
     store, gcfg, cfg = DatasetStore.open(root), GraphConfig(), VehicleToMapConfig(unaries="pose")
-    sc = read_graph_poses(store)
-    runs = _nodes_like_saved(store, gcfg, sc)
-    T_sc = [sc[r.run]["T"] for r in runs]
-    loops = read_loop_closures(store)
+    sc = load_self_consistent(store, gcfg)
+    runs, T_sc = sc.runs, sc.T
     truth = SimTruth.of(store)
     single = {}
     for r_m in RANGES:
         cache = root / f".v2m_limits_range{int(r_m)}.pkl"
         if not cache.is_file():
-            cache.write_bytes(pickle.dumps(register_all(store, runs, T_sc, dataclasses.replace(cfg, submap_ranges_m=(r_m,)))))
+            cache.write_bytes(pickle.dumps(register_all(store, sc, dataclasses.replace(cfg, submap_ranges_m=(r_m,)))))
         single[r_m] = pickle.loads(cache.read_bytes())
     base = single[60.0]  # judged at the nodes degenerate at 60 m throughout
     degenerate = [u for u in base if u.accepted and u.degenerate]
@@ -110,8 +108,8 @@ def main(argv: list[str]) -> None:
             tries = [single[r][i] for r in ladder]
             good = [u for u in tries if u.accepted and not u.degenerate]
             picked.append(good[0] if good else ([u for u in tries if u.accepted] or tries)[-1])  # as register_node
-        poses, _, _ = map_consistent_graph(runs, T_sc, loops, picked, gcfg, cfg)
-        show(f"   ranges {ladder}", _truth(store, runs, T_sc, poses, base, cfg.tau_s))
+        poses, _, _ = map_consistent_graph(sc, picked, gcfg, cfg)
+        show(f"   ranges {ladder}", v2m_truth_report(store, runs, T_sc, poses, base, cfg.tau_s))
 
     print("3./4. the degenerate registrations (60 m) against other targets:")
     c60 = dataclasses.replace(cfg, submap_ranges_m=(60.0,))
@@ -119,7 +117,7 @@ def main(argv: list[str]) -> None:
                "ideal 3-D target": ideal_target(store, truth, T_sc, degenerate, c60),
                "DSM, no walls at vegetation": dsm_without_vegetation_walls(store, T_sc, c60)}
     for name, target in targets.items():
-        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c60) for u in degenerate]
+        redone = [register_node(store, sc, u.run, u.node, target, c60) for u in degenerate]
         e = horizontal_errors(redone, runs, truth)
         print(f"   {name:28s} accepted {len(e)}/{len(redone)}, still degenerate {sum(v.degenerate for v in redone)}: "
               f"along {rms(e[:, 0]):.3f} m, lateral {rms(e[:, 1]):.3f} m, horizontal {rms(np.linalg.norm(e, axis=1)):.3f} m")
@@ -129,16 +127,17 @@ def main(argv: list[str]) -> None:
         print(f"   {name:32s} {rms(np.array(e)):.4f} m ({len(e)} nodes)")
 
     print("6. graph variants on the stage's ladder:")
-    ladder_variants(store, runs, T_sc, loops, single, base, gcfg, cfg)
+    ladder_variants(store, sc, single, base, gcfg, cfg)
 
 
-def ladder_variants(store, runs, T_sc, loops, single, base, gcfg: GraphConfig, cfg: VehicleToMapConfig) -> None:
+def ladder_variants(store, sc, single, base, gcfg: GraphConfig, cfg: VehicleToMapConfig) -> None:
+    runs, T_sc = sc.runs, sc.T
     ladder = [a if (a.accepted and not a.degenerate) else (b if b.accepted or not a.accepted else a)
               for a, b in zip(single[30.0], single[60.0])]  # as register_node with (30, 60)
 
     def solve(name: str, results, g: GraphConfig = gcfg, c: VehicleToMapConfig = cfg) -> None:
-        poses, sigmas, _ = map_consistent_graph(runs, T_sc, loops, results, g, c)
-        t = _truth(store, runs, T_sc, poses, base, c.tau_s, sigmas)
+        poses, sigmas, _ = map_consistent_graph(sc, results, g, c)
+        t = v2m_truth_report(store, runs, T_sc, poses, base, c.tau_s, sigmas)
         show(f"   {name} (error/sigma {t['map_consistent_error_over_sigma']:.2f})", t)
 
     def with_covariance(u, C):
@@ -167,7 +166,7 @@ def ladder_variants(store, runs, T_sc, loops, single, base, gcfg: GraphConfig, c
     target = dsm_target_for(store, T_sc, cfg)
     for tau in (2.0, 3.0):
         c = dataclasses.replace(cfg, tau_s=tau, submap_ranges_m=(60.0,))
-        redone = [register_node(store, runs, T_sc, u.run, u.node, target, c) if u.degenerate else u for u in ladder]
+        redone = [register_node(store, sc, u.run, u.node, target, c) if u.degenerate else u for u in ladder]
         solve(f"degenerate re-registered, tau {tau:g} s", [v if v.accepted else u for u, v in zip(ladder, redone)])
 
 

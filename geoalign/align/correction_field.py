@@ -19,17 +19,17 @@ that distance. Here each registration is a measurement of the field at its featu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gtsam
 import numpy as np
 
-from geoalign.registration import translation_adjoint
 from geoalign.errors import GeoalignError
 from geoalign.geometry import wrap_angle, yaw_of
 from geoalign.graph.factors import node_key, robust_gaussian
 from geoalign.graph.solve import optimize_python_factors, robust_two_stage, with_large_stack
+from geoalign.registration import translation_adjoint
 
 
 @dataclass(frozen=True)
@@ -60,9 +60,9 @@ class FieldGrid:
     shape: tuple[int, int]  # rows (y), columns (x)
 
     @staticmethod
-    def covering(xy: np.ndarray, margin: float, spacing: float) -> "FieldGrid":
+    def covering(xy: np.ndarray, margin: float, spacing: float) -> FieldGrid:
         lo, hi = xy.min(0) - margin, xy.max(0) + margin
-        w, h = (np.ceil((hi - lo) / spacing).astype(int) + 1)
+        w, h = np.ceil((hi - lo) / spacing).astype(int) + 1
         return FieldGrid(float(lo[0]), float(lo[1]), spacing, (int(h), int(w)))
 
     def key(self, row: int, col: int) -> int:
@@ -74,8 +74,12 @@ class FieldGrid:
         v = np.clip((xy[1] - self.y0) / self.spacing, 0, self.shape[0] - 1 - 1e-9)
         c, r = int(u), int(v)
         a, b = u - c, v - r
-        return [(self.key(r, c), (1 - a) * (1 - b)), (self.key(r, c + 1), a * (1 - b)),
-                (self.key(r + 1, c), (1 - a) * b), (self.key(r + 1, c + 1), a * b)]
+        return [
+            (self.key(r, c), (1 - a) * (1 - b)),
+            (self.key(r, c + 1), a * (1 - b)),
+            (self.key(r + 1, c), (1 - a) * b),
+            (self.key(r + 1, c + 1), a * b),
+        ]
 
 
 def covariance_at(covariance: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -95,9 +99,10 @@ def stencil_sigma(offsets: np.ndarray, coefficients: np.ndarray, sigma: float, l
 def _second_difference(keys: list[int], sigmas: np.ndarray):
     """f_a - 2 f_b + f_c ~ N(0, diag(sigmas²)) over three 4-vector field nodes: a linear factor,
     evaluated by gtsam itself (linearised about zero, so exact for any values)."""
-    I = np.eye(4)
-    linear = gtsam.JacobianFactor(keys[0], I, keys[1], -2 * I, keys[2], I, np.zeros(4),
-                                  gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+    eye = np.eye(4)
+    linear = gtsam.JacobianFactor(
+        keys[0], eye, keys[1], -2 * eye, keys[2], eye, np.zeros(4), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+    )
     zero = gtsam.Values()
     for k in keys:
         zero.insert(k, np.zeros(4))
@@ -108,6 +113,7 @@ def field_prior(grid: FieldGrid, cfg: FieldConfig) -> list:
     """Second differences along rows, columns and both diagonals (the diagonals hold the twist
     f_xy that rows and columns miss; constant and linear fields cost nothing), and a weak level
     prior per node."""
+
     def sig(step: np.ndarray) -> np.ndarray:
         o, k = np.array([-step, [0.0, 0.0], step]), np.array([1.0, -2.0, 1.0])
         m = stencil_sigma(o, k, cfg.sigma_m, cfg.correlation_m)
@@ -137,8 +143,9 @@ class FieldMeasurement:
     covariance: np.ndarray  # (4,4) [x, y, z, yaw] in the map frame
 
 
-def measurement(pose_key: int, T_map_vehicle: np.ndarray, covariance: np.ndarray, c: np.ndarray, T_sc: np.ndarray,
-                grid: FieldGrid) -> FieldMeasurement:
+def measurement(
+    pose_key: int, T_map_vehicle: np.ndarray, covariance: np.ndarray, c: np.ndarray, T_sc: np.ndarray, grid: FieldGrid
+) -> FieldMeasurement:
     """A registration (estimate, body-frame covariance, feature centre ``c``) as a field
     measurement; the field is interpolated where ``T_sc`` places the centre."""
     cov_c = covariance_at(covariance, c)
@@ -147,8 +154,14 @@ def measurement(pose_key: int, T_map_vehicle: np.ndarray, covariance: np.ndarray
     J[:3, 3:] = R
     J[3, 2] = 1.0
     q = (T_sc[:3, :3] @ c + T_sc[:3, 3])[:2]
-    return FieldMeasurement(pose_key, grid.corners(q), c, R @ c + T_map_vehicle[:3, 3], float(yaw_of(T_map_vehicle[None])[0]),
-                            J @ cov_c @ J.T)
+    return FieldMeasurement(
+        pose_key,
+        grid.corners(q),
+        c,
+        R @ c + T_map_vehicle[:3, 3],
+        float(yaw_of(T_map_vehicle[None])[0]),
+        J @ cov_c @ J.T,
+    )
 
 
 def _yaw_gradient(R: np.ndarray) -> np.ndarray:
@@ -203,10 +216,19 @@ def compose(W: np.ndarray, f: np.ndarray) -> np.ndarray:
     return X
 
 
-def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, unaries: list, T_sc: list[np.ndarray],
-                     cfg: FieldConfig, kernel_k: tuple[float, float], prune_chi2: float, max_iterations: int,
-                     stack_mb: int, margin_m: float, solver: Callable[..., gtsam.Values] = optimize_python_factors
-                     ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
+def solve_with_field(
+    base: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    unaries: list,
+    T_sc: list[np.ndarray],
+    cfg: FieldConfig,
+    kernel_k: tuple[float, float],
+    prune_chi2: float,
+    max_iterations: int,
+    stack_mb: int,
+    margin_m: float,
+    solver: Callable[..., gtsam.Values] = optimize_python_factors,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
     """``base`` (world-frame poses: odometry, GNSS, loops) plus the field and the accepted
     registrations ``unaries`` (vehicle_to_map.NodeResult) as field measurements, solved robustly
     (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM).
@@ -216,12 +238,17 @@ def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, un
     for f in field_prior(grid, cfg):
         graph.add(f)
     use = [u for u in unaries if u.accepted]
-    meas = [measurement(node_key(u.run, u.node), u.T_map_vehicle, u.covariance, u.feature_centre, T_sc[u.run][u.node], grid)
-            for u in use]
+    meas = [
+        measurement(node_key(u.run, u.node), u.T_map_vehicle, u.covariance, u.feature_centre, T_sc[u.run][u.node], grid)
+        for u in use
+    ]
     values = gtsam.Values(initial)
     # start the field at the median correction: its level is ~1 m, hundreds of registration sigmas
-    start = -np.median([measurement_error(m, T_sc[u.run][u.node], np.zeros(4)) for m, u in zip(meas, use)], axis=0) \
-        if meas else np.zeros(4)
+    start = (
+        -np.median([measurement_error(m, T_sc[u.run][u.node], np.zeros(4)) for m, u in zip(meas, use)], axis=0)
+        if meas
+        else np.zeros(4)
+    )
     for r in range(grid.shape[0]):
         for c in range(grid.shape[1]):
             values.insert(grid.key(r, c), start)
@@ -234,8 +261,9 @@ def solve_with_field(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, un
     def factor(i: int, kernel: str):
         return measurement_factor(meas[i], kernel, kernel_k[0] if kernel == "huber" else kernel_k[1])
 
-    values, pruned, final = robust_two_stage(graph, values, len(meas), factor, residual2, prune_chi2, max_iterations,
-                                             stack_mb, solver)
+    values, pruned, final = robust_two_stage(
+        graph, values, len(meas), factor, residual2, prune_chi2, max_iterations, stack_mb, solver
+    )
     return final, values, grid, pruned
 
 
@@ -248,11 +276,13 @@ def map_poses(values: gtsam.Values, grid: FieldGrid, keys: list[int]) -> np.ndar
     return np.array(out)
 
 
-def map_pose_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, grid: FieldGrid, keys: list[int],
-                    every: int, stack_mb: int) -> np.ndarray:
+def map_pose_sigmas(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, grid: FieldGrid, keys: list[int], every: int, stack_mb: int
+) -> np.ndarray:
     """(K,6) 1-sigma [rx ry rz tx ty tz] (body frame) of the map-consistent poses: the joint
     marginal of W and the field's four grid nodes at the car, through X = E(x) ∘ W; queried at
     every ``every``-th key and interpolated between."""
+
     def compute() -> np.ndarray:
         marginals = gtsam.Marginals(graph, values)
         idx = sorted(set(list(range(0, len(keys), every)) + [len(keys) - 1]))
@@ -264,7 +294,7 @@ def map_pose_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, gri
             J = np.zeros((6, 6 + 4 * len(corners)))
             J[:, :6] = np.eye(6)  # a body perturbation of W is (to first order) one of X
             for j, (_, w) in enumerate(corners):
-                J[3:, 6 + 4 * j:9 + 4 * j] = w * R.T  # the field's shift, into X's body frame
+                J[3:, 6 + 4 * j : 9 + 4 * j] = w * R.T  # the field's shift, into X's body frame
                 J[:3, 9 + 4 * j] = w * R.T[:, 2]  # its rotation about the vertical
             all_keys = [keys[i]] + [k for k, _ in corners]
             joint = marginals.jointMarginalCovariance(gtsam.KeyVector(all_keys))

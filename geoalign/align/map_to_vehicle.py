@@ -21,8 +21,6 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from geoalign.registration.dsm_target import dsm_surface_points
-from geoalign.registration import RegistrationConfig, RegistrationResult, prepare, register
 from geoalign.align.vehicle_map import VehicleMapConfig
 from geoalign.displacement import DisplacementField
 from geoalign.errors import GeoalignError
@@ -30,6 +28,8 @@ from geoalign.geometry import invert, yaw_of
 from geoalign.graph.solve import optimize
 from geoalign.io.raster import Raster
 from geoalign.progress import NullProgress, Progress
+from geoalign.registration import RegistrationConfig, RegistrationResult, prepare, register
+from geoalign.registration.dsm_target import dsm_surface_points
 
 
 @dataclass(frozen=True)
@@ -41,8 +41,9 @@ class MapToVehicleConfig:
     # point-to-plane RMS is 0.3-0.5 m when aligned (tiny: 0.3 rejected half the good tiles). A flat
     # tile's weak directions say "did not move", not "is right": inflated 100x (sigma x10) so
     # neighbours fill them (tiny: residual 0.160 -> 0.089 m).
-    registration: RegistrationConfig = field(default_factory=lambda: RegistrationConfig(
-        max_jump_m=3.0, max_plane_rmse_m=0.6, weak_inflation=100.0))
+    registration: RegistrationConfig = field(
+        default_factory=lambda: RegistrationConfig(max_jump_m=3.0, max_plane_rmse_m=0.6, weak_inflation=100.0)
+    )
     target_margin_m: float = 4.0  # vehicle points this far beyond the tile: room to slide
     mask_voxel_m: float = 2.0  # DSM points only in (dilated) voxels the vehicle map occupies
     min_source_points: int = 300  # fewer DSM points under the vehicle's view: "too little data"
@@ -60,8 +61,12 @@ class MapToVehicleConfig:
     stack_mb: int = 256
 
     def __post_init__(self) -> None:
-        if not (self.tile_m > 0 and self.field_spacing_m > 0 and self.mask_voxel_m > 0
-            and 0 <= self.target_margin_m <= self.tile_m):  # the margin reaches the neighbours only
+        if not (
+            self.tile_m > 0
+            and self.field_spacing_m > 0
+            and self.mask_voxel_m > 0
+            and 0 <= self.target_margin_m <= self.tile_m
+        ):  # the margin reaches the neighbours only
             raise GeoalignError(f"invalid MapToVehicleConfig: sizes must be positive ({self})")
         if not (self.smoothness_sigma_m > 0 and self.smoothness_sigma_deg > 0 and self.prior_sigma_m > 0):
             raise GeoalignError("map-to-vehicle sigmas must be positive")
@@ -113,9 +118,11 @@ def tile_grid_over(dsm: Raster, origin: np.ndarray, vehicle_xy: np.ndarray, tile
     inside = grid.index_of(vehicle_xy) >= 0
     if not inside.any():
         lo, hi = vehicle_xy.min(0), vehicle_xy.max(0)
-        raise GeoalignError(f"the tile grid over the DSM (local x {x0:.0f}..{x0 + grid.cols * tile_m:.0f}, "
-                            f"y {y0:.0f}..{y0 + grid.rows * tile_m:.0f}) does not overlap the vehicle map "
-                            f"(x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f}): wrong DSM or CRS?")
+        raise GeoalignError(
+            f"the tile grid over the DSM (local x {x0:.0f}..{x0 + grid.cols * tile_m:.0f}, "
+            f"y {y0:.0f}..{y0 + grid.rows * tile_m:.0f}) does not overlap the vehicle map "
+            f"(x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f}): wrong DSM or CRS?"
+        )
     return grid
 
 
@@ -141,8 +148,14 @@ class TileResult:
         return C @ self.K_center @ invert(C)
 
 
-def register_tiles(dsm: Raster, origin: np.ndarray, vehicle_points: np.ndarray, grid: TileGrid,
-                   cfg: MapToVehicleConfig, progress: Progress | None = None) -> list[TileResult]:
+def register_tiles(
+    dsm: Raster,
+    origin: np.ndarray,
+    vehicle_points: np.ndarray,
+    grid: TileGrid,
+    cfg: MapToVehicleConfig,
+    progress: Progress | None = None,
+) -> list[TileResult]:
     """GICP (DSM tile -> vehicle tile) for every tile of ``grid``; never raises on a bad tile."""
     progress = progress or NullProgress()
     dsm_points = dsm_surface_points(dsm, origin, with_walls=True)
@@ -165,26 +178,58 @@ def register_tiles(dsm: Raster, origin: np.ndarray, vehicle_points: np.ndarray, 
 def _neighbourhood(grid: TileGrid, k: int) -> list[int]:
     """Tile k and its (up to 8) neighbours: where a tile's target margin can reach."""
     i, j = divmod(k, grid.cols)
-    return [a * grid.cols + b for a in range(max(i - 1, 0), min(i + 2, grid.rows))
-            for b in range(max(j - 1, 0), min(j + 2, grid.cols))]
+    return [
+        a * grid.cols + b
+        for a in range(max(i - 1, 0), min(i + 2, grid.rows))
+        for b in range(max(j - 1, 0), min(j + 2, grid.cols))
+    ]
 
 
-def _register_tile(k: int, c: np.ndarray, source: np.ndarray, vehicle: np.ndarray, cfg: MapToVehicleConfig) -> TileResult:
+def _register_tile(
+    k: int, c: np.ndarray, source: np.ndarray, vehicle: np.ndarray, cfg: MapToVehicleConfig
+) -> TileResult:
     half = cfg.tile_m / 2 + cfg.target_margin_m
     near = np.all(np.abs(vehicle[:, :2] - c[:2]) <= half, axis=1)
     target = vehicle[near]
     if len(source) < cfg.min_source_points or len(target) < cfg.min_source_points:
-        return TileResult(k, c, len(source), len(target), "no data", "too little data", False, "", 0.0, float("nan"),
-                          np.eye(4), np.eye(6))
-    r = register(prepare(source - c, cfg.registration), prepare(target - c, cfg.registration, "target"),
-                 np.eye(4), cfg.registration)
+        return TileResult(
+            k,
+            c,
+            len(source),
+            len(target),
+            "no data",
+            "too little data",
+            False,
+            "",
+            0.0,
+            float("nan"),
+            np.eye(4),
+            np.eye(6),
+        )
+    r = register(
+        prepare(source - c, cfg.registration),
+        prepare(target - c, cfg.registration, "target"),
+        np.eye(4),
+        cfg.registration,
+    )
     return _tile_result(k, c, len(source), len(target), r)
 
 
 def _tile_result(k: int, c: np.ndarray, n_src: int, n_tgt: int, r: RegistrationResult) -> TileResult:
-    return TileResult(k, c, n_src, n_tgt, "accepted" if r.accepted else "rejected", r.reason, r.degenerate,
-                      ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), r.T_target_source,
-                      r.covariance)
+    return TileResult(
+        k,
+        c,
+        n_src,
+        n_tgt,
+        "accepted" if r.accepted else "rejected",
+        r.reason,
+        r.degenerate,
+        ",".join(r.weak_axes),
+        float(r.inlier_ratio),
+        float(r.plane_rmse_m),
+        r.T_target_source,
+        r.covariance,
+    )
 
 
 def _occupied(points: np.ndarray, reference: np.ndarray, voxel: float) -> np.ndarray:
@@ -200,18 +245,20 @@ def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Mask of the rows of integer array ``a`` (N,3) that occur in ``b`` (M,3)."""
     lo = np.minimum(a.min(0), b.min(0))
     span = np.maximum(a.max(0), b.max(0)) - lo + 1
-    if float(np.prod(span.astype(np.float64))) >= 2.0 ** 62:
+    if float(np.prod(span.astype(np.float64))) >= 2.0**62:
         raise GeoalignError("point coordinates span too far for voxel keys")
+
     def key(v: np.ndarray) -> np.ndarray:
         v = v - lo
         return (v[:, 0] * span[1] + v[:, 1]) * span[2] + v[:, 2]
+
     return np.isin(key(a), key(b))
 
 
 def _group(index: np.ndarray, n: int) -> list[np.ndarray]:
     order = np.argsort(index, kind="stable")
     bounds = np.searchsorted(index[order], np.arange(n + 1))
-    return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
+    return [order[bounds[k] : bounds[k + 1]] for k in range(n)]
 
 
 def _median_heights(z: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
@@ -235,8 +282,9 @@ def solve_tile_graph(grid: TileGrid, tiles: list[TileResult], cfg: MapToVehicleC
     key = lambda k: gtsam.symbol("t", k)  # noqa: E731
     graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
     weak = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[np.deg2rad(cfg.prior_sigma_deg)] * 3, [cfg.prior_sigma_m] * 3])
-    smooth = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[np.deg2rad(cfg.smoothness_sigma_deg)] * 3,
-                                                    [cfg.smoothness_sigma_m] * 3])
+    smooth = gtsam.noiseModel.Diagonal.Sigmas(
+        np.r_[[np.deg2rad(cfg.smoothness_sigma_deg)] * 3, [cfg.smoothness_sigma_m] * 3]
+    )
     huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
     for t in tiles:
         Ck = gtsam.Pose3(C[t.index])
@@ -285,8 +333,9 @@ def tile_corrections(K: np.ndarray, centers: np.ndarray) -> np.ndarray:
     return np.column_stack([moved - centers, yaw_of(K)])
 
 
-def border_steps(grid: TileGrid, K: np.ndarray, field: DisplacementField, pixel_m: float,
-                 every_m: float = 1.0) -> tuple[float, float]:
+def border_steps(
+    grid: TileGrid, K: np.ndarray, field: DisplacementField, pixel_m: float, every_m: float = 1.0
+) -> tuple[float, float]:
     """Steps at the interior tile borders: (max |d(b+) - d(b-)| of the warp field one DSM pixel
     apart, max |K_a b - K_b b| of a per-tile warp without blending — the seam blending removes)."""
     xy, a, b = [], [], []
@@ -309,5 +358,7 @@ def border_steps(grid: TileGrid, K: np.ndarray, field: DisplacementField, pixel_
     blended = np.linalg.norm(field.displacement(p + half) - field.displacement(p - half), axis=1)
     p3 = np.column_stack([p, np.zeros(len(p))])
     Ka, Kb = K[np.array(a)], K[np.array(b)]
-    seam = np.linalg.norm(np.einsum("nij,nj->ni", Ka[:, :3, :3] - Kb[:, :3, :3], p3) + Ka[:, :3, 3] - Kb[:, :3, 3], axis=1)
+    seam = np.linalg.norm(
+        np.einsum("nij,nj->ni", Ka[:, :3, :3] - Kb[:, :3, :3], p3) + Ka[:, :3, 3] - Kb[:, :3, 3], axis=1
+    )
     return float(blended.max()), float(seam.max())

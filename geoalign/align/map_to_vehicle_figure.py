@@ -17,15 +17,33 @@ from geoalign.io.store import DatasetStore
 ARROW_SCALE = 0.02  # arrows x50
 
 
-def draw_map_to_vehicle(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], K: np.ndarray,
-                        field: DisplacementField, vehicle: np.ndarray, dsm: Raster, out: Path) -> None:
+def draw_map_to_vehicle(
+    store: DatasetStore,
+    grid: TileGrid,
+    tiles: list[TileResult],
+    K: np.ndarray,
+    field: DisplacementField,
+    vehicle: np.ndarray,
+    dsm: Raster,
+    out: Path,
+) -> None:
     plt = pyplot()
     centers = np.array([t.center for t in tiles])
     solved = tile_corrections(K, centers)
     fig, ax = plt.subplots(1, 1, figsize=(8, 7))
     status = np.array([t.status for t in tiles])
-    q = ax.quiver(centers[:, 0], centers[:, 1], solved[:, 0], solved[:, 1], np.linalg.norm(solved[:, :2], axis=1),
-                  angles="xy", scale_units="xy", scale=ARROW_SCALE, cmap="viridis", width=0.003)
+    q = ax.quiver(
+        centers[:, 0],
+        centers[:, 1],
+        solved[:, 0],
+        solved[:, 1],
+        np.linalg.norm(solved[:, :2], axis=1),
+        angles="xy",
+        scale_units="xy",
+        scale=ARROW_SCALE,
+        cmap="viridis",
+        width=0.003,
+    )
     fig.colorbar(q, ax=ax, label="horizontal correction (m)")
     for s, marker, colour in (("no data", "s", "0.8"), ("rejected", "x", "r")):
         m = status == s
@@ -45,8 +63,15 @@ def frame(ax, grid: TileGrid, title: str) -> None:
     ax.set_title(title, fontsize=10)
 
 
-def _overlay(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], field: DisplacementField,
-             vehicle: np.ndarray, dsm: Raster, path: Path) -> None:
+def _overlay(
+    store: DatasetStore,
+    grid: TileGrid,
+    tiles: list[TileResult],
+    field: DisplacementField,
+    vehicle: np.ndarray,
+    dsm: Raster,
+    path: Path,
+) -> None:
     """The DSM before and after the warp, with the vehicle map's points above the ground over it."""
     plt = pyplot()
     good = [t for t in tiles if t.status == "accepted" and not t.degenerate] or tiles
@@ -61,8 +86,10 @@ def _overlay(store: DatasetStore, grid: TileGrid, tiles: list[TileResult], field
     b = crop.bounds()
     extent = [b[0] - o[0], b[2] - o[0], b[1] - o[1], b[3] - o[1]]
     fig, axes = plt.subplots(1, 2, figsize=(14, 7))
-    for ax, raster, title in ((axes[0], crop, "before: the aerial DSM as delivered"),
-                              (axes[1], warp_raster(crop, field, o, add_dz=True), "after: the DSM warped to the vehicle map")):
+    for ax, raster, title in (
+        (axes[0], crop, "before: the aerial DSM as delivered"),
+        (axes[1], warp_raster(crop, field, o, add_dz=True), "after: the DSM warped to the vehicle map"),
+    ):
         ax.imshow(raster.data[0], extent=extent, cmap="gray")
         ax.plot(pts[:, 0], pts[:, 1], ".", ms=0.6, color="orange")
         ax.set_xlim(c[0] - half, c[0] + half)

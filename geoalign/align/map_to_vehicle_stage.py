@@ -60,15 +60,25 @@ class MapToVehicleResult:
     cfg: MapToVehicleConfig
 
 
-def run_map_to_vehicle_stage(store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress, *, force: bool = False,
-                             judge: Judge | None = None) -> StageOutcome:
+def run_map_to_vehicle_stage(
+    store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
+) -> StageOutcome:
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
-    aerial = [store.root / AERIAL_FILES[k] for k in ("dsm", "rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()]
-    inputs = {"self_consistent": digest_files([store.root / STAGES["graph"].relative / "poses.parquet"]),
-              "aerial": digest_files(aerial), "config": digest_config(dataclasses.asdict(cfg))}
-    stage = Stage(out=store.root / SPEC.relative, inputs=inputs, config={"map_to_vehicle": to_dict(cfg)},
-                  compute=lambda: align_map_to_vehicle(store, cfg, progress),
-                  write=lambda result, tmp: write_map_to_vehicle(store, result, tmp, progress))
+    aerial = [
+        store.root / AERIAL_FILES[k] for k in ("dsm", "rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()
+    ]
+    inputs = {
+        "self_consistent": digest_files([store.root / STAGES["graph"].relative / "poses.parquet"]),
+        "aerial": digest_files(aerial),
+        "config": digest_config(dataclasses.asdict(cfg)),
+    }
+    stage = Stage(
+        out=store.root / SPEC.relative,
+        inputs=inputs,
+        config={"map_to_vehicle": to_dict(cfg)},
+        compute=lambda: align_map_to_vehicle(store, cfg, progress),
+        write=lambda result, tmp: write_map_to_vehicle(store, result, tmp, progress),
+    )
     return stage.run(force=force, judge=judge)
 
 
@@ -85,7 +95,9 @@ def align_map_to_vehicle(store: DatasetStore, cfg: MapToVehicleConfig, progress:
     return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg)
 
 
-def write_map_to_vehicle(store: DatasetStore, result: MapToVehicleResult, folder: Path, progress: Progress) -> dict[str, Any]:
+def write_map_to_vehicle(
+    store: DatasetStore, result: MapToVehicleResult, folder: Path, progress: Progress
+) -> dict[str, Any]:
     _write_warped(store, result.dsm, result.field, folder, progress)
     write_raster(folder / "warp_field.tif", _field_raster(result.field, store.origin, result.dsm.crs))
     write_table(folder / "tiles.parquet", tile_table(result.grid, result.tiles, result.K))
@@ -105,7 +117,9 @@ def _write_warped(store: DatasetStore, dsm: Raster, field: DisplacementField, ou
         if "dsm_points" in names:
             xyz, crs, extra = read_laz(store.root / AERIAL_FILES["dsm_points"])
             moved = warp_points(store.to_local(xyz), field)
-            write_laz(out / "dsm.laz", store.to_map(moved), crs or store.meta.crs, classification=extra.get("classification"))
+            write_laz(
+                out / "dsm.laz", store.to_map(moved), crs or store.meta.crs, classification=extra.get("classification")
+            )
             stage.advance()
 
 
@@ -124,19 +138,32 @@ def read_warp_field(store: DatasetStore) -> DisplacementField:
 def tile_table(grid: TileGrid, tiles: list[TileResult], K: np.ndarray) -> dict[str, np.ndarray]:
     centers = np.array([t.center for t in tiles])
     meas, solved = tile_corrections(np.array([t.K_local for t in tiles]), centers), tile_corrections(K, centers)
-    cols = {"tile": np.arange(len(tiles)), "row": np.arange(len(tiles)) // grid.cols,
-            "col": np.arange(len(tiles)) % grid.cols, "x": centers[:, 0], "y": centers[:, 1], "z": centers[:, 2],
-            "status": np.array([t.status for t in tiles], dtype=object),
-            "reason": np.array([t.reason for t in tiles], dtype=object),
-            "degenerate": np.array([t.degenerate for t in tiles]),
-            "weak_axes": np.array([t.weak_axes for t in tiles], dtype=object),
-            "n_dsm_points": np.array([t.n_source for t in tiles]), "n_vehicle_points": np.array([t.n_target for t in tiles]),
-            "inlier_ratio": np.array([t.inlier_ratio for t in tiles]),
-            "plane_rmse_m": np.array([t.plane_rmse_m for t in tiles]),
-            "sigma_xy_m": np.array([np.sqrt(max(np.diag(t.covariance)[3:5])) for t in tiles])}
+    cols = {
+        "tile": np.arange(len(tiles)),
+        "row": np.arange(len(tiles)) // grid.cols,
+        "col": np.arange(len(tiles)) % grid.cols,
+        "x": centers[:, 0],
+        "y": centers[:, 1],
+        "z": centers[:, 2],
+        "status": np.array([t.status for t in tiles], dtype=object),
+        "reason": np.array([t.reason for t in tiles], dtype=object),
+        "degenerate": np.array([t.degenerate for t in tiles]),
+        "weak_axes": np.array([t.weak_axes for t in tiles], dtype=object),
+        "n_dsm_points": np.array([t.n_source for t in tiles]),
+        "n_vehicle_points": np.array([t.n_target for t in tiles]),
+        "inlier_ratio": np.array([t.inlier_ratio for t in tiles]),
+        "plane_rmse_m": np.array([t.plane_rmse_m for t in tiles]),
+        "sigma_xy_m": np.array([np.sqrt(max(np.diag(t.covariance)[3:5])) for t in tiles]),
+    }
     for name, c in (("measured", meas), ("solved", solved)):
-        cols.update({f"{name}_dx_m": c[:, 0], f"{name}_dy_m": c[:, 1], f"{name}_dz_m": c[:, 2],
-                     f"{name}_dyaw_deg": np.rad2deg(c[:, 3])})
+        cols.update(
+            {
+                f"{name}_dx_m": c[:, 0],
+                f"{name}_dy_m": c[:, 1],
+                f"{name}_dz_m": c[:, 2],
+                f"{name}_dyaw_deg": np.rad2deg(c[:, 3]),
+            }
+        )
     return cols
 
 
@@ -146,7 +173,11 @@ def m2v_report(result: MapToVehicleResult) -> dict[str, Any]:
     blended, seam = border_steps(grid, K, result.field, result.dsm.resolution[0])
     status = [t.status for t in tiles]
     return {
-        "tiles": len(tiles), "tiles_with_data": status.count("accepted"), "tiles_rejected": status.count("rejected"),
+        "tiles": len(tiles),
+        "tiles_with_data": status.count("accepted"),
+        "tiles_rejected": status.count("rejected"),
         "tiles_without_data": status.count("no data"),
         "tiles_degenerate": sum(1 for t in tiles if t.status == "accepted" and t.degenerate),
-        "max_border_step_m": blended, "per_tile_warp_border_step_m": seam}
+        "max_border_step_m": blended,
+        "per_tile_warp_border_step_m": seam,
+    }

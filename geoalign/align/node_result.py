@@ -35,18 +35,37 @@ class NodeResult:
 
     @staticmethod
     def of(run: int, node: int, r: RegistrationResult, range_m: float) -> NodeResult:
-        return NodeResult(run, node, r.T_target_source, r.covariance, r.accepted, r.reason, r.degenerate,
-                          ",".join(r.weak_axes), float(r.inlier_ratio), float(r.plane_rmse_m), float(r.jump_m),
-                          float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))), float(range_m),
-                          np.asarray(r.feature_centre, dtype=np.float64))
+        return NodeResult(
+            run,
+            node,
+            r.T_target_source,
+            r.covariance,
+            r.accepted,
+            r.reason,
+            r.degenerate,
+            ",".join(r.weak_axes),
+            float(r.inlier_ratio),
+            float(r.plane_rmse_m),
+            float(r.jump_m),
+            float(np.sqrt(np.max(np.diag(r.covariance_at_center)[3:5]))),
+            float(range_m),
+            np.asarray(r.feature_centre, dtype=np.float64),
+        )
 
     @staticmethod
     def to_columns(results: list[NodeResult]) -> dict[str, np.ndarray]:
         """A table of ``results``: the scalar fields, then pose, covariance and feature-centre columns."""
-        cols = {f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
-                for f in dataclasses.fields(NodeResult) if f.name not in _ARRAYS}
-        cols.update({f"feature_centre_{a}": np.array([r.feature_centre[i] for r in results]) for i, a in enumerate("xyz")})
-        cols.update(poses_to_columns(np.zeros(len(results)), np.array([r.T_map_vehicle for r in results]).reshape(-1, 4, 4)))
+        cols = {
+            f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
+            for f in dataclasses.fields(NodeResult)
+            if f.name not in _ARRAYS
+        }
+        cols.update(
+            {f"feature_centre_{a}": np.array([r.feature_centre[i] for r in results]) for i, a in enumerate("xyz")}
+        )
+        cols.update(
+            poses_to_columns(np.zeros(len(results)), np.array([r.T_map_vehicle for r in results]).reshape(-1, 4, 4))
+        )
         cols.update(covariances_to_columns(np.array([r.covariance for r in results]).reshape(-1, 6, 6)))
         return cols
 

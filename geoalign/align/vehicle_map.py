@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoalign.registration.submaps import accumulate_spins, poses_at
 from geoalign.errors import GeoalignError
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
+from geoalign.registration.submaps import accumulate_spins, poses_at
 
 
 @dataclass(frozen=True)
@@ -78,29 +78,44 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     return (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
 
 
-def build_vehicle_map(store: DatasetStore, poses: dict[str, tuple[np.ndarray, np.ndarray]], cfg: VehicleMapConfig,
-                      progress: Progress | None = None) -> np.ndarray:
+def build_vehicle_map(
+    store: DatasetStore,
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    cfg: VehicleMapConfig,
+    progress: Progress | None = None,
+) -> np.ndarray:
     """Static points (N,3) in the local frame from every run in ``poses`` ({run: (t, T)}).
 
     Spins outside a run's pose span are skipped. Raises when no point survives.
     """
     progress = progress or NullProgress()
     counter = _VoxelCounter(cfg.voxel_m)
-    plan = {run: _spins_in_span(store, run, t)[::cfg.spin_stride] for run, (t, _) in poses.items()}
+    plan = {run: _spins_in_span(store, run, t)[:: cfg.spin_stride] for run, (t, _) in poses.items()}
     with progress.stage("vehicle map", sum(len(idx) for idx in plan.values())) as stage:
         for run, idx in plan.items():
             t, T = poses[run]
             reader = store.spins(run)
             for start in range(0, len(idx), cfg.chunk_spins):
-                chunk = idx[start:start + cfg.chunk_spins]
+                chunk = idx[start : start + cfg.chunk_spins]
                 T_spins = poses_at(reader.timestamps[chunk], t, T)
-                counter.add_chunk(accumulate_spins(reader, chunk, T_spins, store.meta.T_vehicle_lidar, voxel=None,
-                                                   min_range=cfg.min_range_m, max_range=cfg.max_range_m))
+                counter.add_chunk(
+                    accumulate_spins(
+                        reader,
+                        chunk,
+                        T_spins,
+                        store.meta.T_vehicle_lidar,
+                        voxel=None,
+                        min_range=cfg.min_range_m,
+                        max_range=cfg.max_range_m,
+                    )
+                )
                 stage.advance(len(chunk))
     points = counter.static_points(cfg.min_chunks)
     if len(points) == 0:
-        raise GeoalignError("the vehicle map is empty: no LiDAR point was seen by "
-                            f"{cfg.min_chunks} chunks of spins (runs: {', '.join(poses) or 'none'})")
+        raise GeoalignError(
+            "the vehicle map is empty: no LiDAR point was seen by "
+            f"{cfg.min_chunks} chunks of spins (runs: {', '.join(poses) or 'none'})"
+        )
     return points
 
 

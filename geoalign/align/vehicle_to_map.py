@@ -13,16 +13,14 @@ map's misregistration is not rigid, and what a registration reports is the map *
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import gtsam
 import numpy as np
 
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
-from geoalign.registration.dsm_target import build_dsm_target
-from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
-from geoalign.registration.submaps import accumulate_spins
+from geoalign.align.node_result import NodeResult
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
@@ -31,9 +29,11 @@ from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key, 
 from geoalign.graph.nodes import RunNodes
 from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
 from geoalign.graph.stage import SelfConsistentGraph
-from geoalign.align.node_result import NodeResult
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
+from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
+from geoalign.registration.dsm_target import build_dsm_target
+from geoalign.registration.submaps import accumulate_spins
 
 
 @dataclass(frozen=True)
@@ -72,59 +72,95 @@ class VehicleToMapConfig:
 
     def __post_init__(self) -> None:
         if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1 or not self.rerun_max_jump_m > 0:
-            raise GeoalignError(f"need tau_s > 0, every >= 1, field_marginal_every >= 1 and rerun_max_jump_m > 0, "
-                                f"got {self.tau_s}, {self.every}, {self.field_marginal_every}, {self.rerun_max_jump_m}")
+            raise GeoalignError(
+                f"need tau_s > 0, every >= 1, field_marginal_every >= 1 and rerun_max_jump_m > 0, "
+                f"got {self.tau_s}, {self.every}, {self.field_marginal_every}, {self.rerun_max_jump_m}"
+            )
         if self.unaries not in ("field", "pose"):
             raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
         if not self.submap_ranges_m or min(self.submap_ranges_m) <= 2.0:
-            raise GeoalignError(f"submap_ranges_m must name ranges beyond the 2 m the car's body takes, "
-                                f"got {self.submap_ranges_m}")
+            raise GeoalignError(
+                f"submap_ranges_m must name ranges beyond the 2 m the car's body takes, got {self.submap_ranges_m}"
+            )
 
 
 def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
     """The DSM (with walls) over the drives' extent, prepared once for every node."""
     xy = np.vstack([T[:, :2, 3] for T in poses])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
-    return build_dsm_target(store.read_dsm(), store.meta.origin, (lo[0], lo[1], hi[0], hi[1]),
-                            cfg.registration, with_walls=cfg.with_walls)
+    return build_dsm_target(
+        store.read_dsm(), store.meta.origin, (lo[0], lo[1], hi[0], hi[1]), cfg.registration, with_walls=cfg.with_walls
+    )
 
 
-def node_submap(store: DatasetStore, run: str, t_nodes: np.ndarray, T_nodes: np.ndarray, k: int,
-                cfg: VehicleToMapConfig, max_range_m: float | None = None) -> np.ndarray:
+def node_submap(
+    store: DatasetStore,
+    run: str,
+    t_nodes: np.ndarray,
+    T_nodes: np.ndarray,
+    k: int,
+    cfg: VehicleToMapConfig,
+    max_range_m: float | None = None,
+) -> np.ndarray:
     """Spins in [t_k, t_k + tau] in the vehicle frame of node k, placed with the graph's poses;
     returns up to ``max_range_m`` from the sensor (default: the longest of ``cfg.submap_ranges_m``)."""
     reader = store.spins(run)
     ts = reader.timestamps
     idx = np.flatnonzero((ts >= t_nodes[k]) & (ts <= min(t_nodes[k] + cfg.tau_s, t_nodes[-1])))
     T_k_spin = invert(T_nodes[k]) @ interpolate_poses(ts[idx], t_nodes, T_nodes)
-    return accumulate_spins(reader, idx, T_k_spin, store.meta.T_vehicle_lidar, voxel=cfg.registration.source_voxel_m / 2,
-                            max_range=max_range_m or max(cfg.submap_ranges_m))
+    return accumulate_spins(
+        reader,
+        idx,
+        T_k_spin,
+        store.meta.T_vehicle_lidar,
+        voxel=cfg.registration.source_voxel_m / 2,
+        max_range=max_range_m or max(cfg.submap_ranges_m),
+    )
 
 
-def register_node(store: DatasetStore, sc: SelfConsistentGraph, r: int, k: int, target: PreparedCloud,
-                  cfg: VehicleToMapConfig) -> NodeResult:
+def register_node(
+    store: DatasetStore, sc: SelfConsistentGraph, r: int, k: int, target: PreparedCloud, cfg: VehicleToMapConfig
+) -> NodeResult:
     """The shortest submap range that registers well constrained; else the longest accepted one."""
     results = []
     for range_m in sorted(cfg.submap_ranges_m):
-        results.append(register_from(store, sc, r, k, range_m=range_m, start=sc.T[r][k], target=target, cfg=cfg,
-                                     reg=cfg.registration))
+        results.append(
+            register_from(
+                store, sc, r, k, range_m=range_m, start=sc.T[r][k], target=target, cfg=cfg, reg=cfg.registration
+            )
+        )
         if results[-1].accepted and not results[-1].degenerate:
             return results[-1]
     accepted = [u for u in results if u.accepted]
     return (accepted or results)[-1]
 
 
-def register_from(store: DatasetStore, sc: SelfConsistentGraph, r: int, k: int, *, range_m: float, start: np.ndarray,
-                  target: PreparedCloud, cfg: VehicleToMapConfig, reg: RegistrationConfig) -> NodeResult:
+def register_from(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    r: int,
+    k: int,
+    *,
+    range_m: float,
+    start: np.ndarray,
+    target: PreparedCloud,
+    cfg: VehicleToMapConfig,
+    reg: RegistrationConfig,
+) -> NodeResult:
     """Node k's submap (placed with the self-consistent poses, out to ``range_m``) registered to
     ``target`` from ``start`` with ``reg``."""
     source = prepare(node_submap(store, sc.runs[r].run, sc.runs[r].t, sc.T[r], k, cfg, range_m), reg)
     return NodeResult.of(r, k, register(source, target, start, reg), range_m)
 
 
-def reregister_degenerate(store: DatasetStore, sc: SelfConsistentGraph, results: list[NodeResult],
-                          poses: list[np.ndarray], cfg: VehicleToMapConfig,
-                          progress: Progress | None = None) -> tuple[list[NodeResult], list[int]]:
+def reregister_degenerate(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    results: list[NodeResult],
+    poses: list[np.ndarray],
+    cfg: VehicleToMapConfig,
+    progress: Progress | None = None,
+) -> tuple[list[NodeResult], list[int]]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
     map-consistent pose in ``poses`` (pruned ones too: the final solve prunes again), and the
     indices replaced. A rerun is kept only if accepted within ``cfg.rerun_max_jump_m`` of its start:
@@ -136,8 +172,9 @@ def reregister_degenerate(store: DatasetStore, sc: SelfConsistentGraph, results:
         target = dsm_target_for(store, sc.T, cfg) if todo else None
         for i in todo:
             u = results[i]
-            again = register_from(store, sc, u.run, u.node, range_m=u.range_m, start=poses[u.run][u.node], target=target,
-                                  cfg=cfg, reg=reg)
+            again = register_from(
+                store, sc, u.run, u.node, range_m=u.range_m, start=poses[u.run][u.node], target=target, cfg=cfg, reg=reg
+            )
             if again.accepted:
                 out[i] = again
                 replaced.append(i)
@@ -145,9 +182,14 @@ def reregister_degenerate(store: DatasetStore, sc: SelfConsistentGraph, results:
     return out, replaced
 
 
-def with_degenerate_reregistered(store: DatasetStore, sc: SelfConsistentGraph, results: list[NodeResult],
-                                 graph_cfg: GraphConfig, cfg: VehicleToMapConfig, progress: Progress | None = None
-                                 ) -> tuple[list[NodeResult], list[int]]:
+def with_degenerate_reregistered(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    results: list[NodeResult],
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    progress: Progress | None = None,
+) -> tuple[list[NodeResult], list[int]]:
     """``results`` as the final graph takes them, and the indices registered again: with
     ``cfg.reregister_degenerate``, the degenerate nodes registered again from a first
     map-consistent solve."""
@@ -157,15 +199,24 @@ def with_degenerate_reregistered(store: DatasetStore, sc: SelfConsistentGraph, r
     return reregister_degenerate(store, sc, results, first, cfg, progress)
 
 
-def map_consistent_base(sc: SelfConsistentGraph, graph_cfg: GraphConfig,
-                        cfg: VehicleToMapConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+def map_consistent_base(
+    sc: SelfConsistentGraph, graph_cfg: GraphConfig, cfg: VehicleToMapConfig
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """What the registrations are added to: odometry, weak GNSS and the saved loop closures, with
     the self-consistent poses as the initial estimate."""
     weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
     graph, _ = base_graph(sc.runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
     for lc in sc.loops:
-        graph.add(loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b,
-                              lc.covariance, "cauchy", graph_cfg.loops.cauchy_k))
+        graph.add(
+            loop_factor(
+                node_key(lc.run_a, lc.node_a),
+                node_key(lc.run_b, lc.node_b),
+                lc.T_a_b,
+                lc.covariance,
+                "cauchy",
+                graph_cfg.loops.cauchy_k,
+            )
+        )
     initial = gtsam.Values()
     for r, T in enumerate(sc.T):
         for k in range(len(T)):
@@ -173,8 +224,13 @@ def map_consistent_base(sc: SelfConsistentGraph, graph_cfg: GraphConfig,
     return graph, initial
 
 
-def map_consistent_graph(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg: GraphConfig,
-                         cfg: VehicleToMapConfig, with_sigmas: bool = True):
+def map_consistent_graph(
+    sc: SelfConsistentGraph,
+    unaries: list[NodeResult],
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    with_sigmas: bool = True,
+):
     """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
     solved from the self-consistent poses: as measurements of the correction field where their
     features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
@@ -184,14 +240,20 @@ def map_consistent_graph(sc: SelfConsistentGraph, unaries: list[NodeResult], gra
     if cfg.unaries == "field":
         final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg)
         poses = [map_poses(values, grid, k) for k in keys]
-        sigmas = [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb)
-                  for k in keys] if with_sigmas else None
+        sigmas = (
+            [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
+            if with_sigmas
+            else None
+        )
         return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
     graph, initial = map_consistent_base(sc, graph_cfg, cfg)
     final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg)
     poses = [pose_matrices(values, k) for k in keys]
-    sigmas = [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb)
-              for k in keys] if with_sigmas else None
+    sigmas = (
+        [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
+        if with_sigmas
+        else None
+    )
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
 
 
@@ -199,14 +261,29 @@ def field_solution(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg
     """The base graph plus the accepted registrations as field measurements, solved: (final graph,
     values, field grid, pruned indices into the accepted)."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg)
-    return solve_with_field(graph, initial, [u for u in unaries if u.accepted], sc.T, cfg.correction,
-                            (cfg.huber_k, cfg.cauchy_k), cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb,
-                            max(cfg.submap_ranges_m))
+    return solve_with_field(
+        graph,
+        initial,
+        [u for u in unaries if u.accepted],
+        sc.T,
+        cfg.correction,
+        (cfg.huber_k, cfg.cauchy_k),
+        cfg.prune_chi2,
+        graph_cfg.max_iterations,
+        graph_cfg.stack_mb,
+        max(cfg.submap_ranges_m),
+    )
 
 
-def _solve_with_pose_priors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, use: list[NodeResult],
-                            graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
+def _solve_with_pose_priors(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    use: list[NodeResult],
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+):
     """The reference's form: each registration a robust PriorFactorPose3 on its node."""
+
     def factor(i: int, kernel: str):
         u = use[i]
         model = robust_gaussian(u.covariance, kernel, cfg.huber_k if kernel == "huber" else cfg.cauchy_k)
@@ -217,8 +294,9 @@ def _solve_with_pose_priors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Va
         X = values.atPose3(node_key(u.run, u.node)).matrix()
         return between_mahalanobis2(np.eye(4), X, u.T_map_vehicle, u.covariance)
 
-    values, pruned, final = robust_two_stage(graph, initial, len(use), factor, residual2, cfg.prune_chi2,
-                                             graph_cfg.max_iterations, graph_cfg.stack_mb)
+    values, pruned, final = robust_two_stage(
+        graph, initial, len(use), factor, residual2, cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb
+    )
     return final, values, pruned
 
 
@@ -228,19 +306,26 @@ def degenerate_nodes(runs: list[RunNodes], results: list[NodeResult], tau_s: flo
     for u in results:
         if u.degenerate:
             t = runs[u.run].t
-            flagged[u.run][u.node:int(np.searchsorted(t, t[u.node] + tau_s, side="right"))] = True
+            flagged[u.run][u.node : int(np.searchsorted(t, t[u.node] + tau_s, side="right"))] = True
     return flagged
 
 
 def correction(T_sc: np.ndarray, T_mc: np.ndarray) -> np.ndarray:
     """(N,3) dx, dy (m, local frame) and dyaw (rad) from self-consistent to map-consistent."""
-    return np.column_stack([T_mc[:, 0, 3] - T_sc[:, 0, 3], T_mc[:, 1, 3] - T_sc[:, 1, 3],
-                            wrap_angle(yaw_of(T_mc) - yaw_of(T_sc))])
+    return np.column_stack(
+        [T_mc[:, 0, 3] - T_sc[:, 0, 3], T_mc[:, 1, 3] - T_sc[:, 1, 3], wrap_angle(yaw_of(T_mc) - yaw_of(T_sc))]
+    )
 
 
-def register_all(store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig, *,
-                 done: dict[tuple[int, int], NodeResult] | None = None, progress: Progress | None = None,
-                 on_result: Callable[[NodeResult], None] | None = None) -> list[NodeResult]:
+def register_all(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    cfg: VehicleToMapConfig,
+    *,
+    done: dict[tuple[int, int], NodeResult] | None = None,
+    progress: Progress | None = None,
+    on_result: Callable[[NodeResult], None] | None = None,
+) -> list[NodeResult]:
     """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
     (an interrupted run resumes); small_gicp runs each alignment on all cores."""
     progress = progress or NullProgress()

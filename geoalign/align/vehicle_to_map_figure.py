@@ -15,8 +15,14 @@ from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
 
 
-def draw_vehicle_to_map(store: DatasetStore, sc: SelfConsistentGraph, poses: list[np.ndarray], results: list[NodeResult],
-                        cfg: VehicleToMapConfig, out: Path) -> None:
+def draw_vehicle_to_map(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    poses: list[np.ndarray],
+    results: list[NodeResult],
+    cfg: VehicleToMapConfig,
+    out: Path,
+) -> None:
     """``corrections.png`` (per-node correction, where registrations were rejected or degenerate)
     and ``overlay.png`` (a submap on the DSM before and after): both without truth."""
     plt = pyplot()
@@ -25,15 +31,30 @@ def draw_vehicle_to_map(store: DatasetStore, sc: SelfConsistentGraph, poses: lis
     for r, run in enumerate(sc.runs):
         ax_q.plot(poses[r][:, 0, 3], poses[r][:, 1, 3], color=f"C{r}", lw=0.8)
         ts = run.t - run.t[0]
-        ax_c.plot(ts, np.linalg.norm(poses[r][:, :2, 3] - T_sc[r][:, :2, 3], axis=1), color=f"C{r}", lw=1.0,
-                  label=f"{run.run}")
+        ax_c.plot(
+            ts,
+            np.linalg.norm(poses[r][:, :2, 3] - T_sc[r][:, :2, 3], axis=1),
+            color=f"C{r}",
+            lw=1.0,
+            label=f"{run.run}",
+        )
         deg = [u.node for u in results if u.run == r and u.degenerate]
         ax_c.plot(ts[deg], np.zeros(len(deg)), "|", color="k", ms=8)
     ok = [u for u in results if u.accepted]
     p = np.array([T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
     d = np.array([poses[u.run][u.node][:2, 3] - T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
-    q = ax_q.quiver(p[:, 0], p[:, 1], d[:, 0], d[:, 1], np.linalg.norm(d, axis=1), angles="xy", scale_units="xy",
-                    scale=0.02, cmap="viridis", width=0.003)
+    q = ax_q.quiver(
+        p[:, 0],
+        p[:, 1],
+        d[:, 0],
+        d[:, 1],
+        np.linalg.norm(d, axis=1),
+        angles="xy",
+        scale_units="xy",
+        scale=0.02,
+        cmap="viridis",
+        width=0.003,
+    )
     fig.colorbar(q, ax=ax_q, label="correction (m)")
     bad = np.array([T_sc[u.run][u.node][:2, 3] for u in results if not u.accepted]).reshape(-1, 2)
     ax_q.plot(bad[:, 0], bad[:, 1], "rx", ms=5, label="rejected registration")
@@ -49,8 +70,14 @@ def draw_vehicle_to_map(store: DatasetStore, sc: SelfConsistentGraph, poses: lis
     _overlay(store, sc, poses, results, cfg, Path(out) / "overlay.png")
 
 
-def _overlay(store: DatasetStore, sc: SelfConsistentGraph, poses: list[np.ndarray], results: list[NodeResult],
-             cfg: VehicleToMapConfig, path: Path) -> None:
+def _overlay(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    poses: list[np.ndarray],
+    results: list[NodeResult],
+    cfg: VehicleToMapConfig,
+    path: Path,
+) -> None:
     """DSM height with the LiDAR submap's points above 2.5 m, before and after alignment."""
     plt = pyplot()
     good = [u for u in results if u.accepted and not u.degenerate] or [u for u in results if u.accepted]
@@ -66,8 +93,10 @@ def _overlay(store: DatasetStore, sc: SelfConsistentGraph, poses: list[np.ndarra
     crop = dsm.crop(o[0] + c[0] - 35, o[1] + c[1] - 35, o[0] + c[0] + 35, o[1] + c[1] + 35)
     b = crop.bounds()
     fig, axes = plt.subplots(1, 2, figsize=(14, 7))
-    for ax, T, title in ((axes[0], T_sc[u.run][u.node], "before: self-consistent pose"),
-                         (axes[1], poses[u.run][u.node], "after: map-consistent pose")):
+    for ax, T, title in (
+        (axes[0], T_sc[u.run][u.node], "before: self-consistent pose"),
+        (axes[1], poses[u.run][u.node], "after: map-consistent pose"),
+    ):
         ax.imshow(crop.data[0], extent=[b[0] - o[0], b[2] - o[0], b[1] - o[1], b[3] - o[1]], cmap="gray")
         w = transform_points(T, pts)
         ax.plot(w[:, 0], w[:, 1], ".", ms=0.6, color="orange")

@@ -18,8 +18,13 @@ from typing import Any
 import numpy as np
 
 from geoalign.align.node_result import NodeResult
-from geoalign.align.vehicle_to_map import (VehicleToMapConfig, correction, map_consistent_graph, register_all,
-                                           with_degenerate_reregistered)
+from geoalign.align.vehicle_to_map import (
+    VehicleToMapConfig,
+    correction,
+    map_consistent_graph,
+    register_all,
+    with_degenerate_reregistered,
+)
 from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
 from geoalign.config import to_dict
 from geoalign.graph.config import GraphConfig
@@ -50,29 +55,50 @@ class VehicleToMapResult:
 
     def trajectories(self) -> TrajectorySet:
         runs = self.sc.runs
-        return TrajectorySet.of([r.run for r in runs], [r.t for r in runs], self.poses, self.sigmas,
-                                [r.spin for r in runs])
+        return TrajectorySet.of(
+            [r.run for r in runs], [r.t for r in runs], self.poses, self.sigmas, [r.spin for r in runs]
+        )
 
 
-def run_vehicle_to_map_stage(store: DatasetStore, graph_cfg: GraphConfig, cfg: VehicleToMapConfig, progress: Progress,
-                             *, force: bool = False, judge: Judge | None = None) -> StageOutcome:
+def run_vehicle_to_map_stage(
+    store: DatasetStore,
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    progress: Progress,
+    *,
+    force: bool = False,
+    judge: Judge | None = None,
+) -> StageOutcome:
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     sc_dir = store.root / STAGES["graph"].relative
-    inputs = {"self_consistent": digest_files([sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"]),
-              "aerial": digest_files([store.root / AERIAL_FILES["dsm"]]),
-              "config": digest_config(dataclasses.asdict(cfg))}
+    inputs = {
+        "self_consistent": digest_files([sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"]),
+        "aerial": digest_files([store.root / AERIAL_FILES["dsm"]]),
+        "config": digest_config(dataclasses.asdict(cfg)),
+    }
     work = out.parent / f".{SPEC.folder}.work"
-    stage = Stage(out=out, inputs=inputs, config={"graph": to_dict(graph_cfg), "vehicle_to_map": to_dict(cfg)},
-                  compute=lambda: align_vehicle_to_map(store, graph_cfg, cfg, progress, work=work, inputs=inputs),
-                  write=lambda result, tmp: write_vehicle_to_map(store, result, tmp))
+    stage = Stage(
+        out=out,
+        inputs=inputs,
+        config={"graph": to_dict(graph_cfg), "vehicle_to_map": to_dict(cfg)},
+        compute=lambda: align_vehicle_to_map(store, graph_cfg, cfg, progress, work=work, inputs=inputs),
+        write=lambda result, tmp: write_vehicle_to_map(store, result, tmp),
+    )
     outcome = stage.run(force=force, judge=judge)
     shutil.rmtree(work, ignore_errors=True)
     return outcome
 
 
-def align_vehicle_to_map(store: DatasetStore, graph_cfg: GraphConfig, cfg: VehicleToMapConfig, progress: Progress,
-                         *, work: Path | None = None, inputs: dict[str, str] | None = None) -> VehicleToMapResult:
+def align_vehicle_to_map(
+    store: DatasetStore,
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    progress: Progress,
+    *,
+    work: Path | None = None,
+    inputs: dict[str, str] | None = None,
+) -> VehicleToMapResult:
     """Register every ``cfg.every``-th node to the DSM and solve the map-consistent graph; with
     ``work``, finished registrations are flushed there and an interrupted run with the same
     ``inputs`` resumes from them."""
@@ -127,25 +153,36 @@ def node_table(result: VehicleToMapResult) -> dict[str, np.ndarray]:
     pr, again_set = set(result.pruned), set(result.again)
     corr = np.array([correction(T_sc[u.run][u.node][None], poses[u.run][u.node][None])[0] for u in results])
     status = ["pruned" if (u.run, u.node) in pr else ("accepted" if u.accepted else "rejected") for u in results]
-    return {"run": np.array([runs[u.run].run for u in results], dtype=object),
-            "node": np.array([u.node for u in results]), "t": np.array([runs[u.run].t[u.node] for u in results]),
-            "status": np.array(status, dtype=object), "reason": np.array([u.reason for u in results], dtype=object),
-            "degenerate": np.array([u.degenerate for u in result.first_pass], dtype=bool),
-            "weak_axes": np.array([u.weak_axes for u in results], dtype=object),
-            "inlier_ratio": np.array([u.inlier_ratio for u in results]),
-            "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
-            "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
-            "submap_range_m": np.array([u.range_m for u in results]),
-            "registered_again": np.array([i in again_set for i in range(len(results))]),
-            "feature_centre_x_m": np.array([u.feature_centre[0] for u in results]),  # vehicle frame
-            "feature_centre_y_m": np.array([u.feature_centre[1] for u in results]),
-            "correction_dx_m": corr[:, 0], "correction_dy_m": corr[:, 1], "correction_dyaw_deg": np.rad2deg(corr[:, 2])}
+    return {
+        "run": np.array([runs[u.run].run for u in results], dtype=object),
+        "node": np.array([u.node for u in results]),
+        "t": np.array([runs[u.run].t[u.node] for u in results]),
+        "status": np.array(status, dtype=object),
+        "reason": np.array([u.reason for u in results], dtype=object),
+        "degenerate": np.array([u.degenerate for u in result.first_pass], dtype=bool),
+        "weak_axes": np.array([u.weak_axes for u in results], dtype=object),
+        "inlier_ratio": np.array([u.inlier_ratio for u in results]),
+        "residual_plane_rmse_m": np.array([u.plane_rmse_m for u in results]),
+        "sigma_xy_m": np.array([u.sigma_xy_m for u in results]),
+        "submap_range_m": np.array([u.range_m for u in results]),
+        "registered_again": np.array([i in again_set for i in range(len(results))]),
+        "feature_centre_x_m": np.array([u.feature_centre[0] for u in results]),  # vehicle frame
+        "feature_centre_y_m": np.array([u.feature_centre[1] for u in results]),
+        "correction_dx_m": corr[:, 0],
+        "correction_dy_m": corr[:, 1],
+        "correction_dyaw_deg": np.rad2deg(corr[:, 2]),
+    }
 
 
 def v2m_report(result: VehicleToMapResult) -> dict[str, Any]:
     """Counts of the first pass (reruns replace accepted results only, so they are the same)."""
     first = result.first_pass
     accepted = sum(1 for u in first if u.accepted) - len(result.pruned)
-    return {"nodes": int(sum(len(r) for r in result.sc.runs)), "registered": len(first),
-            "accepted": accepted, "rejected": len(first) - accepted,
-            "pruned": len(result.pruned), "degenerate": sum(1 for u in first if u.degenerate)}
+    return {
+        "nodes": int(sum(len(r) for r in result.sc.runs)),
+        "registered": len(first),
+        "accepted": accepted,
+        "rejected": len(first) - accepted,
+        "pruned": len(result.pruned),
+        "degenerate": sum(1 for u in first if u.degenerate),
+    }

@@ -14,8 +14,9 @@ from geoalign.displacement import DisplacementField
 from geoalign.io.raster import Raster
 
 
-def warp_raster(raster: Raster, field: DisplacementField, origin: np.ndarray, add_dz: bool,
-                block_rows: int = 256) -> Raster:
+def warp_raster(
+    raster: Raster, field: DisplacementField, origin: np.ndarray, add_dz: bool, block_rows: int = 256
+) -> Raster:
     """``raster`` resampled through ``field`` (local frame; ``origin`` = its map coordinates).
 
     ``add_dz`` adds the field's vertical displacement to band 0 (a DSM). Pixels whose source lies
@@ -36,7 +37,7 @@ def warp_raster(raster: Raster, field: DisplacementField, origin: np.ndarray, ad
             values = raster.sample(ax, ay, band=b)
             if b == 0 and dz is not None:
                 values = values + dz
-            out[b, r0:r0 + len(rows)] = _cast(values, raster).reshape(len(rows), w)
+            out[b, r0 : r0 + len(rows)] = _cast(values, raster).reshape(len(rows), w)
     return Raster(out, raster.transform, raster.crs, raster.nodata, raster.band_names)
 
 

@@ -32,6 +32,7 @@ from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
 from geoalign.sim.world import simulate
 
+
 def open_or_simulate(path: Path, world: str, progress: Progress) -> DatasetStore:
     """The store at ``path``, simulated from preset ``world`` first if it does not exist."""
     if not (path / "dataset.yaml").is_file():
@@ -39,14 +40,25 @@ def open_or_simulate(path: Path, world: str, progress: Progress) -> DatasetStore
     return DatasetStore.open(path)
 
 
-def align_all(store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress,
-              seconds: dict[str, float]) -> dict[str, dict]:
+def align_all(
+    store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress, seconds: dict[str, float]
+) -> dict[str, dict]:
     """The graph and the alignments the methods need (each skipped when current); their reports."""
     stages = [("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress))]
     for method in ("vehicle-to-map", "map-to-vehicle"):
         if method in methods:
-            stages.append((method, lambda m=method: api.align(store=store, method=m, graph_config=configs.graph,
-                                                               config=configs.for_method(m), progress=progress)))
+            stages.append(
+                (
+                    method,
+                    lambda m=method: api.align(
+                        store=store,
+                        method=m,
+                        graph_config=configs.graph,
+                        config=configs.for_method(m),
+                        progress=progress,
+                    ),
+                )
+            )
     reports = {}
     for name, run in stages:
         t0 = time.perf_counter()
@@ -57,9 +69,11 @@ def align_all(store: DatasetStore, methods: tuple[str, ...], configs: StageConfi
 
 def alignment_errors(reports: dict[str, dict]) -> dict[str, dict[str, float]]:
     """Each label source's error against truth (simulated worlds only), from the stage reports."""
-    keys = {"none": ("abs_error_map_rms_m", "abs_yaw_error_map_rms_deg"),
-            "vehicle-to-map": ("map_consistent_rms_m", "map_consistent_rms_deg"),
-            "map-to-vehicle": ("residual_rms_m", "residual_rms_deg")}
+    keys = {
+        "none": ("abs_error_map_rms_m", "abs_yaw_error_map_rms_deg"),
+        "vehicle-to-map": ("map_consistent_rms_m", "map_consistent_rms_deg"),
+        "map-to-vehicle": ("residual_rms_m", "residual_rms_deg"),
+    }
     out = {}
     for name, report in reports.items():
         m, d = keys[name]
@@ -74,27 +88,52 @@ def _digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def train_and_evaluate(store: DatasetStore, out: Path, plan: BenchmarkPlan, method: str, modality: str,
-                       progress: Progress) -> ModelOutcome:
+def train_and_evaluate(
+    store: DatasetStore, out: Path, plan: BenchmarkPlan, method: str, modality: str, progress: Progress
+) -> ModelOutcome:
     """Train (or resume, or reuse) the model of (method, modality), then evaluate it (or reuse)."""
     name = model_name(method, modality)
     model_dir, results = out / "models" / name, out / "results"
     t0 = time.perf_counter()
     config = api.localizer_config(preset=plan.localizer, overrides=plan.localizer_overrides, steps=plan.steps)
-    trained = api.train_localizer(store=store, labels=method, modality=modality, out=model_dir, config=config,
-                                  device=plan.device, progress=progress)
+    trained = api.train_localizer(
+        store=store,
+        labels=method,
+        modality=modality,
+        out=model_dir,
+        config=config,
+        device=plan.device,
+        progress=progress,
+    )
     train_seconds = _training_seconds(model_dir)
     digest = _digest(trained.model_path)
     cached = _cached_result(results / f"{name}.json", digest)
     if cached is None:
-        result = api.evaluate_localizer(store=store, model=model_dir, labels="truth", modality=modality, out=results,
-                                        name=name, preset=plan.localizer, max_samples=plan.max_eval_samples,
-                                        seed=plan.seed, device=plan.device, progress=progress)
+        result = api.evaluate_localizer(
+            store=store,
+            model=model_dir,
+            labels="truth",
+            modality=modality,
+            out=results,
+            name=name,
+            preset=plan.localizer,
+            max_samples=plan.max_eval_samples,
+            seed=plan.seed,
+            device=plan.device,
+            progress=progress,
+        )
         _save_errors(results / f"{name}.npz", result)
         _stamp(results / f"{name}.json", digest, time.perf_counter() - t0)
         cached = _cached_result(results / f"{name}.json", digest)
-    return ModelOutcome(method, modality, cached["metrics"], cached["info"], train_seconds, results / f"{name}.npz",
-                        time.perf_counter() - t0)
+    return ModelOutcome(
+        method,
+        modality,
+        cached["metrics"],
+        cached["info"],
+        train_seconds,
+        results / f"{name}.npz",
+        time.perf_counter() - t0,
+    )
 
 
 def _training_seconds(model_dir: Path) -> float | None:
@@ -134,9 +173,19 @@ def evaluate_baseline(store: DatasetStore, out: Path, plan: BenchmarkPlan, progr
     key = hashlib.sha256(json.dumps([plan.localizer, plan.max_eval_samples, plan.seed]).encode()).hexdigest()[:16]
     cached = _cached_result(path, key)
     if cached is None:
-        result = api.evaluate_localizer(store=store, model="baseline", labels="truth", modality="dsm", out=results,
-                                        name=BASELINE, preset=plan.localizer, max_samples=plan.max_eval_samples,
-                                        seed=plan.seed, device=plan.device, progress=progress)
+        result = api.evaluate_localizer(
+            store=store,
+            model="baseline",
+            labels="truth",
+            modality="dsm",
+            out=results,
+            name=BASELINE,
+            preset=plan.localizer,
+            max_samples=plan.max_eval_samples,
+            seed=plan.seed,
+            device=plan.device,
+            progress=progress,
+        )
         _save_errors(results / f"{BASELINE}.npz", result)
         _stamp(path, key, 0.0)
         cached = _cached_result(path, key)
@@ -164,12 +213,26 @@ def _save_errors(path: Path, result) -> None:
     """Per-sample errors and places, for the CDFs and the example figures."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, errors=result.errors, truth=result.truth, prior=result.prior, estimate=result.estimate,
-                 sigma=result.sigma, run=np.asarray(result.run, dtype=str), spin=np.asarray(result.spin))
+        np.savez(
+            fh,
+            errors=result.errors,
+            truth=result.truth,
+            prior=result.prior,
+            estimate=result.estimate,
+            sigma=result.sigma,
+            run=np.asarray(result.run, dtype=str),
+            spin=np.asarray(result.spin),
+        )
 
 
-def run_benchmark(out: str | Path, plan: BenchmarkPlan, *, configs: StageConfigs | None = None,
-                  progress: Progress | None = None, also_align: tuple[str, ...] = ()) -> BenchmarkResult:
+def run_benchmark(
+    out: str | Path,
+    plan: BenchmarkPlan,
+    *,
+    configs: StageConfigs | None = None,
+    progress: Progress | None = None,
+    also_align: tuple[str, ...] = (),
+) -> BenchmarkResult:
     """The whole ablation into ``out`` (world/, models/, results/, benchmark.md|csv|json, figures/).
 
     ``configs``: the graph and alignment settings (default: their defaults); ``also_align``:

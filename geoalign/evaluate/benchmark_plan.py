@@ -30,8 +30,10 @@ class BenchmarkPlan:
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in METHODS] + [m for m in self.modalities if m not in MODALITIES]
         if bad:
-            raise GeoalignError(f"unknown method/modality {', '.join(bad)}; methods: {', '.join(METHODS)}; "
-                                f"modalities: {', '.join(MODALITIES)}")
+            raise GeoalignError(
+                f"unknown method/modality {', '.join(bad)}; methods: {', '.join(METHODS)}; "
+                f"modalities: {', '.join(MODALITIES)}"
+            )
         if not self.methods or not self.modalities:
             raise GeoalignError("a benchmark needs at least one method and one modality")
         if self.jobs < 1:

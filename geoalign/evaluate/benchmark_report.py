@@ -30,7 +30,11 @@ from geoalign.progress import Progress
 # the reference's Table I (proprietary 1600 km, 0.2 m grid), what it states per row.
 # (lateral, longitudinal, yaw) for RMS, P50, P99; None where the reference gives no number here.
 REFERENCE: dict[tuple[str, str], dict[str, tuple]] = {
-    ("vehicle-to-map", "rgb+dsm"): {"rms": (0.187, 0.206, 0.376), "p50": (0.125, 0.135, 0.184), "p99": (0.471, 0.532, 1.377)},
+    ("vehicle-to-map", "rgb+dsm"): {
+        "rms": (0.187, 0.206, 0.376),
+        "p50": (0.125, 0.135, 0.184),
+        "p99": (0.471, 0.532, 1.377),
+    },
     ("vehicle-to-map", "rgb"): {"rms": (0.48, 0.59, 0.61)},
     ("map-to-vehicle", "dsm"): {"rms": ("0.27-0.30", "0.27-0.30", None)},
     ("none", "dsm"): {"rms": ("0.9-1.0", "0.9-1.0", None)},
@@ -45,7 +49,11 @@ def _row_label(m: ModelOutcome) -> str:
 
 
 def results_table(result: BenchmarkResult) -> str:
-    head = ["labels", "modality"] + [f"{s.upper()} {a[:3]}" for s in STATS for a, _ in AXES] + ["reference RMS lat / lon / yaw"]
+    head = (
+        ["labels", "modality"]
+        + [f"{s.upper()} {a[:3]}" for s in STATS for a, _ in AXES]
+        + ["reference RMS lat / lon / yaw"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in result.models:
         cells = [_row_label(m), m.modality]
@@ -62,8 +70,9 @@ def console_table(result: BenchmarkResult):
 
     t = Table(title="localization on the held-out region (m, °)", title_justify="left")
     for name in ("labels", "modality", "RMS lat", "RMS lon", "RMS yaw", "P99 lat", "P99 lon", "P99 yaw"):
-        t.add_column(name, justify="left" if name in ("labels", "modality") else "right",
-                     no_wrap=name in ("labels", "modality"))
+        t.add_column(
+            name, justify="left" if name in ("labels", "modality") else "right", no_wrap=name in ("labels", "modality")
+        )
     for m in result.models:
         cells = [f"{m.metrics[a][f'{s}_{u}']:.3f}" for s in ("rms", "p99") for a, u in AXES]
         t.add_row("NCC baseline" if m.method == "baseline" else m.method, m.modality, *cells)
@@ -71,9 +80,15 @@ def console_table(result: BenchmarkResult):
 
 
 def alignment_table(result: BenchmarkResult) -> str:
-    lines = ["| label source | label error vs truth, RMS horizontal (m) | RMS yaw (°) | orthophoto (m) |", "|---|---|---|---|"]
-    names = {"none": "none (self-consistent graph)", "vehicle-to-map": "vehicle-to-map (map-consistent graph)",
-             "map-to-vehicle": "map-to-vehicle (warped map)"}
+    lines = [
+        "| label source | label error vs truth, RMS horizontal (m) | RMS yaw (°) | orthophoto (m) |",
+        "|---|---|---|---|",
+    ]
+    names = {
+        "none": "none (self-consistent graph)",
+        "vehicle-to-map": "vehicle-to-map (map-consistent graph)",
+        "map-to-vehicle": "map-to-vehicle (warped map)",
+    }
     for name, e in result.alignment.items():
         rgb = f"{e['rgb_rms_m']:.3f}" if "rgb_rms_m" in e else "—"
         lines.append(f"| {names[name]} | {e['rms_m']:.3f} | {e['rms_deg']:.3f} | {rgb} |")
@@ -82,8 +97,16 @@ def alignment_table(result: BenchmarkResult) -> str:
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "describe", "--always", "--dirty"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                cwd=Path(__file__).resolve().parent,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -93,39 +116,58 @@ def _provenance(result: BenchmarkResult) -> dict[str, Any]:
 
     import torch
 
-    return {"world": result.plan.world, "localizer": result.plan.localizer, "commit": _commit(),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
-                       f"{torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no GPU'}",
-            "samples": int(result.models[0].metrics["n"]) if result.models else 0,
-            "seconds": {k: round(v, 1) for k, v in result.seconds.items()}}
+    return {
+        "world": result.plan.world,
+        "localizer": result.plan.localizer,
+        "commit": _commit(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
+        f"{torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no GPU'}",
+        "samples": int(result.models[0].metrics["n"]) if result.models else 0,
+        "seconds": {k: round(v, 1) for k, v in result.seconds.items()},
+    }
 
 
 def markdown(result: BenchmarkResult) -> str:
     p = _provenance(result)
     trained = [f"{model_name(m.method, m.modality)} {m.train_seconds:.0f} s" for m in result.models if m.train_seconds]
-    timing = (f"This run: {p['seconds'].get('total', 0):.0f} s in all ("
-              + ", ".join(f"{k} {v:.0f} s" for k, v in p["seconds"].items() if k != "total" and not k.startswith("model "))
-              + "; finished stages and models are reused). Training time of each model when it was trained: "
-              + (", ".join(trained) or "—") + ".")
-    return (f"# Benchmark: alignment method × aerial modality\n\n"
-            f"World `{p['world']}`, localizer preset `{p['localizer']}`, commit `{p['commit']}`, {p['machine']}.\n"
-            f"Held-out region, {p['samples']} samples, priors perturbed uniformly within ±1 m / ±3° around the truth\n"
-            f"in the map frame, on the aerial map as delivered; errors in m and degrees.\n\n"
-            f"## Localization\n\n{results_table(result)}\n"
-            f"## Label accuracy of each alignment (against the simulator's truth)\n\n{alignment_table(result)}\n"
-            f"## Time\n\n{timing}\n\nFigures: `figures/error_cdf.png`, `figures/examples/*.png`.\n")
+    timing = (
+        f"This run: {p['seconds'].get('total', 0):.0f} s in all ("
+        + ", ".join(f"{k} {v:.0f} s" for k, v in p["seconds"].items() if k != "total" and not k.startswith("model "))
+        + "; finished stages and models are reused). Training time of each model when it was trained: "
+        + (", ".join(trained) or "—")
+        + "."
+    )
+    return (
+        f"# Benchmark: alignment method × aerial modality\n\n"
+        f"World `{p['world']}`, localizer preset `{p['localizer']}`, commit `{p['commit']}`, {p['machine']}.\n"
+        f"Held-out region, {p['samples']} samples, priors perturbed uniformly within ±1 m / ±3° around the truth\n"
+        f"in the map frame, on the aerial map as delivered; errors in m and degrees.\n\n"
+        f"## Localization\n\n{results_table(result)}\n"
+        f"## Label accuracy of each alignment (against the simulator's truth)\n\n{alignment_table(result)}\n"
+        f"## Time\n\n{timing}\n\nFigures: `figures/error_cdf.png`, `figures/examples/*.png`.\n"
+    )
 
 
 def csv_text(result: BenchmarkResult) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
     cols = [f"{s}_{a}_{u}" for a, u in AXES for s in STATS]
-    w.writerow(["labels", "modality", "n", *cols, "recall_0.1m", "recall_0.3m", "recall_0.5m", "recall_1m", "train_seconds"])
+    w.writerow(
+        ["labels", "modality", "n", *cols, "recall_0.1m", "recall_0.3m", "recall_0.5m", "recall_1m", "train_seconds"]
+    )
     for m in result.models:
         vals = [m.metrics[a][f"{s}_{u}"] for a, u in AXES for s in STATS]
         rec = [m.metrics["recall"].get(k, "") for k in ("0.1m", "0.3m", "0.5m", "1m")]
-        w.writerow([m.method, m.modality, m.metrics["n"], *[f"{v:.4f}" for v in vals], *rec,
-                    "" if m.train_seconds is None else f"{m.train_seconds:.0f}"])
+        w.writerow(
+            [
+                m.method,
+                m.modality,
+                m.metrics["n"],
+                *[f"{v:.4f}" for v in vals],
+                *rec,
+                "" if m.train_seconds is None else f"{m.train_seconds:.0f}",
+            ]
+        )
     return buf.getvalue()
 
 
@@ -133,10 +175,21 @@ def write_report(store: DatasetStore, result: BenchmarkResult, progress: Progres
     out = result.out
     atomic_write_text(out / "benchmark.md", markdown(result))
     atomic_write_text(out / "benchmark.csv", csv_text(result))
-    data = {"provenance": _provenance(result), "alignment": result.alignment,
-            "models": [{"labels": m.method, "modality": m.modality, "metrics": m.metrics, "info": m.info,
-                        "train_seconds": m.train_seconds} for m in result.models],
-            "reference": {f"{k[0]} {k[1]}": v for k, v in REFERENCE.items()}}
+    data = {
+        "provenance": _provenance(result),
+        "alignment": result.alignment,
+        "models": [
+            {
+                "labels": m.method,
+                "modality": m.modality,
+                "metrics": m.metrics,
+                "info": m.info,
+                "train_seconds": m.train_seconds,
+            }
+            for m in result.models
+        ],
+        "reference": {f"{k[0]} {k[1]}": v for k, v in REFERENCE.items()},
+    }
     atomic_write_text(out / "benchmark.json", json.dumps(data, indent=1, sort_keys=True) + "\n")
     with progress.stage("benchmark figures", 2) as stage:
         error_cdfs(result, out / "figures" / "error_cdf.png")
@@ -157,11 +210,17 @@ def error_cdfs(result: BenchmarkResult, path: Path) -> None:
             if m.modality != mod and m.method != "baseline":  # the baseline is drawn in every column
                 continue
             e = np.load(m.errors_path)["errors"]
-            for row, (values, unit) in enumerate(((np.hypot(e[:, 0], e[:, 1]), "m"), (np.degrees(np.abs(e[:, 2])), "°"))):
+            for row, (values, unit) in enumerate(
+                ((np.hypot(e[:, 0], e[:, 1]), "m"), (np.degrees(np.abs(e[:, 2])), "°"))
+            ):
                 v = np.sort(values)
-                axes[row, col].plot(v, np.arange(1, len(v) + 1) / len(v), color=colours[m.method],
-                                    ls="--" if m.method == "baseline" else "-",
-                                    label=f"{_row_label(m)}, {m.modality}" if m.method == "baseline" else _row_label(m))
+                axes[row, col].plot(
+                    v,
+                    np.arange(1, len(v) + 1) / len(v),
+                    color=colours[m.method],
+                    ls="--" if m.method == "baseline" else "-",
+                    label=f"{_row_label(m)}, {m.modality}" if m.method == "baseline" else _row_label(m),
+                )
                 axes[row, col].set_xlabel(f"{'horizontal' if row == 0 else 'yaw'} error ({unit})")
         for row in (0, 1):
             axes[row, col].set_ylabel("fraction of samples")
@@ -202,8 +261,10 @@ def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: 
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
     keys, T = _candidate_spins(store, labels)
     offset = np.array([EXAMPLE_PRIOR_OFFSET[0], EXAMPLE_PRIOR_OFFSET[1], np.radians(EXAMPLE_PRIOR_OFFSET[2])])
-    shots = {name: (keys[k], T[k], se2.compose(se2.from_se3(T[k]), offset), why)
-             for name, (k, why) in failure_places(store, T[:, :2, 3]).items()}
+    shots = {
+        name: (keys[k], T[k], se2.compose(se2.from_se3(T[k]), offset), why)
+        for name, (k, why) in failure_places(store, T[:, :2, 3]).items()
+    }
     data = np.load(best.errors_path)
     h = np.hypot(data["errors"][:, 0], data["errors"][:, 1])
     k = int(np.argsort(h)[len(h) // 2])
@@ -211,10 +272,13 @@ def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: 
     T_k, _, _ = labels.run(run).at(store.spins(run).timestamps[[spin]])
     shots["typical"] = ((run, spin), T_k[0], data["prior"][k], "median held-out error")
     for name, ((run, spin), T_true, prior, why) in shots.items():
-        shot = localize_window(model, builder=builder, maps=maps, run=run, spin=spin, prior=prior, z=float(T_true[2, 3]),
-                               strict=False)
+        shot = localize_window(
+            model, builder=builder, maps=maps, run=run, spin=spin, prior=prior, z=float(T_true[2, 3]), strict=False
+        )
         e = vehicle_frame_errors(se2.from_se3(T_true[None]), shot.pose[None])[0]
         region = "held-out" if store.in_eval_region(T_true[None, :2, 3])[0] else "training region"
-        title = (f"{name} ({why}; {region}): {best.method} {best.modality}, {run} spin {spin}; error lon {e[0]:+.2f} m, "
-                 f"lat {e[1]:+.2f} m, yaw {np.degrees(e[2]):+.2f}°")
+        title = (
+            f"{name} ({why}; {region}): {best.method} {best.modality}, {run} spin {spin}; error lon {e[0]:+.2f} m, "
+            f"lat {e[1]:+.2f} m, yaw {np.degrees(e[2]):+.2f}°"
+        )
         localization_figure(model, shot.online, shot.patch, folder / f"{name.replace(' ', '_')}.png", title=title)

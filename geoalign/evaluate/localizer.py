@@ -25,10 +25,10 @@ from geoalign.evaluate.metrics import (
     write_metrics_json,
     write_metrics_markdown,
 )
+from geoalign.evaluate.truth.labels import truth_se2
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig, check_modality
-from geoalign.evaluate.truth.labels import truth_se2
 from geoalign.localize.labels import LabelSource
 from geoalign.localize.samples import LocalizerDataset, build_sample_set, fixed_keys
 from geoalign.localize.train import torch_threads
@@ -68,10 +68,18 @@ def _check_geometry(model: torch.nn.Module, cfg: LocalizerConfig, modality: str)
         raise GeoalignError(f"the model uses modality {model.modality!r}, not {modality!r}")
 
 
-def _predict(model: torch.nn.Module, dataset: LocalizerDataset, keys: np.ndarray, dev: torch.device, batch: int,
-             threads: int, progress: Progress, modality: str) -> tuple[np.ndarray, np.ndarray, float]:
+def _predict(
+    model: torch.nn.Module,
+    dataset: LocalizerDataset,
+    keys: np.ndarray,
+    dev: torch.device,
+    batch: int,
+    threads: int,
+    progress: Progress,
+    modality: str,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """(mu, sigma) per key in the prior frame, and the model's seconds per frame."""
-    loader = DataLoader(dataset, batch_sampler=[keys[i:i + batch] for i in range(0, len(keys), batch)])
+    loader = DataLoader(dataset, batch_sampler=[keys[i : i + batch] for i in range(0, len(keys), batch)])
     model = model.to(dev).eval()
     mus, sigmas, spent = [], [], 0.0
     with torch_threads(threads), progress.stage(f"evaluate {modality}", total=len(keys)) as bar, torch.no_grad():
@@ -85,9 +93,19 @@ def _predict(model: torch.nn.Module, dataset: LocalizerDataset, keys: np.ndarray
     return np.concatenate(mus), np.concatenate(sigmas), spent / len(keys)
 
 
-def evaluate(store: DatasetStore, model: torch.nn.Module, labels_for_prior: LabelSource, modality: str,
-             cfg: LocalizerConfig, *, progress: Progress | None = None, seed: int = 0, max_samples: int | None = None,
-             device: str | None = None, batch: int = 16) -> EvalResult:
+def evaluate(
+    store: DatasetStore,
+    model: torch.nn.Module,
+    labels_for_prior: LabelSource,
+    modality: str,
+    cfg: LocalizerConfig,
+    *,
+    progress: Progress | None = None,
+    seed: int = 0,
+    max_samples: int | None = None,
+    device: str | None = None,
+    batch: int = 16,
+) -> EvalResult:
     """Localize every held-out sample from a perturbed prior and score it against the truth."""
     check_modality(modality)
     _check_geometry(model, cfg, modality)
@@ -104,10 +122,28 @@ def evaluate(store: DatasetStore, model: torch.nn.Module, labels_for_prior: Labe
     prior = np.stack([dataset.prior(k)[0] for k in keys])
     estimate = se2.compose(prior, mu)
     truth = truth_se2(store, labels_for_prior, modality, samples.index.run[idx], samples.index.t[idx])
-    info = {"labels": labels_for_prior.name, "modality": modality, "samples": len(keys), "seed": seed,
-            "dropped": samples.dropped, "truth_frame": labels_for_prior.truth_frame, "model": type(model).__name__,
-            "device": str(dev), "seconds_per_frame": per_frame,
-            "prior_error": localization_metrics(vehicle_frame_errors(truth, prior))["horizontal"]}
+    info = {
+        "labels": labels_for_prior.name,
+        "modality": modality,
+        "samples": len(keys),
+        "seed": seed,
+        "dropped": samples.dropped,
+        "truth_frame": labels_for_prior.truth_frame,
+        "model": type(model).__name__,
+        "device": str(dev),
+        "seconds_per_frame": per_frame,
+        "prior_error": localization_metrics(vehicle_frame_errors(truth, prior))["horizontal"],
+    }
     errors = vehicle_frame_errors(truth, estimate)
-    return EvalResult(localization_metrics(errors), errors, estimate, truth, prior, sigma,
-                      samples.index.run[idx], samples.index.spin[idx], per_frame, info)
+    return EvalResult(
+        localization_metrics(errors),
+        errors,
+        estimate,
+        truth,
+        prior,
+        sigma,
+        samples.index.run[idx],
+        samples.index.spin[idx],
+        per_frame,
+        info,
+    )

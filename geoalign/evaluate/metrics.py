@@ -48,8 +48,12 @@ def vehicle_frame_errors(truth: np.ndarray, estimate: np.ndarray) -> np.ndarray:
 
 def _stats(values: np.ndarray, unit: str) -> dict[str, float]:
     a = np.abs(values)
-    return {f"rms_{unit}": float(np.sqrt(np.mean(values ** 2))), f"p50_{unit}": float(np.percentile(a, 50)),
-            f"p99_{unit}": float(np.percentile(a, 99)), f"max_{unit}": float(a.max())}
+    return {
+        f"rms_{unit}": float(np.sqrt(np.mean(values**2))),
+        f"p50_{unit}": float(np.percentile(a, 50)),
+        f"p99_{unit}": float(np.percentile(a, 99)),
+        f"max_{unit}": float(a.max()),
+    }
 
 
 def localization_metrics(errors: np.ndarray, thresholds: tuple[float, ...] = RECALL_THRESHOLDS_M) -> dict[str, Any]:
@@ -79,7 +83,9 @@ def markdown_table(rows: dict[str, dict[str, Any]]) -> str:
     if not rows:
         raise GeoalignError("no metrics to tabulate")
     recalls = list(next(iter(rows.values()))["recall"])
-    head = ["method", "n"] + [f"{s} {a[:3]} ({'°' if a == 'yaw' else 'm'})" for a in AXES for s in ("RMS", "P50", "P99")]
+    head = ["method", "n"] + [
+        f"{s} {a[:3]} ({'°' if a == 'yaw' else 'm'})" for a in AXES for s in ("RMS", "P50", "P99")
+    ]
     head += [f"R@{r}" for r in recalls]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, m in rows.items():

@@ -10,8 +10,13 @@ from scipy.spatial.transform import Rotation
 from geoalign.geometry import arc_length, invert, wrap_angle, yaw_of
 
 
-def pass_pairs(t: list[np.ndarray], T_true: list[np.ndarray], radius: float = 8.0, every_m: float = 2.0,
-               min_separation_s: float = 30.0) -> list[tuple[int, int, int, int]]:
+def pass_pairs(
+    t: list[np.ndarray],
+    T_true: list[np.ndarray],
+    radius: float = 8.0,
+    every_m: float = 2.0,
+    min_separation_s: float = 30.0,
+) -> list[tuple[int, int, int, int]]:
     """(run_a, i, run_b, j): true places where two passes (other runs, or the same run later) meet."""
     xy = np.vstack([T[:, :2, 3] for T in T_true])
     owner = np.concatenate([np.full(len(T), r) for r, T in enumerate(T_true)])
@@ -49,8 +54,10 @@ def consistency(T_est: list[np.ndarray], T_true: list[np.ndarray], pairs) -> tup
 
 def absolute_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal position error (N,) in m and yaw error (N,) in degrees."""
-    return (np.linalg.norm(T_est[:, :2, 3] - T_true[:, :2, 3], axis=1),
-            np.rad2deg(np.abs(wrap_angle(yaw_of(T_est) - yaw_of(T_true)))))
+    return (
+        np.linalg.norm(T_est[:, :2, 3] - T_true[:, :2, 3], axis=1),
+        np.rad2deg(np.abs(wrap_angle(yaw_of(T_est) - yaw_of(T_true)))),
+    )
 
 
 def rms(x: np.ndarray) -> float:

@@ -41,8 +41,9 @@ class GraphResult:
         return sum(len(r) for r in self.runs)
 
     def trajectories(self) -> TrajectorySet:
-        return TrajectorySet.of([r.run for r in self.runs], [r.t for r in self.runs], self.T, self.sigma,
-                                [r.spin for r in self.runs])
+        return TrajectorySet.of(
+            [r.run for r in self.runs], [r.t for r in self.runs], self.T, self.sigma, [r.spin for r in self.runs]
+        )
 
 
 def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -54,8 +55,16 @@ def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearF
             key = node_key(r, k)
             values.insert(key, gtsam.Pose3(run.T_init[k]))
             if k > 0:
-                graph.add(odometry_factor(node_key(r, k - 1), key, run.T_odom[k - 1], run.T_odom[k],
-                                          float(run.t[k] - run.t[k - 1]), cfg.odometry))
+                graph.add(
+                    odometry_factor(
+                        node_key(r, k - 1),
+                        key,
+                        run.T_odom[k - 1],
+                        run.T_odom[k],
+                        float(run.t[k] - run.t[k - 1]),
+                        cfg.odometry,
+                    )
+                )
             if np.isfinite(run.gnss_xyz[k, 0]) and run.t[k] - last_gnss >= cfg.gnss.every_s - 1e-6:
                 graph.add(gnss_factor(key, run.gnss_xyz[k], run.gnss_sigma[k], cfg.gnss))
                 last_gnss = run.t[k]
@@ -122,15 +131,23 @@ def _loop_factor(lc: LoopClosure, kernel: str, cfg: GraphConfig):
     return loop_factor(node_key(lc.run_a, lc.node_a), node_key(lc.run_b, lc.node_b), lc.T_a_b, lc.covariance, kernel, k)
 
 
-def _solve_with_loops(base, estimate, runs, loops, accepted, cfg: GraphConfig
-                      ) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
+def _solve_with_loops(
+    base, estimate, runs, loops, accepted, cfg: GraphConfig
+) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
     def residual2(i: int, values: gtsam.Values) -> float:
         lc = loops[accepted[i]]
         T_a = values.atPose3(node_key(lc.run_a, lc.node_a)).matrix()
         T_b = values.atPose3(node_key(lc.run_b, lc.node_b)).matrix()
         return between_mahalanobis2(T_a, T_b, lc.T_a_b, lc.covariance)
 
-    values, pruned, final = robust_two_stage(base, estimate, len(accepted),
-                                             lambda i, kern: _loop_factor(loops[accepted[i]], kern, cfg),
-                                             residual2, cfg.loops.prune_chi2, cfg.max_iterations, cfg.stack_mb)
+    values, pruned, final = robust_two_stage(
+        base,
+        estimate,
+        len(accepted),
+        lambda i, kern: _loop_factor(loops[accepted[i]], kern, cfg),
+        residual2,
+        cfg.loops.prune_chi2,
+        cfg.max_iterations,
+        cfg.stack_mb,
+    )
     return values, [accepted[i] for i in pruned], final

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from geoalign.registration import RegistrationConfig
 
@@ -12,9 +12,16 @@ from geoalign.registration import RegistrationConfig
 def loop_registration() -> RegistrationConfig:
     """Submap-to-submap GICP: finer voxels than against the DSM, and room for the relative GNSS
     error between two runs (two biases of ~0.5 m each, up to ~3 m) in the jump gate."""
-    return RegistrationConfig(source_voxel_m=0.3, target_voxel_m=0.3, max_correspondence_distance_m=1.5,
-                              sigma_floor_trans_m=0.01, sigma_floor_rot_rad=float(np.deg2rad(0.02)),
-                              max_jump_m=4.0, max_jump_deg=5.0, covariance_scale=50.0)
+    return RegistrationConfig(
+        source_voxel_m=0.3,
+        target_voxel_m=0.3,
+        max_correspondence_distance_m=1.5,
+        sigma_floor_trans_m=0.01,
+        sigma_floor_rot_rad=float(np.deg2rad(0.02)),
+        max_jump_m=4.0,
+        max_jump_deg=5.0,
+        covariance_scale=50.0,
+    )
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,10 @@ def tum_text(t: np.ndarray, T: np.ndarray) -> str:
     """'timestamp tx ty tz qx qy qz qw' per line."""
     q = quat_of(T)
     rows = np.column_stack([t, T[:, :3, 3], q])
-    return "".join(f"{r[0]:.6f} " + " ".join(f"{v:.6f}" for v in r[1:4]) + " " +
-                   " ".join(f"{v:.9f}" for v in r[4:]) + "\n" for r in rows)
+    return "".join(
+        f"{r[0]:.6f} " + " ".join(f"{v:.6f}" for v in r[1:4]) + " " + " ".join(f"{v:.9f}" for v in r[4:]) + "\n"
+        for r in rows
+    )
 
 
 def kitti_text(T: np.ndarray) -> str:

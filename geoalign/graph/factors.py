@@ -11,7 +11,11 @@ from geoalign.graph.config import GnssNoise, OdometryNoise
 
 def node_key(run_index: int, node: int) -> int:
     """One gtsam key per node; runs get their own symbol character range (a, b, c, ...)."""
-    return gtsam.symbol(chr(ord("a") + run_index), node) if run_index < 26 else gtsam.symbol("z", run_index * 10_000_000 + node)
+    return (
+        gtsam.symbol(chr(ord("a") + run_index), node)
+        if run_index < 26
+        else gtsam.symbol("z", run_index * 10_000_000 + node)
+    )
 
 
 def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise) -> np.ndarray:
@@ -19,10 +23,16 @@ def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: Odometry
     dist = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
     tilt = np.deg2rad(noise.tilt_deg)
     yaw = np.deg2rad(noise.floor_deg + noise.yaw_deg_per_s * dt)
-    return np.array([tilt, tilt, yaw,
-                     noise.floor_m + noise.translation_per_m * dist,
-                     noise.floor_m + noise.lateral_per_m * dist,
-                     noise.floor_m + noise.vertical_per_m * dist])
+    return np.array(
+        [
+            tilt,
+            tilt,
+            yaw,
+            noise.floor_m + noise.translation_per_m * dist,
+            noise.floor_m + noise.lateral_per_m * dist,
+            noise.floor_m + noise.vertical_per_m * dist,
+        ]
+    )
 
 
 def odometry_factor(k_a: int, k_b: int, T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise):

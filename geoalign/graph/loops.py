@@ -9,12 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geoalign.registration import RegistrationConfig, prepare, register
-from geoalign.registration.submaps import accumulate_spins
 from geoalign.geometry import arc_length, interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.config import LoopConfig
 from geoalign.graph.nodes import RunNodes, scale_odometry
 from geoalign.io.store import DatasetStore
+from geoalign.registration import RegistrationConfig, prepare, register
+from geoalign.registration.submaps import accumulate_spins
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ def find_candidates(runs: list[RunNodes], T_est: list[np.ndarray], cfg: LoopConf
     index = np.concatenate([np.arange(len(T)) for T in T_est])
     tree = cKDTree(xy)
     out, seen = [], set()
-    for ra, run in enumerate(runs):
+    for ra in range(len(runs)):
         dist = arc_length(T_est[ra][:, :2, 3])
         picks = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1], cfg.candidate_every_m)))
         for na in picks:
@@ -104,12 +104,23 @@ class SubmapCache:
         idx = np.flatnonzero((ts >= max(t0, odo.t[0])) & (ts <= min(t1, odo.t[-1])))
         T_odom_k = scale_odometry(interpolate_poses(ts[idx], odo.t, odo.T_odom_vehicle), run.scale)
         T_node_k = invert(run.T_odom[n]) @ T_odom_k
-        return accumulate_spins(reader, idx, T_node_k, self.store.meta.T_vehicle_lidar,
-                                voxel=self.cfg.submap_voxel_m, max_range=self.cfg.submap_max_range_m)
+        return accumulate_spins(
+            reader,
+            idx,
+            T_node_k,
+            self.store.meta.T_vehicle_lidar,
+            voxel=self.cfg.submap_voxel_m,
+            max_range=self.cfg.submap_max_range_m,
+        )
 
 
-def verify_candidate(cache: SubmapCache, cand: tuple[int, int, int, int], T_est: list[np.ndarray],
-                     cfg: LoopConfig, reg: RegistrationConfig) -> LoopClosure:
+def verify_candidate(
+    cache: SubmapCache,
+    cand: tuple[int, int, int, int],
+    T_est: list[np.ndarray],
+    cfg: LoopConfig,
+    reg: RegistrationConfig,
+) -> LoopClosure:
     ra, na, rb, nb = cand
     T_init = invert(T_est[ra][na]) @ T_est[rb][nb]
     result = register(cache.get(rb, nb), cache.get(ra, na), T_init, reg)
@@ -118,8 +129,19 @@ def verify_candidate(cache: SubmapCache, cand: tuple[int, int, int, int], T_est:
     if result.accepted and result.inlier_ratio < cfg.min_inlier_ratio:
         reason = f"inlier ratio {result.inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
     cov = _floored(result.covariance, cfg)
-    return LoopClosure(ra, na, rb, nb, result.T_target_source, cov, not reason, reason,
-                       float(result.inlier_ratio), jump, bool(result.degenerate))
+    return LoopClosure(
+        ra,
+        na,
+        rb,
+        nb,
+        result.T_target_source,
+        cov,
+        not reason,
+        reason,
+        float(result.inlier_ratio),
+        jump,
+        bool(result.degenerate),
+    )
 
 
 def _floored(cov: np.ndarray, cfg: LoopConfig) -> np.ndarray:
@@ -131,7 +153,9 @@ def _floored(cov: np.ndarray, cfg: LoopConfig) -> np.ndarray:
     return out
 
 
-def inject_false_loops(runs: list[RunNodes], T_est: list[np.ndarray], n: int, rng: np.random.Generator) -> list[LoopClosure]:
+def inject_false_loops(
+    runs: list[RunNodes], T_est: list[np.ndarray], n: int, rng: np.random.Generator
+) -> list[LoopClosure]:
     """``n`` wrong loops that look verified: places 15-60 m apart claimed to coincide within ~1 m,
     with a confident covariance (what a repetitive street front can make GICP believe)."""
     flat = [(r, k) for r, T in enumerate(T_est) for k in range(len(T))]

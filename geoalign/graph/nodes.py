@@ -86,7 +86,8 @@ def run_nodes(store: DatasetStore, run: str, cfg: GraphConfig) -> RunNodes:
     if fixed.sum() < 10:
         raise GeoalignError(
             f"run {run}: only {int(fixed.sum())} nodes have a GNSS fix; the self-consistent graph needs GNSS "
-            "in every run to place it (drop the run or supply its GNSS)")
+            "in every run to place it (drop the run or supply its GNSS)"
+        )
     scale = odometry_scale(T_odom[fixed, :3, 3], xyz[fixed]) if cfg.estimate_odometry_scale else 1.0
     T_odom = scale_odometry(T_odom, scale)
     T_init = rigid_2d_fit(T_odom[fixed, :3, 3], xyz[fixed]) @ T_odom
@@ -97,7 +98,7 @@ def fitted_scale(T_odom: np.ndarray, T_solved: np.ndarray) -> float:
     """The factor that best maps the odometry's increments onto the solved trajectory's (least
     squares over every increment, each in its own start frame)."""
     d_odo, d_sol = body_increments(T_odom), body_increments(T_solved)
-    norm = float((d_odo ** 2).sum())
+    norm = float((d_odo**2).sum())
     return float((d_odo * d_sol).sum() / norm) if norm > 1e-9 else 1.0
 
 

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import threading
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 import gtsam
 import numpy as np
@@ -37,7 +38,9 @@ def with_large_stack(fn: Callable[[], R], stack_mb: int) -> R:
     return box["value"]  # type: ignore[return-value]
 
 
-def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, stack_mb: int) -> gtsam.Values:
+def optimize(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, stack_mb: int
+) -> gtsam.Values:
     def solve() -> gtsam.Values:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
@@ -51,8 +54,13 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_itera
     return result
 
 
-def optimize_python_factors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int,
-                            stack_mb: int, relative_tolerance: float = 1e-7) -> gtsam.Values:
+def optimize_python_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    max_iterations: int,
+    stack_mb: int,
+    relative_tolerance: float = 1e-7,
+) -> gtsam.Values:
     """Gauss-Newton driven from Python, for graphs with many ``gtsam.CustomFactor``: inside
     gtsam's own optimizers each Python factor costs far more than when the graph is linearised
     from here, and the more so the larger the graph (bench/bench_field_solve.py: 6x per iteration
@@ -83,8 +91,9 @@ def optimize_python_factors(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Va
     return result
 
 
-def marginal_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], every: int,
-                    stack_mb: int) -> np.ndarray:
+def marginal_sigmas(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], every: int, stack_mb: int
+) -> np.ndarray:
     """(K,6) 1-sigma [rx, ry, rz, tx, ty, tz] (body frame) of ``keys``, queried at every ``every``-th
     key of each run and linearly interpolated between (each query costs a Bayes-tree pass)."""
 
@@ -101,11 +110,17 @@ def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:
     return np.array([values.atPose3(k).matrix() for k in keys])
 
 
-def robust_two_stage(base: gtsam.NonlinearFactorGraph, initial: gtsam.Values, n: int,
-                     make_factor: Callable[[int, str], object], residual2: Callable[[int, gtsam.Values], float],
-                     prune_chi2: float, max_iterations: int, stack_mb: int,
-                     solver: Callable[..., gtsam.Values] = optimize
-                     ) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
+def robust_two_stage(
+    base: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    n: int,
+    make_factor: Callable[[int, str], object],
+    residual2: Callable[[int, gtsam.Values], float],
+    prune_chi2: float,
+    max_iterations: int,
+    stack_mb: int,
+    solver: Callable[..., gtsam.Values] = optimize,
+) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
     """Add ``n`` robust measurements to ``base`` and solve in two stages: Huber first (convex, so
     measurements far from ``initial`` still pull), drop those whose squared Mahalanobis residual
     then exceeds ``prune_chi2``, and solve again with Cauchy from there (what is left of an

@@ -25,7 +25,14 @@ from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes, run_nodes
 from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, digest_files
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import columns_to_covariances, columns_to_poses, covariances_to_columns, poses_to_columns, read_table, write_table
+from geoalign.io.tables import (
+    columns_to_covariances,
+    columns_to_poses,
+    covariances_to_columns,
+    poses_to_columns,
+    read_table,
+    write_table,
+)
 from geoalign.progress import Progress
 from geoalign.types import TrajectorySet
 
@@ -33,16 +40,23 @@ SPEC = STAGES["graph"]
 
 
 def graph_inputs(store: DatasetStore, cfg: GraphConfig) -> dict[str, str]:
-    files = [store.root / "dataset.yaml"] + [p for r in store.run_names for p in (store.root / "runs" / r).rglob("*") if p.is_file()]
+    files = [store.root / "dataset.yaml"] + [
+        p for r in store.run_names for p in (store.root / "runs" / r).rglob("*") if p.is_file()
+    ]
     return {"store": digest_files(files), "config": digest_config(dataclasses.asdict(cfg))}
 
 
-def run_graph_stage(store: DatasetStore, cfg: GraphConfig, progress: Progress, *, force: bool = False,
-                    judge: Judge | None = None) -> StageOutcome:
+def run_graph_stage(
+    store: DatasetStore, cfg: GraphConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
+) -> StageOutcome:
     """Build (unless current) and save the self-consistent graph."""
-    stage = Stage(out=store.root / SPEC.relative, inputs=graph_inputs(store, cfg), config={"graph": to_dict(cfg)},
-                  compute=lambda: build_self_consistent_graph(store, cfg, progress),
-                  write=lambda result, tmp: write_graph(store, result, tmp))
+    stage = Stage(
+        out=store.root / SPEC.relative,
+        inputs=graph_inputs(store, cfg),
+        config={"graph": to_dict(cfg)},
+        compute=lambda: build_self_consistent_graph(store, cfg, progress),
+        write=lambda result, tmp: write_graph(store, result, tmp),
+    )
     return stage.run(force=force, judge=judge)
 
 
@@ -61,11 +75,16 @@ def loop_columns(names: list[str], result: GraphResult) -> dict[str, np.ndarray]
     status = ["pruned" if i in pruned else ("accepted" if lc.accepted else "rejected") for i, lc in enumerate(L)]
     T_cols = poses_to_columns(np.zeros(len(L)), np.array([lc.T_a_b for lc in L]).reshape(-1, 4, 4))
     return {
-        "run_a": np.array([names[lc.run_a] for lc in L], dtype=object), "node_a": np.array([lc.node_a for lc in L], dtype=np.int64),
-        "run_b": np.array([names[lc.run_b] for lc in L], dtype=object), "node_b": np.array([lc.node_b for lc in L], dtype=np.int64),
-        "status": np.array(status, dtype=object), "reason": np.array([lc.reason for lc in L], dtype=object),
-        "inlier_ratio": np.array([lc.inlier_ratio for lc in L]), "jump_m": np.array([lc.jump_m for lc in L]),
-        "degenerate": np.array([lc.degenerate for lc in L]), "injected": np.array([lc.injected for lc in L]),
+        "run_a": np.array([names[lc.run_a] for lc in L], dtype=object),
+        "node_a": np.array([lc.node_a for lc in L], dtype=np.int64),
+        "run_b": np.array([names[lc.run_b] for lc in L], dtype=object),
+        "node_b": np.array([lc.node_b for lc in L], dtype=np.int64),
+        "status": np.array(status, dtype=object),
+        "reason": np.array([lc.reason for lc in L], dtype=object),
+        "inlier_ratio": np.array([lc.inlier_ratio for lc in L]),
+        "jump_m": np.array([lc.jump_m for lc in L]),
+        "degenerate": np.array([lc.degenerate for lc in L]),
+        "injected": np.array([lc.injected for lc in L]),
         **{f"T_{c}": v for c, v in T_cols.items() if c != "t"},
         **covariances_to_columns(np.array([lc.covariance for lc in L])),
     }
@@ -75,7 +94,8 @@ def graph_report(result: GraphResult) -> dict[str, Any]:
     """What a graph says about itself, with or without truth."""
     n_acc = sum(1 for i, lc in enumerate(result.loops) if lc.accepted and i not in result.pruned)
     return {
-        "nodes": result.nodes, "runs": len(result.runs),
+        "nodes": result.nodes,
+        "runs": len(result.runs),
         "loop_closures_accepted": n_acc,
         "loop_closures_rejected": len(result.loops) - n_acc,
         "loop_closures_pruned": len(result.pruned),
@@ -90,17 +110,33 @@ def read_loop_closures(store: DatasetStore) -> list[LoopClosure]:
     path = store.root / SPEC.relative / "loop_closures.parquet"
     cols = read_table(path, ["status", "run_a", "node_a", "run_b", "node_b"])
     if "T_x" not in cols:
-        raise GeoalignError(f"{path} was written by an older geoalign without the loop measurements; "
-                            "rebuild the graph with `geoalign graph DIR --force`")
+        raise GeoalignError(
+            f"{path} was written by an older geoalign without the loop measurements; "
+            "rebuild the graph with `geoalign graph DIR --force`"
+        )
     keep = cols["status"] == "accepted"
     runs = store.run_names
-    _, T = columns_to_poses({"t": np.zeros(int(keep.sum())), **{c: cols[f"T_{c}"][keep] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")}})
+    _, T = columns_to_poses(
+        {"t": np.zeros(int(keep.sum())), **{c: cols[f"T_{c}"][keep] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")}}
+    )
     cov = columns_to_covariances({k: v[keep] for k, v in cols.items()})
     out = []
     for n, i in enumerate(np.flatnonzero(keep)):
-        out.append(LoopClosure(runs.index(cols["run_a"][i]), int(cols["node_a"][i]), runs.index(cols["run_b"][i]),
-                               int(cols["node_b"][i]), T[n], cov[n], True, "", float(cols["inlier_ratio"][i]),
-                               float(cols["jump_m"][i]), bool(cols["degenerate"][i])))
+        out.append(
+            LoopClosure(
+                runs.index(cols["run_a"][i]),
+                int(cols["node_a"][i]),
+                runs.index(cols["run_b"][i]),
+                int(cols["node_b"][i]),
+                T[n],
+                cov[n],
+                True,
+                "",
+                float(cols["inlier_ratio"][i]),
+                float(cols["jump_m"][i]),
+                bool(cols["degenerate"][i]),
+            )
+        )
     return out
 
 
@@ -108,7 +144,9 @@ def read_trajectories(store: DatasetStore, stage: str = "graph") -> TrajectorySe
     """The poses of a finished graph-like stage (``graph`` or ``vehicle-to-map``)."""
     path = store.root / STAGES[stage].relative / "poses.parquet"
     if not path.is_file():
-        hint = "run `geoalign graph DIR` first" if stage == "graph" else f"run `geoalign align DIR --method {stage}` first"
+        hint = (
+            "run `geoalign graph DIR` first" if stage == "graph" else f"run `geoalign align DIR --method {stage}` first"
+        )
         raise GeoalignError(f"{path} not found: {hint}")
     return TrajectorySet.read(path, store.run_names)
 
@@ -135,6 +173,8 @@ def load_self_consistent(store: DatasetStore, cfg: GraphConfig) -> SelfConsisten
     for r in runs:
         saved = poses[r.run].t
         if len(r) != len(saved) or not np.allclose(r.t, saved):
-            raise GeoalignError(f"run {r.run}: the saved self-consistent graph has other nodes than this graph "
-                                "config gives; rebuild it with `geoalign graph DIR --force` and the same settings")
+            raise GeoalignError(
+                f"run {r.run}: the saved self-consistent graph has other nodes than this graph "
+                "config gives; rebuild it with `geoalign graph DIR --force` and the same settings"
+            )
     return SelfConsistentGraph(runs, poses, read_loop_closures(store))

@@ -165,7 +165,7 @@ class DatasetMeta:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=100)
 
     @staticmethod
-    def from_yaml(text: str) -> "DatasetMeta":
+    def from_yaml(text: str) -> DatasetMeta:
         """Parse and validate dataset.yaml text; one GeoalignError lists every problem."""
         try:
             data = yaml.safe_load(text)
@@ -256,7 +256,9 @@ def _parse_lidar(p: _Problems, d: Any, w: str) -> LidarInfo | None:
     elev = p.get(d, "elevations_deg", w)
     if elev is not None and channels is not None and not _is_vector(elev, channels):
         p.add(f"{w}: elevations_deg must list {channels} numbers (one per channel)")
-    vals = {k: p.number(d, k, w, minimum=0.0) for k in ("rate_hz", "azimuth_resolution_deg", "max_range_m", "range_noise_m")}
+    vals = {
+        k: p.number(d, k, w, minimum=0.0) for k in ("rate_hz", "azimuth_resolution_deg", "max_range_m", "range_noise_m")
+    }
     min_range = p.number(d, "min_range_m", w, minimum=0.0) if "min_range_m" in d else 0.0
     if len(p.items) > n0:
         return None
@@ -323,5 +325,3 @@ def points_in_polygon(xy: np.ndarray, polygon: np.ndarray, margin: float = 0.0) 
             s = np.clip(((x - x1) * d[0] + (y - y1) * d[1]) / max(d @ d, 1e-300), 0.0, 1.0)
             near |= np.hypot(x - (x1 + s * d[0]), y - (y1 + s * d[1])) <= margin
     return inside | near
-
-

@@ -18,10 +18,22 @@ from geoalign.io.raster import crs_string
 DEFAULT_LAS_DATE = _dt.date(2026, 1, 1)
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
-    "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
-    "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "<i2",
+    "int16": "<i2",
+    "ushort": "<u2",
+    "uint16": "<u2",
+    "int": "<i4",
+    "int32": "<i4",
+    "uint": "<u4",
+    "uint32": "<u4",
+    "float": "<f4",
+    "float32": "<f4",
+    "double": "<f8",
+    "float64": "<f8",
 }
 
 
@@ -117,7 +129,9 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
                 continue
             if words[0] == "format":
                 if words[1:2] != ["binary_little_endian"]:
-                    raise GeoalignError(f"{path}: PLY format {' '.join(words[1:])} is not supported (need binary_little_endian)")
+                    raise GeoalignError(
+                        f"{path}: PLY format {' '.join(words[1:])} is not supported (need binary_little_endian)"
+                    )
             elif words[0] == "element":
                 if words[1] == "vertex":
                     if not first:

@@ -148,7 +148,12 @@ class Raster:
         fr, fc = r - r0, c - c0
         acc = np.zeros(r.shape)
         bad = np.zeros(r.shape, dtype=bool)
-        for rr, cc, wgt in ((r0, c0, (1 - fr) * (1 - fc)), (r0, c1, (1 - fr) * fc), (r1, c0, fr * (1 - fc)), (r1, c1, fr * fc)):
+        for rr, cc, wgt in (
+            (r0, c0, (1 - fr) * (1 - fc)),
+            (r0, c1, (1 - fr) * fc),
+            (r1, c0, fr * (1 - fc)),
+            (r1, c1, fr * fc),
+        ):
             v = values[rr, cc]
             miss = self._missing(v)
             bad |= miss & (wgt > 0)
@@ -156,7 +161,7 @@ class Raster:
         acc[bad] = np.nan
         return acc
 
-    def crop(self, xmin: float, ymin: float, xmax: float, ymax: float) -> "Raster":
+    def crop(self, xmin: float, ymin: float, xmax: float, ymax: float) -> Raster:
         """The pixels whose footprint overlaps the map box, with the matching transform."""
         if not (xmax > xmin and ymax > ymin):
             raise GeoalignError(f"empty crop box ({xmin}, {ymin}, {xmax}, {ymax})")
@@ -168,7 +173,9 @@ class Raster:
         c0, c1 = max(int(np.floor(cols.min())), 0), min(int(np.ceil(cols.max())), w)
         r0, r1 = max(int(np.floor(rows.min())), 0), min(int(np.ceil(rows.max())), h)
         if c0 >= c1 or r0 >= r1:
-            raise GeoalignError(f"crop box ({xmin}, {ymin}, {xmax}, {ymax}) does not overlap the raster {self.bounds()}")
+            raise GeoalignError(
+                f"crop box ({xmin}, {ymin}, {xmax}, {ymax}) does not overlap the raster {self.bounds()}"
+            )
         return Raster(
             data=self.data[:, r0:r1, c0:c1].copy(),
             transform=self.transform @ Affine.translation(c0, r0),

@@ -74,7 +74,7 @@ class SpinWriter:
         self._n = 0
         self._closed = False
 
-    def __enter__(self) -> "SpinWriter":
+    def __enter__(self) -> SpinWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -148,8 +148,12 @@ class SpinWriter:
                     "offset": np.asarray(self._offset, dtype=np.int64),
                     "count": np.asarray(self._count, dtype=np.int64),
                 },
-                metadata={"record_dtype": str(SPIN_POINT_DTYPE.descr), "record_bytes": SPIN_POINT_DTYPE.itemsize,
-                          "xyz_scale_m": XYZ_SCALE_M, "t_scale_s": T_SCALE_S},
+                metadata={
+                    "record_dtype": str(SPIN_POINT_DTYPE.descr),
+                    "record_bytes": SPIN_POINT_DTYPE.itemsize,
+                    "xyz_scale_m": XYZ_SCALE_M,
+                    "t_scale_s": T_SCALE_S,
+                },
             )
         except BaseException:
             self.abort()
@@ -239,9 +243,7 @@ class SpinReader:
         cand = [j for j in (i - 1, i) if 0 <= j < len(self)]
         best = min(cand, key=lambda j: abs(self._t[j] - t))
         if tolerance is not None and abs(self._t[best] - t) > tolerance:
-            raise GeoalignError(
-                f"no spin within {tolerance} s of t={t} (nearest is spin {best} at {self._t[best]})"
-            )
+            raise GeoalignError(f"no spin within {tolerance} s of t={t} (nearest is spin {best} at {self._t[best]})")
         return best
 
     def close(self) -> None:
@@ -250,7 +252,7 @@ class SpinReader:
         self._t = self._t[:0]
         self._offset, self._count = self._offset[:0], self._count[:0]
 
-    def __enter__(self) -> "SpinReader":
+    def __enter__(self) -> SpinReader:
         return self
 
     def __exit__(self, *exc) -> None:

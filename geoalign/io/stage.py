@@ -12,10 +12,11 @@ import hashlib
 import json
 import platform
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Generic, Iterator, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import yaml
@@ -149,8 +150,12 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 
 
 def stage_meta(config: Any, inputs: dict[str, str], timings: dict[str, float]) -> dict[str, Any]:
-    return {"config": config, "inputs": inputs, "timings_s": timings,
-            "versions": {"geoalign": geoalign.__version__, "python": platform.python_version(), **_lib_versions()}}
+    return {
+        "config": config,
+        "inputs": inputs,
+        "timings_s": timings,
+        "versions": {"geoalign": geoalign.__version__, "python": platform.python_version(), **_lib_versions()},
+    }
 
 
 def _lib_versions() -> dict[str, str]:

@@ -18,27 +18,28 @@ import rasterio
 import yaml
 
 from geoalign.errors import GeoalignError
+from geoalign.io.atomic import atomic_write_text
 from geoalign.io.meta import (  # noqa: F401  (re-exported: the store's public names)
-    SCHEMA_VERSION,
-    DATASET_YAML,
+    _NAME_RE,
     AERIAL_FILES,
+    DATASET_YAML,
     GNSS_COLUMNS,
+    SCHEMA_VERSION,
     STAGE_KINDS,
+    DatasetMeta,
+    LidarInfo,
     RunInfo,
     Split,
-    LidarInfo,
-    DatasetMeta,
-    points_in_polygon,
-    _run_file,
     _parse_meta,
     _plain,
-    _NAME_RE,
+    _run_file,
+    points_in_polygon,
 )
-from geoalign.io.atomic import atomic_write_text
 from geoalign.io.pointcloud import read_laz, write_laz
 from geoalign.io.raster import Raster, read_raster, same_crs, write_raster
 from geoalign.io.spins import INDEX_COLUMNS, INDEX_FILE, POINTS_FILE, SpinReader, SpinWriter
 from geoalign.io.tables import POSE_COLUMNS, columns_to_poses, poses_to_columns, read_table, write_table
+
 
 @dataclass
 class GnssSeries:
@@ -62,7 +63,9 @@ def _check_times(t: np.ndarray, where: str) -> None:
     if not np.all(np.isfinite(t)):
         raise GeoalignError(f"{where}: non-finite timestamps")
     if len(t) > 1 and np.any(np.diff(t) <= 0):
-        raise GeoalignError(f"{where}: timestamps must be strictly increasing ({int(np.sum(np.diff(t) <= 0))} violations)")
+        raise GeoalignError(
+            f"{where}: timestamps must be strictly increasing ({int(np.sum(np.diff(t) <= 0))} violations)"
+        )
 
 
 class DatasetStore:
@@ -74,7 +77,7 @@ class DatasetStore:
         self._origin = np.asarray(meta.origin, dtype=np.float64)
 
     @classmethod
-    def open(cls, path: str | os.PathLike) -> "DatasetStore":
+    def open(cls, path: str | os.PathLike) -> DatasetStore:
         """Open and validate a store: dataset.yaml plus every file it names, all errors at once."""
         root = Path(path)
         if not root.is_dir():
@@ -224,7 +227,9 @@ def _check_files(root: Path, meta: DatasetMeta) -> list[str]:
             problems.append(f"{rel}: not a readable GeoTIFF ({exc})")
             return
         if crs is None or not same_crs(crs.to_wkt(), meta.crs):
-            problems.append(f"{rel}: CRS {crs.to_string() if crs else 'missing'} differs from dataset.yaml's {meta.crs}")
+            problems.append(
+                f"{rel}: CRS {crs.to_string() if crs else 'missing'} differs from dataset.yaml's {meta.crs}"
+            )
         if count < bands:
             problems.append(f"{rel}: has {count} band(s), needs {bands}")
 
@@ -269,13 +274,18 @@ class StoreWriter:
         if raster.n_bands != 1:
             raise GeoalignError(f"DSM must have 1 band, got {raster.n_bands}")
         data = raster.data.astype(np.float32)
-        write_raster(self.root / AERIAL_FILES["dsm"], Raster(data, raster.transform, raster.crs, float("nan"), ("height",)))
+        write_raster(
+            self.root / AERIAL_FILES["dsm"], Raster(data, raster.transform, raster.crs, float("nan"), ("height",))
+        )
 
     def write_rgb(self, raster: Raster) -> None:
         """aerial/rgb.tif: three uint8 bands red, green, blue."""
         if raster.n_bands != 3 or raster.data.dtype != np.uint8:
             raise GeoalignError(f"RGB must be 3 uint8 bands, got {raster.n_bands} {raster.data.dtype}")
-        write_raster(self.root / AERIAL_FILES["rgb"], Raster(raster.data, raster.transform, raster.crs, None, ("red", "green", "blue")))
+        write_raster(
+            self.root / AERIAL_FILES["rgb"],
+            Raster(raster.data, raster.transform, raster.crs, None, ("red", "green", "blue")),
+        )
 
     def write_dsm_points(self, xyz_map: np.ndarray, crs: str, classification: np.ndarray | None = None) -> None:
         write_laz(self.root / AERIAL_FILES["dsm_points"], xyz_map, crs, classification=classification)

@@ -22,7 +22,9 @@ POSE_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
 _META_KEY = b"geoalign"
 
 
-def write_table(path: str | os.PathLike, columns: dict[str, np.ndarray], metadata: dict[str, Any] | None = None) -> None:
+def write_table(
+    path: str | os.PathLike, columns: dict[str, np.ndarray], metadata: dict[str, Any] | None = None
+) -> None:
     """Write equal-length 1-D columns to a Parquet file atomically (same inputs, same bytes)."""
     if not columns:
         raise GeoalignError(f"cannot write {path}: a table needs at least one column")
@@ -112,7 +114,9 @@ def columns_to_poses(cols: dict[str, np.ndarray], where: str = "pose table") -> 
         raise GeoalignError(f"{where}: {int(bad.sum())} row(s) with NaN or infinite values")
     norm = np.linalg.norm(q, axis=1)
     if len(q) and np.max(np.abs(norm - 1.0)) > 1e-3:
-        raise GeoalignError(f"{where}: quaternions are not unit length (worst norm {norm[np.argmax(np.abs(norm - 1))]:.6f})")
+        raise GeoalignError(
+            f"{where}: quaternions are not unit length (worst norm {norm[np.argmax(np.abs(norm - 1))]:.6f})"
+        )
     if len(t) == 0:
         return t, np.zeros((0, 4, 4))
     return t, pose_from_xyz_quat(xyz, q / norm[:, None])

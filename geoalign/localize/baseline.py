@@ -27,8 +27,13 @@ from geoalign.localize.raster import aerial_channels
 class NCCBaseline(nn.Module):
     """Same interface as ``Localizer``: forward(online, aerial) -> {mu, sigma, prob}."""
 
-    def __init__(self, cfg: LocalizerConfig, modality: str = "dsm", temperature: float = 0.015,
-                 clip_m: tuple[float, float] = (-1.0, 3.0)) -> None:
+    def __init__(
+        self,
+        cfg: LocalizerConfig,
+        modality: str = "dsm",
+        temperature: float = 0.015,
+        clip_m: tuple[float, float] = (-1.0, 3.0),
+    ) -> None:
         super().__init__()
         if "dsm" not in check_modality(modality):
             raise GeoalignError("the NCC baseline needs the DSM (modality 'dsm' or 'rgb+dsm')")
@@ -42,15 +47,15 @@ class NCCBaseline(nn.Module):
         corr = correlate_fft if pick_correlation(self.cfg.correlation) == "fft" else correlate_conv
         height = online[:, 0:1].clamp(*self.clip_m)
         occupied = (online[:, 3:4] > 0.5).to(height.dtype)
-        dsm = (aerial[:, self.dsm_channel:self.dsm_channel + 1] * self.cfg.height_scale_m).clamp(*self.clip_m)
+        dsm = (aerial[:, self.dsm_channel : self.dsm_channel + 1] * self.cfg.height_scale_m).clamp(*self.clip_m)
         stack = torch.cat([occupied, occupied * height, occupied * height * height], 1)
         rot = rotate_templates(stack, self.yaws)  # (B, K, 3, n, n): M, M*T, M*T^2
         m, mt, mtt = rot[:, :, 0:1], rot[:, :, 1:2], rot[:, :, 2:3]
         w = m.sum(dim=(2, 3, 4)).clamp_min(1.0)[..., None, None]  # (B, K, 1, 1)
         mean_a = corr(dsm, m) / w
-        var_a = corr(dsm * dsm, m) / w - mean_a ** 2
+        var_a = corr(dsm * dsm, m) / w - mean_a**2
         mean_t = mt.sum(dim=(2, 3, 4))[..., None, None] / w
-        var_t = mtt.sum(dim=(2, 3, 4))[..., None, None] / w - mean_t ** 2
+        var_t = mtt.sum(dim=(2, 3, 4))[..., None, None] / w - mean_t**2
         cov = corr(dsm, mt) / w - mean_a * mean_t
         return cov / torch.sqrt(var_a.clamp_min(1e-6) * var_t.clamp_min(1e-6))
 

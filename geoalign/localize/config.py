@@ -158,8 +158,10 @@ def angular_bins(yaw_step_rad: float) -> int:
         raise GeoalignError("the polar yaw representation needs at least 2 yaw candidates")
     m = round(2 * math.pi / yaw_step_rad)
     if abs(m * yaw_step_rad - 2 * math.pi) > 1e-6 * m:
-        raise GeoalignError(f"polar yaw: the yaw step {math.degrees(yaw_step_rad):.4f}° (2·yaw_range_deg / "
-                            f"(yaw_candidates - 1)) must divide 360°")
+        raise GeoalignError(
+            f"polar yaw: the yaw step {math.degrees(yaw_step_rad):.4f}° (2·yaw_range_deg / "
+            f"(yaw_candidates - 1)) must divide 360°"
+        )
     return m
 
 

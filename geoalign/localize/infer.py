@@ -18,9 +18,9 @@ import torch
 
 from geoalign.errors import GeoalignError
 from geoalign.figures import pyplot, save_png
+from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.model import Localizer
-from geoalign.localize import se2
 from geoalign.localize.raster import ONLINE_CHANNELS, AerialMaps, AerialPatch, aerial_channels, aerial_patch
 from geoalign.localize.samples import OnlineRasterBuilder
 
@@ -96,9 +96,19 @@ class WindowLocalization:
     figure: Path | None = None
 
 
-def localize_window(model: torch.nn.Module, *, builder: OnlineRasterBuilder, maps: AerialMaps, run: str, spin: int,
-                    prior: np.ndarray, z: float, figure: str | os.PathLike | None = None, title: str = "",
-                    strict: bool = True) -> WindowLocalization:
+def localize_window(
+    model: torch.nn.Module,
+    *,
+    builder: OnlineRasterBuilder,
+    maps: AerialMaps,
+    run: str,
+    spin: int,
+    prior: np.ndarray,
+    z: float,
+    figure: str | os.PathLike | None = None,
+    title: str = "",
+    strict: bool = True,
+) -> WindowLocalization:
     """Localize the window ending at ``spin`` of ``run`` from the SE(2) ``prior`` (vehicle height
     ``z``): online raster, aerial patch around the prior, the model; optionally its figure.
     ``strict=False`` lets a patch reach past the aerial map (missing cells empty)."""
@@ -127,8 +137,9 @@ def _view(a: np.ndarray) -> np.ndarray:
     return a[::-1, ::-1]
 
 
-def localization_figure(model: torch.nn.Module, online_raster, aerial_patch, path: str | os.PathLike,
-                        title: str = "") -> Path:
+def localization_figure(
+    model: torch.nn.Module, online_raster, aerial_patch, path: str | os.PathLike, title: str = ""
+) -> Path:
     """A PNG like the reference's Fig. 5: inputs, embeddings (first 3 PCA components), cost volume."""
     plt = pyplot()
     on, ae = prepare_inputs(model, online_raster, aerial_patch)
@@ -154,7 +165,7 @@ def _panels(model, on: np.ndarray, ae: np.ndarray, chans: tuple[str, ...], out: 
     panels.append(("online LiDAR (max height)", _view(np.where(on[3] > 0, on[0], np.nan)), {"cmap": "viridis"}))
     if "red" in chans:
         i = chans.index("red")
-        panels.append(("imagery", _view(np.clip(ae[i:i + 3].transpose(1, 2, 0), 0, 1)), {}))
+        panels.append(("imagery", _view(np.clip(ae[i : i + 3].transpose(1, 2, 0), 0, 1)), {}))
     if "online_emb" in out:
         panels.append(("online embedding (PCA)", _view(_pca_rgb(out["online_emb"][0].numpy())), {}))
         panels.append(("geospatial embedding (PCA)", _view(_pca_rgb(out["aerial_emb"][0].numpy())), {}))

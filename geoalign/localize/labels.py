@@ -36,8 +36,9 @@ class RunLabels:
     def __post_init__(self) -> None:
         n = len(self.t)
         if self.T_map_vehicle.shape != (n, 4, 4) or self.sigma.shape != (n, 3):
-            raise GeoalignError(f"labels need t (N,), T (N,4,4), sigma (N,3); got {n}, "
-                                f"{self.T_map_vehicle.shape}, {self.sigma.shape}")
+            raise GeoalignError(
+                f"labels need t (N,), T (N,4,4), sigma (N,3); got {n}, {self.T_map_vehicle.shape}, {self.sigma.shape}"
+            )
         if n < 2 or np.any(np.diff(self.t) <= 0):
             raise GeoalignError("labels need at least 2 poses with strictly increasing times")
         if not (np.isfinite(self.T_map_vehicle).all() and np.isfinite(self.sigma).all()):
@@ -90,9 +91,16 @@ def store_rasters(store: DatasetStore, modality: str) -> tuple[Raster, Raster | 
     return store.read_dsm(), rgb
 
 
-def labels_from_poses(store: DatasetStore, name: str, poses: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
-                      modality: str, default_sigma: tuple[float, float, float] = (0.1, 0.1, math.radians(0.2)),
-                      dsm: Raster | None = None, rgb: Raster | None = None, truth_frame: str = "map") -> LabelSource:
+def labels_from_poses(
+    store: DatasetStore,
+    name: str,
+    poses: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    modality: str,
+    default_sigma: tuple[float, float, float] = (0.1, 0.1, math.radians(0.2)),
+    dsm: Raster | None = None,
+    rgb: Raster | None = None,
+    truth_frame: str = "map",
+) -> LabelSource:
     """A label source from in-memory poses ``{run: (t, T_map_vehicle, sigma or None)}``."""
     store_dsm, store_rgb = (dsm, rgb) if dsm is not None else store_rasters(store, modality)
     if "rgb" in modality and store_rgb is None:
@@ -108,8 +116,9 @@ def labels_from_poses(store: DatasetStore, name: str, poses: dict[str, tuple[np.
     return LabelSource(name, runs, store_dsm, store_rgb, truth_frame, tuple(store.origin))
 
 
-def labels_from_poses_parquet(store: DatasetStore, path: str | os.PathLike, modality: str, name: str | None = None,
-                              **kwargs) -> LabelSource:
+def labels_from_poses_parquet(
+    store: DatasetStore, path: str | os.PathLike, modality: str, name: str | None = None, **kwargs
+) -> LabelSource:
     """Labels from a pose table (t, x, y, z, qx, qy, qz, qw; local map frame).
 
     Optional columns: ``run`` (else each row goes to the run whose time span holds it) and

@@ -72,7 +72,7 @@ def correlate_conv(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tenso
 
 
 def pick_correlation(method: str, *tensors: torch.Tensor) -> str:
-    """"auto": FFT when gradients flow (training), direct conv2d otherwise (inference).
+    """ "auto": FFT when gradients flow (training), direct conv2d otherwise (inference).
 
     Measured by bench/bench_localize.py at the demo grid on CPU: with backward, FFT is ~3x
     faster than conv2d (whose weight gradient is a huge correlation); forward only, conv2d
@@ -84,8 +84,9 @@ def pick_correlation(method: str, *tensors: torch.Tensor) -> str:
     return "fft" if grad else "conv"
 
 
-def cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.Tensor,
-                method: str = "auto") -> torch.Tensor:
+def cost_volume(
+    aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.Tensor, method: str = "auto"
+) -> torch.Tensor:
     """(B, K, S, S) mean per-pixel correlation of the rotated online templates over the patch
     (``yaws`` (K,) or (B, K), as for rotate_templates)."""
     templates = rotate_templates(online_emb, yaws)
@@ -95,7 +96,9 @@ def cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.
     return corr / float(n * n)
 
 
-def fit_gaussian(scores: torch.Tensor, grid_m: float, yaws: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def fit_gaussian(
+    scores: torch.Tensor, grid_m: float, yaws: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Softmax over the volume, then per axis the mean and the second moment around it.
 
     Returns mu (B, 3) and sigma (B, 3) as (x m, y m, yaw rad), and the probabilities (B, K, S, S).
@@ -117,8 +120,14 @@ def fit_gaussian(scores: torch.Tensor, grid_m: float, yaws: torch.Tensor) -> tup
     return torch.stack(mus, 1), torch.stack(sigmas, 1), prob
 
 
-def localization_loss(mu: torch.Tensor, sigma: torch.Tensor, target: torch.Tensor, sigma_hat: torch.Tensor,
-                      alpha_xy: float, alpha_yaw: float) -> torch.Tensor:
+def localization_loss(
+    mu: torch.Tensor,
+    sigma: torch.Tensor,
+    target: torch.Tensor,
+    sigma_hat: torch.Tensor,
+    alpha_xy: float,
+    alpha_yaw: float,
+) -> torch.Tensor:
     """Mean over the batch of Σ|μ - μ̂| + α|σ - σ̂|; x, y in metres, yaw in degrees.
 
     Yaw enters in degrees so that 1° weighs like 1 m (radians would make yaw ~60x too cheap).

@@ -21,8 +21,12 @@ def _block(cin: int, cout: int) -> nn.Sequential:
     """Two 3x3 convolutions with GroupNorm (batch-size independent) and ReLU."""
     groups = 4 if cout % 4 == 0 else 1
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True),
-        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cin, cout, 3, padding=1, bias=False),
+        nn.GroupNorm(groups, cout),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False),
+        nn.GroupNorm(groups, cout),
+        nn.ReLU(inplace=True),
     )
 
 
@@ -31,9 +35,12 @@ class UNet(nn.Module):
 
     def __init__(self, cin: int, widths: tuple[int, ...], cout: int) -> None:
         super().__init__()
-        self.down = nn.ModuleList([_block(cin, widths[0])] + [
-            _block(widths[i - 1], widths[i]) for i in range(1, len(widths))])
-        self.up = nn.ModuleList([_block(widths[i] + widths[i - 1], widths[i - 1]) for i in range(len(widths) - 1, 0, -1)])
+        self.down = nn.ModuleList(
+            [_block(cin, widths[0])] + [_block(widths[i - 1], widths[i]) for i in range(1, len(widths))]
+        )
+        self.up = nn.ModuleList(
+            [_block(widths[i] + widths[i - 1], widths[i - 1]) for i in range(len(widths) - 1, 0, -1)]
+        )
         self.head = nn.Conv2d(widths[0], cout, 1)
         self.factor = 2 ** (len(widths) - 1)
 
@@ -75,8 +82,16 @@ class Localizer(nn.Module):
     def forward(self, online: torch.Tensor, aerial: torch.Tensor) -> dict[str, torch.Tensor]:
         emb_o, emb_a = self.embed(online, aerial)
         if self.cfg.yaw_representation == "polar":
-            scores = polar_cost_volume(emb_a, emb_o, self.yaws, self.cfg.grid_m, self.cfg.polar_min_radius_m,
-                                       torch.exp(self.log_scale), torch.exp(self.log_scale_yaw), self.cfg.correlation)
+            scores = polar_cost_volume(
+                emb_a,
+                emb_o,
+                self.yaws,
+                self.cfg.grid_m,
+                self.cfg.polar_min_radius_m,
+                torch.exp(self.log_scale),
+                torch.exp(self.log_scale_yaw),
+                self.cfg.correlation,
+            )
         else:
             scores = cost_volume(emb_a, emb_o, self.yaws, self.cfg.correlation) * torch.exp(self.log_scale)
         mu, sigma, prob = fit_gaussian(scores, self.cfg.grid_m, self.yaws)

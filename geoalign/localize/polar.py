@@ -39,8 +39,9 @@ def to_polar(emb: torch.Tensor, centre_px: torch.Tensor, radii_px: torch.Tensor,
         return F.grid_sample(emb, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def polar_yaw_scores(aerial_polar: torch.Tensor, online_polar: torch.Tensor, radii_px: torch.Tensor,
-                     shifts: torch.Tensor) -> torch.Tensor:
+def polar_yaw_scores(
+    aerial_polar: torch.Tensor, online_polar: torch.Tensor, radii_px: torch.Tensor, shifts: torch.Tensor
+) -> torch.Tensor:
     """(B, K): ring-area-weighted mean of <A(r, φ + θ_k), O(r, φ)>, θ_k = shifts[k] bins.
 
     Circular cross-correlation along the angle by FFT, channels and rings summed in the
@@ -64,9 +65,16 @@ def soft_mean_xy(scores: torch.Tensor, grid_m: float) -> torch.Tensor:
     return torch.stack([(prob.sum(2) * pos).sum(1), (prob.sum(1) * pos).sum(1)], dim=1)
 
 
-def polar_cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: torch.Tensor, grid_m: float,
-                      min_radius_m: float, xy_scale: torch.Tensor, yaw_scale: torch.Tensor,
-                      method: str = "auto") -> torch.Tensor:
+def polar_cost_volume(
+    aerial_emb: torch.Tensor,
+    online_emb: torch.Tensor,
+    yaws: torch.Tensor,
+    grid_m: float,
+    min_radius_m: float,
+    xy_scale: torch.Tensor,
+    yaw_scale: torch.Tensor,
+    method: str = "auto",
+) -> torch.Tensor:
     """(B, K, S, S) scores (softmax-ready, temperatures applied) with yaw from the polar step.
 
     ``yaws`` must be evenly spaced and symmetric about 0 (LocalizerConfig.yaws_rad).
@@ -82,8 +90,12 @@ def polar_cost_volume(aerial_emb: torch.Tensor, online_emb: torch.Tensor, yaws: 
     radii = torch.arange(min_radius_m / grid_m, (n - 1) / 2, 1.0, device=online_emb.device, dtype=torch.float32)
     centre_o = torch.full((b, 2), (n - 1) / 2, device=online_emb.device, dtype=torch.float32)
     centre_a = (p - 1) / 2 + xy0 / grid_m
-    s_yaw = polar_yaw_scores(to_polar(aerial_emb, centre_a, radii, bins),
-                             to_polar(online_emb, centre_o, radii, bins), radii, shifts) * yaw_scale  # (B, K)
+    s_yaw = (
+        polar_yaw_scores(
+            to_polar(aerial_emb, centre_a, radii, bins), to_polar(online_emb, centre_o, radii, bins), radii, shifts
+        )
+        * yaw_scale
+    )  # (B, K)
     prob_yaw = torch.softmax(s_yaw, dim=1)
     yaw_hat = (prob_yaw * yaws[None].float()).sum(dim=1)  # (B,)
     fine = cost_volume(aerial_emb, online_emb, yaw_hat[:, None], method) * xy_scale  # (B, 1, S, S): own yaw each

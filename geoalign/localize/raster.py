@@ -27,7 +27,8 @@ ONLINE_CHANNELS = ("max_height", "min_height", "intensity", "occupancy")
 def aerial_channels(modality: str) -> tuple[str, ...]:
     """Channel names of the aerial patch for ``modality``."""
     return {"dsm": ("dsm",), "rgb": ("red", "green", "blue"), "rgb+dsm": ("dsm", "red", "green", "blue")}[
-        check_modality(modality)]
+        check_modality(modality)
+    ]
 
 
 def levelled_frame(T_map_vehicle: np.ndarray) -> np.ndarray:
@@ -40,8 +41,12 @@ def levelled_frame(T_map_vehicle: np.ndarray) -> np.ndarray:
     return T
 
 
-def accumulate_points(spins: list[tuple[np.ndarray, np.ndarray]], T_map_vehicle: np.ndarray,
-                      T_map_vehicle_now: np.ndarray, T_vehicle_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def accumulate_points(
+    spins: list[tuple[np.ndarray, np.ndarray]],
+    T_map_vehicle: np.ndarray,
+    T_map_vehicle_now: np.ndarray,
+    T_vehicle_lidar: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Spins ``[(xyz_lidar, intensity)]`` taken at poses (K,4,4), in the levelled frame of ``now``."""
     T_level_map = levelled_frame(T_map_vehicle_now)
     xyz, inten = [], []
@@ -106,13 +111,22 @@ def _pixel_coords(raster: Raster, x_map: np.ndarray, y_map: np.ndarray, where: s
     h, w = raster.shape
     if row.min() < -0.5 or col.min() < -0.5 or row.max() > h - 0.5 or col.max() > w - 0.5:
         cx, cy = float(np.mean(x_map)), float(np.mean(y_map))
-        raise GeoalignError(f"the prior at map ({cx:.1f}, {cy:.1f}) is outside the aerial {where}: "
-                            f"its patch leaves the raster {tuple(round(b, 1) for b in raster.bounds())}")
+        raise GeoalignError(
+            f"the prior at map ({cx:.1f}, {cy:.1f}) is outside the aerial {where}: "
+            f"its patch leaves the raster {tuple(round(b, 1) for b in raster.bounds())}"
+        )
     return np.stack([np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)])
 
 
-def aerial_patch(maps: AerialMaps, prior: np.ndarray, z_vehicle: float, modality: str,
-                 cfg: LocalizerConfig, size_px: int | None = None, strict: bool = True) -> AerialPatch:
+def aerial_patch(
+    maps: AerialMaps,
+    prior: np.ndarray,
+    z_vehicle: float,
+    modality: str,
+    cfg: LocalizerConfig,
+    size_px: int | None = None,
+    strict: bool = True,
+) -> AerialPatch:
     """The aerial patch around ``prior`` (x, y, yaw; local frame), rotated to the prior heading.
 
     DSM heights become heights above ``z_vehicle`` (local), clipped and divided by
@@ -135,8 +149,10 @@ def aerial_patch(maps: AerialMaps, prior: np.ndarray, z_vehicle: float, modality
         missing = ~np.isfinite(h)
         nodata = float(missing.mean())
         if strict and nodata > cfg.max_nodata_fraction:
-            raise GeoalignError(f"{100 * nodata:.0f}% of the DSM patch at map ({x_map.mean():.1f}, {y_map.mean():.1f}) "
-                                f"is missing (NaN); at most {100 * cfg.max_nodata_fraction:.0f}% is filled")
+            raise GeoalignError(
+                f"{100 * nodata:.0f}% of the DSM patch at map ({x_map.mean():.1f}, {y_map.mean():.1f}) "
+                f"is missing (NaN); at most {100 * cfg.max_nodata_fraction:.0f}% is filled"
+            )
         rel = np.clip(h - maps.origin[2] - z_vehicle, *cfg.dsm_range_m) / cfg.height_scale_m
         bands.append(np.where(missing, 0.0, rel))
     if "rgb" in modality:

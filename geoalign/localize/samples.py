@@ -156,9 +156,16 @@ class SampleSet:
         return np.flatnonzero(keep)
 
 
-def build_sample_set(store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, region: str,
-                     cache_dir: str | os.PathLike | None = None, progress: Progress | None = None,
-                     index: SampleIndex | None = None) -> SampleSet:
+def build_sample_set(
+    store: DatasetStore,
+    labels: LabelSource,
+    modality: str,
+    cfg: LocalizerConfig,
+    region: str,
+    cache_dir: str | os.PathLike | None = None,
+    progress: Progress | None = None,
+    index: SampleIndex | None = None,
+) -> SampleSet:
     """Select samples in ``region`` whose aerial patches are usable and build their online rasters."""
     progress = progress or NullProgress()
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
@@ -193,8 +200,15 @@ def _index_digest(index: SampleIndex) -> str:
     return h.hexdigest()[:8]
 
 
-def _build_online(store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig, index: SampleIndex,
-                  path: Path | None, progress: Progress, region: str) -> tuple[np.ndarray, np.ndarray]:
+def _build_online(
+    store: DatasetStore,
+    labels: LabelSource,
+    cfg: LocalizerConfig,
+    index: SampleIndex,
+    path: Path | None,
+    progress: Progress,
+    region: str,
+) -> tuple[np.ndarray, np.ndarray]:
     """All online rasters of ``index`` (into a memory-mapped file when ``path``), empty flags."""
     n = cfg.raster_px
     shape = (len(index), 4, n, n)

@@ -84,8 +84,13 @@ def _worker_init(_: int) -> None:
 
 
 def _loader(dataset: LocalizerDataset, keys: list[np.ndarray], workers: int) -> DataLoader:
-    return DataLoader(dataset, batch_sampler=keys, num_workers=workers, worker_init_fn=_worker_init if workers else None,
-                      persistent_workers=False)
+    return DataLoader(
+        dataset,
+        batch_sampler=keys,
+        num_workers=workers,
+        worker_init_fn=_worker_init if workers else None,
+        persistent_workers=False,
+    )
 
 
 def _lr_factor(step: int, total: int) -> float:
@@ -108,9 +113,16 @@ class _Run:
         self.step, self.losses, self.validation = 0, [], []
 
     def state(self, labels_digest: str) -> dict[str, Any]:
-        return {"step": self.step, "model": self.model.state_dict(), "opt": self.opt.state_dict(),
-                "losses": self.losses, "validation": self.validation, "config": self.cfg.to_dict(),
-                "modality": self.model.modality, "labels": labels_digest}
+        return {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "opt": self.opt.state_dict(),
+            "losses": self.losses,
+            "validation": self.validation,
+            "config": self.cfg.to_dict(),
+            "modality": self.model.modality,
+            "labels": labels_digest,
+        }
 
     def load(self, ck: dict[str, Any]) -> None:
         self.model.load_state_dict(ck["model"])
@@ -151,8 +163,12 @@ class _Run:
             err.append((out["mu"].float().cpu() - batch["target"]).numpy())
         e = np.concatenate(err)
         n = len(e)
-        point = {"step": self.step, "loss": sum(losses) / n, "rms_xy_m": float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
-                 "rms_yaw_deg": float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2))))}
+        point = {
+            "step": self.step,
+            "loss": sum(losses) / n,
+            "rms_xy_m": float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
+            "rms_yaw_deg": float(np.degrees(np.sqrt(np.mean(e[:, 2] ** 2)))),
+        }
         self.validation.append(point)
         return point
 
@@ -170,8 +186,9 @@ def checkpoint_compatible(ck: dict[str, Any], cfg: LocalizerConfig, modality: st
     return a == b and ck["modality"] == modality and ck["labels"] == digest
 
 
-def _samples(store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, out_dir: Path,
-             progress: Progress) -> tuple[SampleSet, np.ndarray, np.ndarray]:
+def _samples(
+    store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, out_dir: Path, progress: Progress
+) -> tuple[SampleSet, np.ndarray, np.ndarray]:
     """The training-region samples (cached under out_dir/cache) and the train / validation pools."""
     samples = build_sample_set(store, labels, modality, cfg, "train", out_dir / CACHE, progress)
     val = validation_mask(samples.index, cfg.val_fraction)
@@ -181,9 +198,17 @@ def _samples(store: DatasetStore, labels: LabelSource, modality: str, cfg: Local
     return samples, train_pool, val_pool
 
 
-def train(store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, out_dir: str | os.PathLike,
-          progress: Progress | None = None, device: str | None = None, force: bool = False,
-          stop_at: int | None = None) -> TrainResult:
+def train(
+    store: DatasetStore,
+    labels: LabelSource,
+    modality: str,
+    cfg: LocalizerConfig,
+    out_dir: str | os.PathLike,
+    progress: Progress | None = None,
+    device: str | None = None,
+    force: bool = False,
+    stop_at: int | None = None,
+) -> TrainResult:
     """Train a localizer on ``labels`` (training region only) and write it to ``out_dir``.
 
     Resumes from ``out_dir/checkpoint.pt`` when it matches (config, modality, labels); a finished
@@ -206,12 +231,23 @@ def train(store: DatasetStore, labels: LabelSource, modality: str, cfg: Localize
         return _result(run, out_dir, counts, time.perf_counter() - t0, resumed, dev)
 
 
-def _loop(run: _Run, store: DatasetStore, labels: LabelSource, modality: str, out_dir: Path, progress: Progress,
-          stop_at: int | None) -> dict[str, int]:
+def _loop(
+    run: _Run,
+    store: DatasetStore,
+    labels: LabelSource,
+    modality: str,
+    out_dir: Path,
+    progress: Progress,
+    stop_at: int | None,
+) -> dict[str, int]:
     """Train from ``run.step`` to the end (or ``stop_at``), validating and checkpointing."""
     cfg = run.cfg
     samples, train_pool, val_pool = _samples(store, labels, modality, cfg, out_dir, progress)
-    counts = {"train": len(train_pool), "validation": len(val_pool), **{f"dropped_{k}": v for k, v in samples.dropped.items()}}
+    counts = {
+        "train": len(train_pool),
+        "validation": len(val_pool),
+        **{f"dropped_{k}": v for k, v in samples.dropped.items()},
+    }
     dataset = LocalizerDataset(samples, labels, modality, cfg)
     val_loader = _loader(dataset, _batches(fixed_keys(val_pool, cfg.val_samples, cfg, cfg.seed), cfg.batch), 0)
     end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
@@ -230,7 +266,7 @@ def _loop(run: _Run, store: DatasetStore, labels: LabelSource, modality: str, ou
 
 
 def _batches(keys: np.ndarray, batch: int) -> list[np.ndarray]:
-    return [keys[i:i + batch] for i in range(0, len(keys), batch)]
+    return [keys[i : i + batch] for i in range(0, len(keys), batch)]
 
 
 def _maybe_resume(run: _Run, path: Path, cfg: LocalizerConfig, modality: str, digest: str, force: bool) -> int | None:
@@ -241,23 +277,46 @@ def _maybe_resume(run: _Run, path: Path, cfg: LocalizerConfig, modality: str, di
     except Exception as exc:  # a damaged checkpoint: say so rather than silently restarting
         raise GeoalignError(f"{path}: unreadable checkpoint ({exc}); delete it or use --force") from exc
     if not checkpoint_compatible(ck, cfg, modality, digest):
-        raise GeoalignError(f"{path} belongs to another config, modality or label source; "
-                            "use another output folder or --force to start over")
+        raise GeoalignError(
+            f"{path} belongs to another config, modality or label source; "
+            "use another output folder or --force to start over"
+        )
     run.load(ck)
     return run.step
 
 
 def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int], seconds: float) -> None:
     """model.pt (weights + config), curve.json and meta.json, each written atomically."""
-    _save(out_dir / MODEL, {"model": run.model.state_dict(), "config": run.cfg.to_dict(), "modality": run.model.modality,
-                            "labels": labels.name, "labels_digest": labels.digest(), "steps": run.step})
+    _save(
+        out_dir / MODEL,
+        {
+            "model": run.model.state_dict(),
+            "config": run.cfg.to_dict(),
+            "modality": run.model.modality,
+            "labels": labels.name,
+            "labels_digest": labels.digest(),
+            "steps": run.step,
+        },
+    )
     atomic_write_text(out_dir / CURVE, json.dumps({"loss": run.losses, "validation": run.validation}, indent=1))
-    meta = {"stage": "train", "config": run.cfg.to_dict(), "modality": run.model.modality, "labels": labels.name,
-            "labels_digest": labels.digest(), "labels_note": labels.note, "samples": counts, "seconds": seconds,
-            "device": str(run.device), "torch": torch.__version__}
+    meta = {
+        "stage": "train",
+        "config": run.cfg.to_dict(),
+        "modality": run.model.modality,
+        "labels": labels.name,
+        "labels_digest": labels.digest(),
+        "labels_note": labels.note,
+        "samples": counts,
+        "seconds": seconds,
+        "device": str(run.device),
+        "torch": torch.__version__,
+    }
     atomic_write_text(out_dir / META, json.dumps(meta, indent=1, sort_keys=True))
 
 
-def _result(run: _Run, out_dir: Path, counts: dict[str, int], seconds: float, resumed: int | None,
-            dev: torch.device) -> TrainResult:
-    return TrainResult(out_dir, out_dir / MODEL, run.step, run.losses, run.validation, counts, seconds, resumed, str(dev))
+def _result(
+    run: _Run, out_dir: Path, counts: dict[str, int], seconds: float, resumed: int | None, dev: torch.device
+) -> TrainResult:
+    return TrainResult(
+        out_dir, out_dir / MODEL, run.step, run.losses, run.validation, counts, seconds, resumed, str(dev)
+    )

@@ -32,7 +32,9 @@ class RegistrationConfig:
     sigma_floor_trans_m: float = 0.03
     degeneracy_ratio: float = 5e-3  # eigenvalue / largest below this (scaled, centred H): weak
     weak_sigma_m: float = 10.0  # cap of the sigma along weak directions: "this registration says nothing"
-    weak_inflation: float = 4.0  # variance factor along weak directions (sigma x2); tiny world: v2m RMS 8.2 -> 7.4 cm vs a flat 10 m
+    weak_inflation: float = (
+        4.0  # variance factor along weak directions (sigma x2); tiny world: v2m RMS 8.2 -> 7.4 cm vs a flat 10 m
+    )
     min_inlier_ratio: float = 0.3
     min_inliers: int = 50
     max_plane_rmse_m: float = 0.3  # aligned: ≈ noise + clutter; a wrong basin: ≈ 0.5-0.8 m
@@ -42,8 +44,16 @@ class RegistrationConfig:
     def __post_init__(self) -> None:
         if self.registration_type not in ("GICP", "VGICP"):
             raise GeoalignError(f"registration_type must be 'GICP' or 'VGICP', got {self.registration_type!r}")
-        positive = ("source_voxel_m", "target_voxel_m", "max_correspondence_distance_m", "vgicp_voxel_m",
-                    "covariance_scale", "weak_sigma_m", "max_jump_m", "max_jump_deg")
+        positive = (
+            "source_voxel_m",
+            "target_voxel_m",
+            "max_correspondence_distance_m",
+            "vgicp_voxel_m",
+            "covariance_scale",
+            "weak_sigma_m",
+            "max_jump_m",
+            "max_jump_deg",
+        )
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad or self.num_neighbors < 5 or self.max_iterations < 1 or self.num_threads < 1:
             raise GeoalignError(f"invalid RegistrationConfig: {', '.join(bad) or 'counts'} must be positive")

@@ -13,6 +13,7 @@ import numpy as np
 from geoalign.errors import GeoalignError
 from geoalign.registration.config import RegistrationConfig
 
+
 def translation_adjoint(c: np.ndarray) -> np.ndarray:
     """Ad of a pure translation by ``c`` in [rot, trans] order: ξ_origin = Ad · ξ_about_c."""
     x, y, z = c

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoalign.registration.config import RegistrationConfig
-from geoalign.registration.gicp import PreparedCloud, prepare
 from geoalign.errors import GeoalignError
 from geoalign.io.raster import Raster
+from geoalign.registration.config import RegistrationConfig
+from geoalign.registration.gicp import PreparedCloud, prepare
 
 Bounds = tuple[float, float, float, float]
 

@@ -21,7 +21,13 @@ from scipy.spatial.transform import Rotation
 
 from geoalign.errors import GeoalignError
 from geoalign.registration.config import AXIS_NAMES, RegistrationConfig
-from geoalign.registration.covariance import about_origin, covariance_from_hessian, inverse_spd, scaling, translation_adjoint
+from geoalign.registration.covariance import (
+    about_origin,
+    covariance_from_hessian,
+    inverse_spd,
+    scaling,
+    translation_adjoint,
+)
 
 
 @dataclass(eq=False)
@@ -139,29 +145,56 @@ def register(
     )
     n_in = int(raw.num_inliers)
     jump_m, jump_deg = _jump(T0, T, center)
-    rmse, plane_rmse, feature_centre = _inlier_fit(source, target, T, cfg.max_correspondence_distance_m, cfg.num_threads)
+    rmse, plane_rmse, feature_centre = _inlier_fit(
+        source, target, T, cfg.max_correspondence_distance_m, cfg.num_threads
+    )
     ratio = n_in / len(source)
-    checks = {"finite": bool(np.all(np.isfinite(T)) and np.isfinite(raw.error)), "converged": converged,
-              "iterations": int(raw.iterations), "num_inliers": n_in, "ratio": ratio,
-              "plane_rmse": plane_rmse, "jump_m": jump_m, "jump_deg": jump_deg}
+    checks = {
+        "finite": bool(np.all(np.isfinite(T)) and np.isfinite(raw.error)),
+        "converged": converged,
+        "iterations": int(raw.iterations),
+        "num_inliers": n_in,
+        "ratio": ratio,
+        "plane_rmse": plane_rmse,
+        "jump_m": jump_m,
+        "jump_deg": jump_deg,
+    }
     reason = _reject_reason(checks, cfg)
     return RegistrationResult(
-        T_target_source=T, covariance=cov, covariance_at_center=cov_c, information=inverse_spd(cov),
-        hessian=H, center=center, feature_centre=feature_centre, radius_m=radius, eigenvalues=eig,
-        degenerate=bool(weak), weak_directions=tuple(weak),
+        T_target_source=T,
+        covariance=cov,
+        covariance_at_center=cov_c,
+        information=inverse_spd(cov),
+        hessian=H,
+        center=center,
+        feature_centre=feature_centre,
+        radius_m=radius,
+        eigenvalues=eig,
+        degenerate=bool(weak),
+        weak_directions=tuple(weak),
         weak_axes=tuple(AXIS_NAMES[int(np.argmax(np.abs(v)))] for v in weak),
-        inlier_ratio=ratio, num_inliers=n_in, error_per_inlier=float(raw.error) / max(n_in, 1),
-        rmse_m=rmse, plane_rmse_m=plane_rmse,
-        iterations=int(raw.iterations), converged=converged, jump_m=jump_m, jump_deg=jump_deg,
-        accepted=not reason, reason=reason,
+        inlier_ratio=ratio,
+        num_inliers=n_in,
+        error_per_inlier=float(raw.error) / max(n_in, 1),
+        rmse_m=rmse,
+        plane_rmse_m=plane_rmse,
+        iterations=int(raw.iterations),
+        converged=converged,
+        jump_m=jump_m,
+        jump_deg=jump_deg,
+        accepted=not reason,
+        reason=reason,
     )
 
 
 def _run_small_gicp(source: PreparedCloud, target: PreparedCloud, T0: np.ndarray, cfg: RegistrationConfig):
     common = {
-        "init_T_target_source": T0, "max_correspondence_distance": cfg.max_correspondence_distance_m,
-        "num_threads": cfg.num_threads, "max_iterations": cfg.max_iterations,
-        "rotation_epsilon": cfg.rotation_epsilon_rad, "translation_epsilon": cfg.translation_epsilon_m,
+        "init_T_target_source": T0,
+        "max_correspondence_distance": cfg.max_correspondence_distance_m,
+        "num_threads": cfg.num_threads,
+        "max_iterations": cfg.max_iterations,
+        "rotation_epsilon": cfg.rotation_epsilon_rad,
+        "translation_epsilon": cfg.translation_epsilon_m,
     }
     if cfg.registration_type == "VGICP":
         return small_gicp.align(target.voxelmap(cfg.vgicp_voxel_m), source.cloud, **common)
@@ -187,8 +220,15 @@ def _reject_reason(c: dict, cfg: RegistrationConfig) -> str:
     return ""
 
 
-def _settled_where_constrained(source: PreparedCloud, target: PreparedCloud, T: np.ndarray, center: np.ndarray,
-                               radius: float, weak: list[np.ndarray], cfg: RegistrationConfig) -> bool:
+def _settled_where_constrained(
+    source: PreparedCloud,
+    target: PreparedCloud,
+    T: np.ndarray,
+    center: np.ndarray,
+    radius: float,
+    weak: list[np.ndarray],
+    cfg: RegistrationConfig,
+) -> bool:
     """Whether one more step moves the pose only along weak directions (below the epsilons).
 
     Along a degenerate direction (a straight corridor) GICP keeps sliding and small_gicp reports
@@ -203,20 +243,38 @@ def _settled_where_constrained(source: PreparedCloud, target: PreparedCloud, T: 
     for v in weak:
         u = u - v * (v @ u)
     step = S @ u
-    return bool(np.linalg.norm(step[:3]) < cfg.rotation_epsilon_rad
-                and np.linalg.norm(step[3:]) < cfg.translation_epsilon_m)
+    return bool(
+        np.linalg.norm(step[:3]) < cfg.rotation_epsilon_rad and np.linalg.norm(step[3:]) < cfg.translation_epsilon_m
+    )
 
 
 def _empty_result(T0: np.ndarray, reason: str, cfg: RegistrationConfig) -> RegistrationResult:
     """A rejected result that carries no information (weak sigma on every axis)."""
     cov = np.eye(6) * cfg.weak_sigma_m**2
     return RegistrationResult(
-        T_target_source=T0.copy(), covariance=cov, covariance_at_center=cov.copy(),
-        information=np.linalg.inv(cov), hessian=np.zeros((6, 6)),
-        center=np.zeros(3), feature_centre=np.zeros(3), radius_m=0.0, eigenvalues=np.zeros(6), degenerate=True,
-        weak_directions=tuple(np.eye(6)), weak_axes=AXIS_NAMES, inlier_ratio=0.0, num_inliers=0,
-        error_per_inlier=float("nan"), rmse_m=float("nan"), plane_rmse_m=float("nan"), iterations=0, converged=False,
-        jump_m=0.0, jump_deg=0.0, accepted=False, reason=reason,
+        T_target_source=T0.copy(),
+        covariance=cov,
+        covariance_at_center=cov.copy(),
+        information=np.linalg.inv(cov),
+        hessian=np.zeros((6, 6)),
+        center=np.zeros(3),
+        feature_centre=np.zeros(3),
+        radius_m=0.0,
+        eigenvalues=np.zeros(6),
+        degenerate=True,
+        weak_directions=tuple(np.eye(6)),
+        weak_axes=AXIS_NAMES,
+        inlier_ratio=0.0,
+        num_inliers=0,
+        error_per_inlier=float("nan"),
+        rmse_m=float("nan"),
+        plane_rmse_m=float("nan"),
+        iterations=0,
+        converged=False,
+        jump_m=0.0,
+        jump_deg=0.0,
+        accepted=False,
+        reason=reason,
     )
 
 

@@ -12,13 +12,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoalign.config import AerialConfig
-from geoalign.sim.mesh import SurfaceClass as C
 from geoalign.displacement import DisplacementField
+from geoalign.sim.mesh import SurfaceClass as C
 from geoalign.sim.raycast import RayCaster
 
 # ASPRS LAS classification codes for the airborne point cloud
-LAS_CLASS = {C.GROUND: 2, C.ROAD: 2, C.LANE_PAINT: 2, C.SIDEWALK: 2, C.CURB: 2, C.CANOPY: 5, C.TRUNK: 5,
-             C.ROOF: 6, C.WALL: 6, C.OVERPASS: 17, C.POLE: 1, C.CAR: 1}
+LAS_CLASS = {
+    C.GROUND: 2,
+    C.ROAD: 2,
+    C.LANE_PAINT: 2,
+    C.SIDEWALK: 2,
+    C.CURB: 2,
+    C.CANOPY: 5,
+    C.TRUNK: 5,
+    C.ROOF: 6,
+    C.WALL: 6,
+    C.OVERPASS: 17,
+    C.POLE: 1,
+    C.CAR: 1,
+}
 _CHUNK = 1 << 20
 
 
@@ -33,7 +45,7 @@ class MapGrid:
     height: int
 
     @staticmethod
-    def covering(bounds: tuple[float, float, float, float], resolution: float) -> "MapGrid":
+    def covering(bounds: tuple[float, float, float, float], resolution: float) -> MapGrid:
         xmin, ymin, xmax, ymax = bounds
         x0 = np.floor(xmin / resolution) * resolution
         y1 = np.ceil(ymax / resolution) * resolution
@@ -56,8 +68,9 @@ def _row_chunks(grid: MapGrid, samples_per_pixel: int = 1):
         yield slice(r0, min(grid.height, r0 + rows))
 
 
-def render_dsm(caster: RayCaster, field: DisplacementField, grid: MapGrid, sigma_z: float,
-               rng: np.random.Generator) -> np.ndarray:
+def render_dsm(
+    caster: RayCaster, field: DisplacementField, grid: MapGrid, sigma_z: float, rng: np.random.Generator
+) -> np.ndarray:
     """(H,W) float32 top-surface height at each pixel centre, as seen by airborne LiDAR."""
     out = np.full((grid.height, grid.width), np.nan, dtype=np.float32)
     for rows in _row_chunks(grid):
@@ -74,24 +87,27 @@ def surface_from_above(caster: RayCaster, field: DisplacementField, q_map: np.nd
     return z + field.displacement(p)[:, 2], tri
 
 
-def sample_dsm_points(caster: RayCaster, field: DisplacementField, grid: MapGrid, cfg: AerialConfig,
-                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_dsm_points(
+    caster: RayCaster, field: DisplacementField, grid: MapGrid, cfg: AerialConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Airborne LiDAR points (N,3) in local map coordinates and their LAS classes (N,)."""
     area = grid.width * grid.height * grid.resolution**2
     n = int(rng.poisson(cfg.dsm_point_density_per_m2 * area))
-    xy = np.column_stack([
-        grid.xmin + rng.uniform(0, grid.width * grid.resolution, n),
-        grid.ymax - rng.uniform(0, grid.height * grid.resolution, n),
-    ])
+    xy = np.column_stack(
+        [
+            grid.xmin + rng.uniform(0, grid.width * grid.resolution, n),
+            grid.ymax - rng.uniform(0, grid.height * grid.resolution, n),
+        ]
+    )
     z = np.empty(n)
     cls = np.empty(n, dtype=np.uint8)
     lut = np.zeros(256, dtype=np.uint8)
     for k, v in LAS_CLASS.items():
         lut[int(k)] = v
     for i in range(0, n, _CHUNK):
-        zi, tri = surface_from_above(caster, field, xy[i:i + _CHUNK])
-        z[i:i + _CHUNK] = zi
-        cls[i:i + _CHUNK] = np.where(tri >= 0, lut[caster.mesh.tri_class[np.maximum(tri, 0)]], 0)
+        zi, tri = surface_from_above(caster, field, xy[i : i + _CHUNK])
+        z[i : i + _CHUNK] = zi
+        cls[i : i + _CHUNK] = np.where(tri >= 0, lut[caster.mesh.tri_class[np.maximum(tri, 0)]], 0)
     keep = np.isfinite(z)
     z = z + rng.normal(0.0, cfg.dsm_sigma_z_m, n)
     return np.column_stack([xy, z])[keep], cls[keep]
@@ -103,8 +119,14 @@ def sun_direction(cfg: AerialConfig) -> np.ndarray:
     return np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
 
 
-def render_rgb(caster: RayCaster, field: DisplacementField, grid: MapGrid, cfg: AerialConfig,
-               rng: np.random.Generator, supersample: int = 2) -> np.ndarray:
+def render_rgb(
+    caster: RayCaster,
+    field: DisplacementField,
+    grid: MapGrid,
+    cfg: AerialConfig,
+    rng: np.random.Generator,
+    supersample: int = 2,
+) -> np.ndarray:
     """(3,H,W) uint8 orthophoto: albedo x (ambient + sun shading), cast shadows, sensor noise."""
     sun = sun_direction(cfg)
     normals = caster.mesh.normals()
@@ -122,8 +144,9 @@ def render_rgb(caster: RayCaster, field: DisplacementField, grid: MapGrid, cfg: 
     return out
 
 
-def _shade(caster: RayCaster, field: DisplacementField, q: np.ndarray, normals: np.ndarray,
-           sun: np.ndarray, cfg: AerialConfig) -> np.ndarray:
+def _shade(
+    caster: RayCaster, field: DisplacementField, q: np.ndarray, normals: np.ndarray, sun: np.ndarray, cfg: AerialConfig
+) -> np.ndarray:
     p = field.invert(q)
     z, tri = caster.surface_height_from_above(p)
     hit = tri >= 0

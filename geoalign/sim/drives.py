@@ -51,7 +51,9 @@ def plan_routes(roads: RoadNetwork, cfg: DriveConfig, rng: np.random.Generator) 
     return routes
 
 
-def route_path(roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfig) -> tuple[np.ndarray, np.ndarray, list[int]]:
+def route_path(
+    roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfig
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The lane-centre path (K,2) at 0.25 m spacing, its speed limit (K,), and junction indices."""
     pieces, limits, junctions = [], [], []
     for i, (e, start) in enumerate(route):
@@ -60,7 +62,9 @@ def route_path(roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfi
         offset = cfg.arterial_lane_offset_m if edge.kind == "arterial" else cfg.lane_offset_m
         line = line + _right_normals(line) * offset
         s = arc_length(line)
-        keep = (s >= (_JUNCTION_TRIM_M if i > 0 else 0)) & (s <= s[-1] - (_JUNCTION_TRIM_M if i < len(route) - 1 else 0))
+        keep = (s >= (_JUNCTION_TRIM_M if i > 0 else 0)) & (
+            s <= s[-1] - (_JUNCTION_TRIM_M if i < len(route) - 1 else 0)
+        )
         line = line[keep]
         if pieces:
             turn = _hermite(pieces[-1][-1], _end_dir(pieces[-1], -1), line[0], _end_dir(line, 0))
@@ -115,8 +119,9 @@ def speed_profile(path: np.ndarray, limit: np.ndarray, stops: list[int], cfg: Dr
     return v
 
 
-def simulate_drive(name: str, roads: RoadNetwork, route: list[tuple[int, int]], t0: float, cfg: DriveConfig,
-                   rng: np.random.Generator) -> Drive:
+def simulate_drive(
+    name: str, roads: RoadNetwork, route: list[tuple[int, int]], t0: float, cfg: DriveConfig, rng: np.random.Generator
+) -> Drive:
     """True vehicle poses at ``cfg.pose_rate_hz``: on the road surface, small roll and pitch."""
     path, limit, junctions = route_path(roads, route, cfg)
     stops = [j for j in junctions if rng.random() < cfg.stop_probability]

@@ -32,9 +32,7 @@ class GnssMeasurements:
         return len(self.t)
 
 
-def gauss_markov(
-    n: int, dt: float, sigma: float, tau: float, rng: np.random.Generator
-) -> np.ndarray:
+def gauss_markov(n: int, dt: float, sigma: float, tau: float, rng: np.random.Generator) -> np.ndarray:
     """A stationary first-order Gauss-Markov series of ``n`` samples spaced ``dt``.
 
     Exact discretisation x[k] = phi x[k-1] + sqrt(1 - phi^2) sigma w[k], phi = exp(-dt/tau), with
@@ -52,9 +50,7 @@ def gauss_markov(
     return lfilter([1.0], [1.0, -phi], drive)
 
 
-def sky_mask_directions(
-    elevation_deg: tuple[float, ...] = (15.0, 30.0, 45.0), n_azimuth: int = 12
-) -> np.ndarray:
+def sky_mask_directions(elevation_deg: tuple[float, ...] = (15.0, 30.0, 45.0), n_azimuth: int = 12) -> np.ndarray:
     """Unit vectors (K,3), K = len(elevation_deg) * n_azimuth, world frame (x east, y north, z up).
 
     Elevation-major order; azimuth starts at +x and goes counter-clockwise. The fraction of these
@@ -71,8 +67,7 @@ def _check_inputs(t: np.ndarray, T: np.ndarray, sky: np.ndarray, cover: np.ndarr
     n = len(t)
     if n < 2 or T.shape != (n, 4, 4) or sky.shape != (n,) or cover.shape != (n,):
         raise GeoalignError(
-            f"simulate_gnss: inconsistent shapes t{t.shape} T{T.shape} "
-            f"sky_blocked{sky.shape} under_cover{cover.shape}"
+            f"simulate_gnss: inconsistent shapes t{t.shape} T{T.shape} sky_blocked{sky.shape} under_cover{cover.shape}"
         )
     if np.any(np.diff(t) <= 0):
         raise GeoalignError("simulate_gnss: truth times must be strictly increasing")
@@ -91,9 +86,7 @@ def _nearest_index(t_ref: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(t - t_ref[hi - 1] <= t_ref[hi] - t, hi - 1, hi)
 
 
-def _burst_mask(
-    t: np.ndarray, dt: float, blocked: np.ndarray, cfg: GnssConfig, rng: np.random.Generator
-) -> np.ndarray:
+def _burst_mask(t: np.ndarray, dt: float, blocked: np.ndarray, cfg: GnssConfig, rng: np.random.Generator) -> np.ndarray:
     """Samples inside a multipath burst: Poisson starts where blocked, uniform durations."""
     p_start = 1.0 - np.exp(-cfg.multipath_burst_rate_hz * dt)
     starts = np.flatnonzero((rng.random(len(t)) < p_start) & blocked)

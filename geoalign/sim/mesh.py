@@ -51,7 +51,7 @@ class SceneMesh:
         n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
-    def subset(self, keep: np.ndarray) -> "SceneMesh":
+    def subset(self, keep: np.ndarray) -> SceneMesh:
         """The mesh restricted to triangles where ``keep`` is true (vertices are shared)."""
         return SceneMesh(
             self.vertices,
@@ -74,7 +74,7 @@ class SceneMesh:
                 zf.writestr(info, buf.getvalue())
 
     @staticmethod
-    def load_npz(path) -> "SceneMesh":
+    def load_npz(path) -> SceneMesh:
         with np.load(path) as z:
             return SceneMesh(**{k: z[k] for k in z.files})
 

@@ -37,21 +37,25 @@ def make_misregistration(
 
     def field(sigma: float) -> np.ndarray:
         big = smooth_random_field((h + 2 * pad, w + 2 * pad), s, cfg.correlation_length_m, rng)
-        return sigma * big[pad:pad + h, pad:pad + w]
+        return sigma * big[pad : pad + h, pad : pad + w]
 
     gx, gy = np.meshgrid(x0 + s * np.arange(w), y0 + s * np.arange(h))
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
     th = np.deg2rad(cfg.rotation_deg)
     rot_dx = (np.cos(th) - 1) * (gx - cx) - np.sin(th) * (gy - cy)
     rot_dy = np.sin(th) * (gx - cx) + (np.cos(th) - 1) * (gy - cy)
-    dsm = np.stack([
-        cfg.offset_m[0] + rot_dx + field(cfg.field_sigma_m),
-        cfg.offset_m[1] + rot_dy + field(cfg.field_sigma_m),
-        cfg.vertical_offset_m + field(cfg.vertical_sigma_m),
-    ])
-    extra = np.stack([
-        cfg.rgb_extra_offset_m[0] + field(cfg.rgb_extra_sigma_m),
-        cfg.rgb_extra_offset_m[1] + field(cfg.rgb_extra_sigma_m),
-        np.zeros((h, w)),
-    ])
+    dsm = np.stack(
+        [
+            cfg.offset_m[0] + rot_dx + field(cfg.field_sigma_m),
+            cfg.offset_m[1] + rot_dy + field(cfg.field_sigma_m),
+            cfg.vertical_offset_m + field(cfg.vertical_sigma_m),
+        ]
+    )
+    extra = np.stack(
+        [
+            cfg.rgb_extra_offset_m[0] + field(cfg.rgb_extra_sigma_m),
+            cfg.rgb_extra_offset_m[1] + field(cfg.rgb_extra_sigma_m),
+            np.zeros((h, w)),
+        ]
+    )
     return DisplacementField(x0, y0, s, dsm), DisplacementField(x0, y0, s, dsm + extra)

@@ -67,9 +67,7 @@ def simulate_odometry(
     steps = np.einsum("kij,kj->ki", L[:-1, :3, :3], d_meas)
     L[:, :3, 3] = np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
     T_odom = invert(L[0]) @ L
-    return OdometryMeasurements(
-        t=t, T_odom_vehicle=T_odom, scale=float(scale), yaw_rate_bias_rps=float(bias)
-    )
+    return OdometryMeasurements(t=t, T_odom_vehicle=T_odom, scale=float(scale), yaw_rate_bias_rps=float(bias))
 
 
 def odometry_increment_sigmas(
@@ -89,9 +87,7 @@ def odometry_increment_sigmas(
     dt = np.abs(np.asarray(dt_s, dtype=np.float64))
     dist, dt = np.broadcast_arrays(dist, dt)
     tilt = np.sqrt(2.0) * np.radians(cfg.roll_pitch_noise_deg) * np.ones_like(dist)
-    yaw = np.hypot(
-        np.radians(cfg.yaw_noise_deg_per_sqrt_s) * np.sqrt(dt), np.radians(cfg.yaw_rate_bias_sigma_dps) * dt
-    )
+    yaw = np.hypot(np.radians(cfg.yaw_noise_deg_per_sqrt_s) * np.sqrt(dt), np.radians(cfg.yaw_rate_bias_sigma_dps) * dt)
     tx = np.hypot(cfg.translation_noise_m_per_sqrt_m * np.sqrt(dist), cfg.scale_error_sigma * dist)
     ty = cfg.translation_noise_m_per_sqrt_m * np.sqrt(dist)
     tz = cfg.z_noise_m_per_sqrt_m * np.sqrt(dist)

@@ -66,8 +66,19 @@ class _CityBuilder:
         self.objects: list[dict] = []
 
     def new_object(self, kind, x, y, yaw, length, width, height, in_drive=True, in_aerial=True) -> int:
-        self.objects.append(dict(kind=kind, x=x, y=y, yaw=yaw, length=length, width=width, height=height,
-                                 in_drive=in_drive, in_aerial=in_aerial))
+        self.objects.append(
+            dict(
+                kind=kind,
+                x=x,
+                y=y,
+                yaw=yaw,
+                length=length,
+                width=width,
+                height=height,
+                in_drive=in_drive,
+                in_aerial=in_aerial,
+            )
+        )
         return len(self.objects) - 1
 
     def finish(self, rotation: float) -> Scene:
@@ -79,9 +90,20 @@ class _CityBuilder:
         objs = []
         for i, o in enumerate(self.objects):
             xy = R @ np.array([o["x"], o["y"]])
-            objs.append(SceneObject(i, o["kind"], float(xy[0]), float(xy[1]), float(o["yaw"] + rotation),
-                                    float(o["length"]), float(o["width"]), float(o["height"]),
-                                    bool(o["in_drive"]), bool(o["in_aerial"])))
+            objs.append(
+                SceneObject(
+                    i,
+                    o["kind"],
+                    float(xy[0]),
+                    float(xy[1]),
+                    float(o["yaw"] + rotation),
+                    float(o["length"]),
+                    float(o["width"]),
+                    float(o["height"]),
+                    bool(o["in_drive"]),
+                    bool(o["in_aerial"]),
+                )
+            )
         return Scene(mesh, tuple(objs))
 
 
@@ -128,7 +150,9 @@ def _street_segment(b: _CityBuilder, p: np.ndarray, q: np.ndarray, half: float, 
     mid = p + d * (s0 + s1) / 2
     for side in (-1, 1):
         centre = mid + n * side * (half + cfg.sidewalk_width_m / 2)
-        b.mesh.box(centre, (s1 - s0, cfg.sidewalk_width_m), yaw, -0.05, cfg.curb_height_m, C.CURB, C.SIDEWALK, -1, *CONCRETE)
+        b.mesh.box(
+            centre, (s1 - s0, cfg.sidewalk_width_m), yaw, -0.05, cfg.curb_height_m, C.CURB, C.SIDEWALK, -1, *CONCRETE
+        )
     for s in np.arange(s0 + 2.0, s1 - 3.0, 9.0):  # dashed centre line: 3 m dash, 6 m gap
         _paint(b, p + d * s, p + d * (s + 3.0), 0.15)
     for s_cross in (s0 - 4.0, s1 + 1.0):  # zebra crossings at both ends
@@ -163,8 +187,14 @@ def _tree(b: _CityBuilder, xy, trunk_h: float, crown_r: float, base_z: float = 0
     oid = b.new_object("tree", xy[0], xy[1], 0.0, 2 * crown_r, 2 * crown_r, top)
     b.mesh.cylinder(xy, rng.uniform(0.15, 0.3), base_z, base_z + trunk_h + 0.8 * crown_r, C.TRUNK, oid, *BARK)
     green = np.clip(np.array(LEAVES[0]) * rng.uniform(0.8, 1.2, 3), 0, 255)
-    b.mesh.ellipsoid((xy[0], xy[1], base_z + trunk_h + 0.8 * crown_r), (crown_r, crown_r, 0.8 * crown_r),
-                     C.CANOPY, oid, green, LEAVES[1])
+    b.mesh.ellipsoid(
+        (xy[0], xy[1], base_z + trunk_h + 0.8 * crown_r),
+        (crown_r, crown_r, 0.8 * crown_r),
+        C.CANOPY,
+        oid,
+        green,
+        LEAVES[1],
+    )
 
 
 def _parked_cars(b, p, d, n, s0, s1, half, yaw) -> None:
@@ -198,9 +228,19 @@ def _blocks(b: _CityBuilder) -> None:
             lo = grid_node_city_xy(cfg, i, j) + inner
             hi = grid_node_city_xy(cfg, i + 1, j + 1) - inner
             shade = np.clip(np.array(GRASS[0]) * b.rng.uniform(0.8, 1.25), 0, 255)
-            b.mesh.quad([[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]],
-                        C.GROUND, -1, shade, GRASS[1])
-            _lots(b, lo, hi, centrality=1.0 - np.hypot(*(lo + hi) / 2) / (cfg.block_size_m * max(cfg.blocks_x, cfg.blocks_y)))
+            b.mesh.quad(
+                [[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]],
+                C.GROUND,
+                -1,
+                shade,
+                GRASS[1],
+            )
+            _lots(
+                b,
+                lo,
+                hi,
+                centrality=1.0 - np.hypot(*(lo + hi) / 2) / (cfg.block_size_m * max(cfg.blocks_x, cfg.blocks_y)),
+            )
 
 
 def _lots(b: _CityBuilder, lo: np.ndarray, hi: np.ndarray, centrality: float) -> None:
@@ -230,15 +270,21 @@ def _building(b: _CityBuilder, l0: np.ndarray, l1: np.ndarray, centrality: float
         return
     change = rng.random() < cfg.changed_building_fraction
     mode = rng.choice(["demolished", "new", "taller"]) if change else "same"
-    roof = tuple(int(v) for v in rng.choice([[150, 150, 150], [170, 95, 75], [120, 105, 95], [200, 200, 195], [95, 95, 100]]))
+    roof = tuple(
+        int(v) for v in rng.choice([[150, 150, 150], [170, 95, 75], [120, 105, 95], [200, 200, 195], [95, 95, 100]])
+    )
     parts = [(a, c)]
     if rng.random() < 0.35:  # L-shape: cut one quadrant back by a second, lower wing
         mid = (a + c) / 2
         parts = [(a, np.array([mid[0], c[1]])), (np.array([mid[0], a[1]]), np.array([c[0], mid[1]]))]
     for k, (p0, p1) in enumerate(parts):
         h = height if k == 0 else max(hmin, height * rng.uniform(0.4, 0.9))
-        versions = {"same": [(h, True, True)], "demolished": [(h, True, False)], "new": [(h, False, True)],
-                    "taller": [(h, True, False), (h + rng.uniform(4.0, 10.0), False, True)]}[mode]
+        versions = {
+            "same": [(h, True, True)],
+            "demolished": [(h, True, False)],
+            "new": [(h, False, True)],
+            "taller": [(h, True, False), (h + rng.uniform(4.0, 10.0), False, True)],
+        }[mode]
         for hv, in_drive, in_aerial in versions:
             centre, size = (p0 + p1) / 2, p1 - p0
             oid = b.new_object("building", centre[0], centre[1], 0.0, size[0], size[1], hv, in_drive, in_aerial)
@@ -261,7 +307,12 @@ def _arterial(b: _CityBuilder) -> None:
     for sk in np.arange(60.0, s[-1] - 60.0, 90.0):  # sparse trees well away from the road
         k = int(np.searchsorted(s, sk))
         side = rng.choice([-1, 1])
-        _tree(b, line[k] + normal[k] * side * rng.uniform(w / 2 + 12, w / 2 + 25), rng.uniform(2.5, 4), rng.uniform(3, 4.5))
+        _tree(
+            b,
+            line[k] + normal[k] * side * rng.uniform(w / 2 + 12, w / 2 + 25),
+            rng.uniform(2.5, 4),
+            rng.uniform(3, 4.5),
+        )
     if cfg.overpass:
         k = int(np.searchsorted(s, 0.3 * s[-1]))
         _overpass(b, line[k], tangent[k], normal[k], w)
@@ -276,14 +327,34 @@ def _overpass(b: _CityBuilder, centre, tangent, normal, road_width: float) -> No
     corners = _rect(centre, span, deck_w, yaw)
     b.mesh.add(np.column_stack([corners, np.full(4, z0)]), [[0, 2, 1], [0, 3, 2]], C.OVERPASS, oid, (90, 90, 92), 0.3)
     for side in (-1, 1):  # abutment walls either side, and piers beside the carriageway
-        b.mesh.box(centre + normal * side * (span / 2 + 4.0), (8.0, deck_w), yaw, 0.0, z1, C.OVERPASS, C.OVERPASS,
-                   oid, (150, 148, 140), 0.35)
+        b.mesh.box(
+            centre + normal * side * (span / 2 + 4.0),
+            (8.0, deck_w),
+            yaw,
+            0.0,
+            z1,
+            C.OVERPASS,
+            C.OVERPASS,
+            oid,
+            (150, 148, 140),
+            0.35,
+        )
         for t in (-deck_w / 3, 0.0, deck_w / 3):
-            b.mesh.cylinder(centre + normal * side * (road_width / 2 + 2.5) + tangent * t, 0.6, 0.0, z0,
-                            C.OVERPASS, oid, (150, 148, 140), 0.35)
+            b.mesh.cylinder(
+                centre + normal * side * (road_width / 2 + 2.5) + tangent * t,
+                0.6,
+                0.0,
+                z0,
+                C.OVERPASS,
+                oid,
+                (150, 148, 140),
+                0.35,
+            )
 
 
 def _rect(centre, length, width, yaw) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[-length / 2, -width / 2], [length / 2, -width / 2], [length / 2, width / 2], [-length / 2, width / 2]])
+    local = np.array(
+        [[-length / 2, -width / 2], [length / 2, -width / 2], [length / 2, width / 2], [-length / 2, width / 2]]
+    )
     return local @ np.array([[c, s], [-s, c]]) + centre

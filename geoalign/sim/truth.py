@@ -7,12 +7,12 @@ from functools import cached_property
 
 import numpy as np
 
+from geoalign.displacement import DisplacementField, field_from_raster
 from geoalign.geometry import interpolate_poses
 from geoalign.io.raster import read_raster
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table
 from geoalign.sim.mesh import SceneMesh
-from geoalign.displacement import DisplacementField, field_from_raster
 from geoalign.sim.scene import KINDS
 
 
@@ -21,7 +21,7 @@ class SimTruth:
     store: DatasetStore
 
     @staticmethod
-    def of(store: DatasetStore) -> "SimTruth":
+    def of(store: DatasetStore) -> SimTruth:
         if not store.has_truth:
             from geoalign.errors import GeoalignError
 

@@ -15,6 +15,7 @@ from affine import Affine
 
 import geoalign
 from geoalign.config import SimConfig, to_dict
+from geoalign.displacement import DisplacementField
 from geoalign.io.atomic import atomic_dir, check_writable
 from geoalign.io.raster import Raster
 from geoalign.io.store import SCHEMA_VERSION, DatasetMeta, RunInfo, Split, StoreWriter
@@ -24,7 +25,6 @@ from geoalign.sim.drives import Drive, plan_routes, simulate_drive
 from geoalign.sim.gnss import simulate_gnss, sky_mask_directions
 from geoalign.sim.lidar import PANDAR40P_ELEVATIONS_DEG, LidarSimulator, lidar_mount
 from geoalign.sim.mesh import SurfaceClass
-from geoalign.displacement import DisplacementField
 from geoalign.sim.misregistration import make_misregistration
 from geoalign.sim.odometry import simulate_odometry
 from geoalign.sim.raycast import RayCaster
@@ -60,17 +60,30 @@ def simulate(cfg: SimConfig, out: Path, progress: Progress | None = None, overwr
         scene = build_scene(cfg.world, roads, rng[0])
         drive_mesh, aerial_mesh = scene.epoch_mesh("drive"), scene.epoch_mesh("aerial")
         bounds = roads.bounds(margin=cfg.aerial.margin_m)
-        field_dsm, field_rgb = make_misregistration(roads.bounds(margin=cfg.aerial.margin_m + 100.0), cfg.misregistration, rng[1])
-        dsm_shape, n_points = _write_aerial(writer, cfg, RayCaster(aerial_mesh), field_dsm, field_rgb, bounds, rng[2], progress)
-        drives = [simulate_drive(f"run_{i:02d}", roads, route, _RUN_START_EPOCH + 3600.0 * i, cfg.drives, rng[3])
-                  for i, route in enumerate(plan_routes(roads, cfg.drives, rng[3]))]
+        field_dsm, field_rgb = make_misregistration(
+            roads.bounds(margin=cfg.aerial.margin_m + 100.0), cfg.misregistration, rng[1]
+        )
+        dsm_shape, n_points = _write_aerial(
+            writer, cfg, RayCaster(aerial_mesh), field_dsm, field_rgb, bounds, rng[2], progress
+        )
+        drives = [
+            simulate_drive(f"run_{i:02d}", roads, route, _RUN_START_EPOCH + 3600.0 * i, cfg.drives, rng[3])
+            for i, route in enumerate(plan_routes(roads, cfg.drives, rng[3]))
+        ]
         caster = RayCaster(drive_mesh)
         runs = [_write_run(writer, cfg, caster, d, rng[4], progress) for d in drives]
         region = choose_eval_region(np.vstack([d.T_world_vehicle[:, :2, 3] for d in drives]), cfg.eval_fraction)
         writer.write_meta(_meta(cfg, runs, region))
         _write_truth(writer, cfg, scene, drives, field_dsm, field_rgb)
-    return SimSummary(out, len(runs), sum(r.spins for r in runs), sum(r.length_m for r in runs) / 1000.0,
-                      scene.mesh.n_triangles, dsm_shape, n_points)
+    return SimSummary(
+        out,
+        len(runs),
+        sum(r.spins for r in runs),
+        sum(r.length_m for r in runs) / 1000.0,
+        scene.mesh.n_triangles,
+        dsm_shape,
+        n_points,
+    )
 
 
 def _raster(data: np.ndarray, grid: MapGrid, cfg: SimConfig, nodata, names) -> Raster:
@@ -120,8 +133,14 @@ def _write_run(writer, cfg: SimConfig, caster: RayCaster, drive: Drive, rng, pro
     blocked, under = _sky_visibility(caster, drive)
     gnss = simulate_gnss(drive.t, drive.T_world_vehicle, blocked, under, cfg.gnss, rng)
     e0, n0 = cfg.origin_en
-    writer.write_gnss(drive.name, gnss.t, gnss.xyz_world[:, 0] + e0, gnss.xyz_world[:, 1] + n0,
-                      gnss.xyz_world[:, 2] + cfg.origin_height_m, gnss.sigma)
+    writer.write_gnss(
+        drive.name,
+        gnss.t,
+        gnss.xyz_world[:, 0] + e0,
+        gnss.xyz_world[:, 1] + n0,
+        gnss.xyz_world[:, 2] + cfg.origin_height_m,
+        gnss.sigma,
+    )
     odo = simulate_odometry(drive.t, drive.T_world_vehicle, cfg.odometry, rng)
     writer.write_odometry(drive.name, odo.t, odo.T_odom_vehicle)
     T_vehicle_lidar = lidar_mount(cfg.lidar)
@@ -137,26 +156,43 @@ def _write_run(writer, cfg: SimConfig, caster: RayCaster, drive: Drive, rng, pro
 
 def _meta(cfg: SimConfig, runs: list[RunInfo], region: np.ndarray) -> DatasetMeta:
     lc = cfg.lidar
-    lidar = {"model": "Pandar40P-like (simulated)", "channels": len(PANDAR40P_ELEVATIONS_DEG),
-             "elevations_deg": [float(e) for e in PANDAR40P_ELEVATIONS_DEG], "rate_hz": lc.rate_hz,
-             "azimuth_resolution_deg": lc.azimuth_resolution_deg, "max_range_m": lc.max_range_m,
-             "range_noise_m": lc.range_noise_m}
+    lidar = {
+        "model": "Pandar40P-like (simulated)",
+        "channels": len(PANDAR40P_ELEVATIONS_DEG),
+        "elevations_deg": [float(e) for e in PANDAR40P_ELEVATIONS_DEG],
+        "rate_hz": lc.rate_hz,
+        "azimuth_resolution_deg": lc.azimuth_resolution_deg,
+        "max_range_m": lc.max_range_m,
+        "range_noise_m": lc.range_noise_m,
+    }
     return DatasetMeta(
-        schema_version=SCHEMA_VERSION, name=cfg.name, crs=cfg.crs,
+        schema_version=SCHEMA_VERSION,
+        name=cfg.name,
+        crs=cfg.crs,
         origin=(cfg.origin_en[0], cfg.origin_en[1], cfg.origin_height_m),
-        T_vehicle_lidar=lidar_mount(lc), lidar=lidar, runs=tuple(runs),
+        T_vehicle_lidar=lidar_mount(lc),
+        lidar=lidar,
+        runs=tuple(runs),
         split=Split(eval_region=tuple(map(tuple, region.tolist())), buffer_m=30.0),
-        provenance={"generator": "geoalign.sim", "version": geoalign.__version__, "preset": cfg.name,
-                    "seed": cfg.seed, "config": to_dict(cfg)},
+        provenance={
+            "generator": "geoalign.sim",
+            "version": geoalign.__version__,
+            "preset": cfg.name,
+            "seed": cfg.seed,
+            "config": to_dict(cfg),
+        },
     )
 
 
-def _write_truth(writer, cfg: SimConfig, scene, drives: list[Drive], field_dsm: DisplacementField,
-                 field_rgb: DisplacementField) -> None:
+def _write_truth(
+    writer, cfg: SimConfig, scene, drives: list[Drive], field_dsm: DisplacementField, field_rgb: DisplacementField
+) -> None:
     for d in drives:
         writer.write_truth_poses(d.name, d.t, d.T_world_vehicle)
     for name, f in (("misregistration_dsm", field_dsm), ("misregistration_rgb", field_rgb)):
-        grid = MapGrid(f.x0 - f.spacing / 2, f.y0 + (f.d.shape[1] - 0.5) * f.spacing, f.spacing, f.d.shape[2], f.d.shape[1])
+        grid = MapGrid(
+            f.x0 - f.spacing / 2, f.y0 + (f.d.shape[1] - 0.5) * f.spacing, f.spacing, f.d.shape[2], f.d.shape[1]
+        )
         writer.write_truth_raster(name, _raster(f.d[:, ::-1].astype(np.float32), grid, cfg, None, ["dx", "dy", "dz"]))
     scene.epoch_mesh("drive").save_npz(writer.truth_file("scene_drive.npz"))
     scene.epoch_mesh("aerial").save_npz(writer.truth_file("scene_aerial.npz"))

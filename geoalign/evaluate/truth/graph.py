@@ -32,8 +32,14 @@ def graph_truth_report(store: DatasetStore, t: list[np.ndarray], T: list[np.ndar
     c_m, c_deg = consistency(T, T_world, pairs)
     err_w = np.concatenate([absolute_errors(Te, Tw)[0] for Te, Tw in zip(T, T_world)])
     err_m, yaw_m = (np.concatenate(x) for x in zip(*[absolute_errors(Te, Tm) for Te, Tm in zip(T, T_map)]))
-    return {"consistency_rms_m": c_m, "consistency_rms_deg": c_deg, "consistency_pairs": len(pairs),
-            "abs_error_rms_m": rms(err_w), "abs_error_map_rms_m": rms(err_m), "abs_yaw_error_map_rms_deg": rms(yaw_m)}
+    return {
+        "consistency_rms_m": c_m,
+        "consistency_rms_deg": c_deg,
+        "consistency_pairs": len(pairs),
+        "abs_error_rms_m": rms(err_w),
+        "abs_error_map_rms_m": rms(err_m),
+        "abs_yaw_error_map_rms_deg": rms(yaw_m),
+    }
 
 
 def write_truth_trajectories(store: DatasetStore, folder: Path, t: list[np.ndarray]) -> None:
@@ -63,11 +69,25 @@ def draw_graph_truth(store: DatasetStore, result: GraphResult, out: Path) -> Non
         T_w = truth.world_poses_at(run.run, run.t)
         T_m = truth.map_poses_at(run.run, run.t)
         ts = run.t - run.t[0]
-        ax.plot(ts, np.linalg.norm(T[:, :2, 3] - T_w[:, :2, 3], axis=1), color=f"C{r}", lw=1, label=f"{run.run} vs world truth")
-        ax.plot(ts, np.linalg.norm(T[:, :2, 3] - T_m[:, :2, 3], axis=1), color=f"C{r}", lw=1, ls="--",
-                label=f"{run.run} vs map-frame truth")
+        ax.plot(
+            ts,
+            np.linalg.norm(T[:, :2, 3] - T_w[:, :2, 3], axis=1),
+            color=f"C{r}",
+            lw=1,
+            label=f"{run.run} vs world truth",
+        )
+        ax.plot(
+            ts,
+            np.linalg.norm(T[:, :2, 3] - T_m[:, :2, 3], axis=1),
+            color=f"C{r}",
+            lw=1,
+            ls="--",
+            label=f"{run.run} vs map-frame truth",
+        )
         g = np.isfinite(run.gnss_xyz[:, 0])
-        ax.plot(ts[g], np.linalg.norm(run.gnss_xyz[g, :2] - T_w[g, :2, 3], axis=1), ".", color=f"C{r}", ms=1.5, alpha=0.4)
+        ax.plot(
+            ts[g], np.linalg.norm(run.gnss_xyz[g, :2] - T_w[g, :2, 3], axis=1), ".", color=f"C{r}", ms=1.5, alpha=0.4
+        )
     ax.set_title("self-consistent graph: horizontal error against truth (dots: GNSS fixes vs world truth)")
     ax.set_xlabel("time since run start (s)")
     ax.set_ylabel("m")

@@ -35,7 +35,9 @@ def truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, float, 
     return LabelSource(f"truth-{truth_modality(modality)}", runs, dsm, rgb, "map", tuple(store.origin))
 
 
-def world_truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, float, float] = TRUTH_SIGMA) -> LabelSource:
+def world_truth_labels(
+    store: DatasetStore, modality: str, sigma: tuple[float, float, float] = TRUTH_SIGMA
+) -> LabelSource:
     """True world poses against the unaligned aerial data: perfect vehicle poses, *no alignment*.
 
     For experiments: they differ from the map-frame truth by exactly the misregistration.
@@ -52,12 +54,16 @@ def world_truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, f
 def truth_se2(store: DatasetStore, labels: LabelSource, modality: str, runs: np.ndarray, t: np.ndarray) -> np.ndarray:
     """SE(2) truth at the sample times, in the frame ``labels`` are judged in: map (or world)."""
     if labels.truth_frame not in ("map", "world"):
-        raise GeoalignError(f"labels {labels.name!r} live in the {labels.truth_frame} frame, which has no truth to "
-                            "score against: evaluate with --labels truth (the aerial map as delivered)")
+        raise GeoalignError(
+            f"labels {labels.name!r} live in the {labels.truth_frame} frame, which has no truth to "
+            "score against: evaluate with --labels truth (the aerial map as delivered)"
+        )
     truth = SimTruth.of(store)
     out = np.zeros((len(t), 3))
     for run in np.unique(runs):
         m = runs == run
-        tt, T = truth.world_poses(run) if labels.truth_frame == "world" else truth.map_poses(run, truth_modality(modality))
+        tt, T = (
+            truth.world_poses(run) if labels.truth_frame == "world" else truth.map_poses(run, truth_modality(modality))
+        )
         out[m] = se2.from_se3(interpolate_poses(t[m], tt, T))
     return out

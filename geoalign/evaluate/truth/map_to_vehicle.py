@@ -16,8 +16,15 @@ from typing import Any
 
 import numpy as np
 
-from geoalign.align.map_to_vehicle import (MapToVehicleConfig, TileGrid, TileResult, blended_displacement, border_steps,
-                                           solve_tile_graph, warp_field)
+from geoalign.align.map_to_vehicle import (
+    MapToVehicleConfig,
+    TileGrid,
+    TileResult,
+    blended_displacement,
+    border_steps,
+    solve_tile_graph,
+    warp_field,
+)
 from geoalign.align.map_to_vehicle_figure import ARROW_SCALE, frame
 from geoalign.align.map_to_vehicle_stage import MapToVehicleResult
 from geoalign.displacement import DisplacementField
@@ -40,8 +47,10 @@ def truth_pose_pairs(store: DatasetStore, poses: TrajectorySet) -> TruthPairs:
     """What every truth figure of this stage compares, computed once."""
     truth = SimTruth.of(store)
     world = {tr.run: truth.world_poses_at(tr.run, tr.t) for tr in poses}
-    return {modality: [(tr.T, E.transform_poses(world[tr.run])) for tr in poses]
-            for modality, E in (("dsm", truth.field_dsm), ("rgb", truth.field_rgb))}
+    return {
+        modality: [(tr.T, E.transform_poses(world[tr.run])) for tr in poses]
+        for modality, E in (("dsm", truth.field_dsm), ("rgb", truth.field_rgb))
+    }
 
 
 def judge_map_to_vehicle(store: DatasetStore) -> Judge:
@@ -51,7 +60,9 @@ def judge_map_to_vehicle(store: DatasetStore) -> Judge:
         write_table(folder / "tile_residuals.parquet", {"tile": np.arange(len(residual)), "residual_rms_m": residual})
         draw_truth_field(result, truth, folder / "truth_field.png")
         report: dict[str, Any] = truth_errors(result.field, truth)
-        report["smoothness_sweep"] = smoothness_sweep(result.grid, result.tiles, result.dsm, store.origin, truth, result.cfg)
+        report["smoothness_sweep"] = smoothness_sweep(
+            result.grid, result.tiles, result.dsm, store.origin, truth, result.cfg
+        )
         v2m = store.root / STAGES["vehicle-to-map"].relative / "report.json"
         if v2m.is_file():  # the other alignment on the same nodes, for the side-by-side
             report["vehicle_to_map_rms_m"] = json.loads(v2m.read_text()).get("map_consistent_rms_m")
@@ -79,14 +90,30 @@ def truth_panels(grid: TileGrid, K: np.ndarray, centers: np.ndarray, pairs, ax_t
     mean = np.column_stack([np.bincount(i[keep], weights=need[keep, a], minlength=len(grid)) for a in (0, 1)])
     has = n > 0
     mean[has] /= n[has, None]
-    q = ax_true.quiver(centers[has, 0], centers[has, 1], mean[has, 0], mean[has, 1], np.linalg.norm(mean[has], axis=1),
-                       angles="xy", scale_units="xy", scale=ARROW_SCALE, cmap="viridis", width=0.003)
+    q = ax_true.quiver(
+        centers[has, 0],
+        centers[has, 1],
+        mean[has, 0],
+        mean[has, 1],
+        np.linalg.norm(mean[has], axis=1),
+        angles="xy",
+        scale_units="xy",
+        scale=ARROW_SCALE,
+        cmap="viridis",
+        width=0.003,
+    )
     fig.colorbar(q, ax=ax_true, label="m")
     frame(ax_true, grid, "true correction where the vehicle drove (tile mean over graph nodes)")
     rms = per_tile_residual(grid, K, pairs)
     extent = [grid.x0, grid.x0 + grid.cols * grid.size, grid.y0, grid.y0 + grid.rows * grid.size]
-    im = ax_res.imshow(rms.reshape(grid.rows, grid.cols), origin="lower", extent=extent, cmap="magma_r", vmin=0,
-                       vmax=max(0.3, float(np.nanpercentile(rms, 95)) if has.any() else 0.3))
+    im = ax_res.imshow(
+        rms.reshape(grid.rows, grid.cols),
+        origin="lower",
+        extent=extent,
+        cmap="magma_r",
+        vmin=0,
+        vmax=max(0.3, float(np.nanpercentile(rms, 95)) if has.any() else 0.3),
+    )
     fig.colorbar(im, ax=ax_res, label="RMS residual of the nodes in the tile (m)")
     frame(ax_res, grid, "residual after the warp, per tile")
 
@@ -119,8 +146,9 @@ def per_tile_residual(grid: TileGrid, K: np.ndarray, pairs: list[tuple[np.ndarra
         return np.where(n > 0, np.sqrt(sums / np.maximum(n, 1)), np.nan)
 
 
-def smoothness_sweep(grid: TileGrid, tiles: list[TileResult], dsm: Raster, origin: np.ndarray, truth: TruthPairs,
-                     cfg: MapToVehicleConfig) -> list[dict[str, float]]:
+def smoothness_sweep(
+    grid: TileGrid, tiles: list[TileResult], dsm: Raster, origin: np.ndarray, truth: TruthPairs, cfg: MapToVehicleConfig
+) -> list[dict[str, float]]:
     """Residual and border steps against the smoothness sigma (the tile registrations reused)."""
     rows = []
     for s in SWEEP_SIGMAS_M:
@@ -129,7 +157,14 @@ def smoothness_sweep(grid: TileGrid, tiles: list[TileResult], dsm: Raster, origi
         field = warp_field(grid, K, dsm, origin, c.field_spacing_m)
         blended, seam = border_steps(grid, K, field, dsm.resolution[0])
         err = truth_errors(field, truth)
-        rows.append({"smoothness_sigma_m": s, "smoothness_sigma_deg": s, "residual_rms_m": err["residual_rms_m"],
-                     "residual_rms_deg": err["residual_rms_deg"], "max_border_step_m": blended,
-                     "per_tile_warp_border_step_m": seam})
+        rows.append(
+            {
+                "smoothness_sigma_m": s,
+                "smoothness_sigma_deg": s,
+                "residual_rms_m": err["residual_rms_m"],
+                "residual_rms_deg": err["residual_rms_deg"],
+                "max_border_step_m": blended,
+                "per_tile_warp_border_step_m": seam,
+            }
+        )
     return rows

@@ -30,6 +30,8 @@ def failure_places(store: DatasetStore, xy: np.ndarray) -> dict[str, tuple[int, 
     changed = (np.asarray(obj["in_drive"]) != np.asarray(obj["in_aerial"])) & building
     if changed.any():
         d = distances(changed)
-        out["changed scene"] = (int(np.argmin(d)), f"{d.min():.0f} m from a building that differs between "
-                                                   "the drives and the aerial capture")
+        out["changed scene"] = (
+            int(np.argmin(d)),
+            f"{d.min():.0f} m from a building that differs between the drives and the aerial capture",
+        )
     return out

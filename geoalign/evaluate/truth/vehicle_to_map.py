@@ -23,8 +23,15 @@ from geoalign.sim.truth import SimTruth
 NEIGHBOURS_M = 100.0  # "their neighbours": well-constrained nodes this far along the drive from a degenerate one
 
 
-def v2m_truth_report(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.ndarray], poses: list[np.ndarray],
-                     results: list[NodeResult], tau_s: float, sigmas: list[np.ndarray] | None = None) -> dict[str, float]:
+def v2m_truth_report(
+    store: DatasetStore,
+    runs: list[RunNodes],
+    T_sc: list[np.ndarray],
+    poses: list[np.ndarray],
+    results: list[NodeResult],
+    tau_s: float,
+    sigmas: list[np.ndarray] | None = None,
+) -> dict[str, float]:
     """Errors against the truth in the map frame; with ``sigmas`` also how honest they are: the RMS
     of horizontal error / marginal sigma (body-frame x and y; 1 for honest sigmas). ``results``
     name the degenerate places (a registration speaks for its submap window of ``tau_s``)."""
@@ -36,20 +43,29 @@ def v2m_truth_report(store: DatasetStore, runs: list[RunNodes], T_sc: list[np.nd
     err = np.concatenate([e for e, _ in mc])
     deg = np.concatenate(degenerate)
     near = np.concatenate([near_flagged(T[:, :3, 3], d, NEIGHBOURS_M) for T, d in zip(T_sc, degenerate)])
-    return {"map_consistent_rms_m": rms(err), "map_consistent_rms_deg": rms(np.concatenate([y for _, y in mc])),
-            "self_consistent_rms_m": rms(np.concatenate([e for e, _ in sc])),
-            "self_consistent_rms_deg": rms(np.concatenate([y for _, y in sc])),
-            "map_consistent_rms_m_at_degenerate": rms(err[deg]), "map_consistent_rms_m_elsewhere": rms(err[~deg]),
-            "map_consistent_rms_m_near_degenerate": rms(err[near]), **sigma_honesty(T_map, poses, sigmas, deg)}
+    return {
+        "map_consistent_rms_m": rms(err),
+        "map_consistent_rms_deg": rms(np.concatenate([y for _, y in mc])),
+        "self_consistent_rms_m": rms(np.concatenate([e for e, _ in sc])),
+        "self_consistent_rms_deg": rms(np.concatenate([y for _, y in sc])),
+        "map_consistent_rms_m_at_degenerate": rms(err[deg]),
+        "map_consistent_rms_m_elsewhere": rms(err[~deg]),
+        "map_consistent_rms_m_near_degenerate": rms(err[near]),
+        **sigma_honesty(T_map, poses, sigmas, deg),
+    }
 
 
-def sigma_honesty(T_map: list[np.ndarray], poses: list[np.ndarray], sigmas: list[np.ndarray] | None,
-                  deg: np.ndarray) -> dict[str, float]:
+def sigma_honesty(
+    T_map: list[np.ndarray], poses: list[np.ndarray], sigmas: list[np.ndarray] | None, deg: np.ndarray
+) -> dict[str, float]:
     if sigmas is None:
         return {}
     e = np.concatenate([vehicle_frame_errors(Tm, P)[:, :2] for Tm, P in zip(T_map, poses)])  # along, lateral
     ratio = e / np.concatenate([s[:, 3:5] for s in sigmas])
-    return {"map_consistent_error_over_sigma": rms(ratio), "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg])}
+    return {
+        "map_consistent_error_over_sigma": rms(ratio),
+        "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg]),
+    }
 
 
 def near_flagged(xyz: np.ndarray, flagged: np.ndarray, within_m: float) -> np.ndarray:
@@ -66,8 +82,9 @@ def near_flagged(xyz: np.ndarray, flagged: np.ndarray, within_m: float) -> np.nd
 def judge_vehicle_to_map(store: DatasetStore) -> Judge:
     def judge(result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
         draw_error_vs_truth(store, result, folder / "error_vs_truth.png")
-        return v2m_truth_report(store, result.sc.runs, result.sc.T, result.poses, result.first_pass,
-                                result.cfg.tau_s, result.sigmas)
+        return v2m_truth_report(
+            store, result.sc.runs, result.sc.T, result.poses, result.first_pass, result.cfg.tau_s, result.sigmas
+        )
 
     return judge
 
@@ -80,10 +97,21 @@ def draw_error_vs_truth(store: DatasetStore, result: VehicleToMapResult, out: Pa
     for r, run in enumerate(result.sc.runs):
         T_map = truth.map_poses_at(run.run, run.t)
         ts = run.t - run.t[0]
-        ax.plot(ts, np.linalg.norm(result.sc.T[r][:, :2, 3] - T_map[:, :2, 3], axis=1), color=f"C{r}", lw=0.8, ls=":",
-                label=f"{run.run} self-consistent")
-        ax.plot(ts, np.linalg.norm(result.poses[r][:, :2, 3] - T_map[:, :2, 3], axis=1), color=f"C{r}", lw=1.2,
-                label=f"{run.run} map-consistent")
+        ax.plot(
+            ts,
+            np.linalg.norm(result.sc.T[r][:, :2, 3] - T_map[:, :2, 3], axis=1),
+            color=f"C{r}",
+            lw=0.8,
+            ls=":",
+            label=f"{run.run} self-consistent",
+        )
+        ax.plot(
+            ts,
+            np.linalg.norm(result.poses[r][:, :2, 3] - T_map[:, :2, 3], axis=1),
+            color=f"C{r}",
+            lw=1.2,
+            label=f"{run.run} map-consistent",
+        )
         deg = [u.node for u in result.first_pass if u.run == r and u.degenerate]
         ax.plot(ts[deg], np.full(len(deg), 0.006), "|", color="k", ms=8)
     ax.set_title("horizontal error against the map-frame truth (| : degenerate registration)")
