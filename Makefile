@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 DEMO_OUT ?= out/demo
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml Makefile
 	python3 -m venv $(VENV)
@@ -20,8 +20,14 @@ setup: $(VENV)/.installed
 demo: setup
 	$(VENV)/bin/geoalign demo --out $(DEMO_OUT)
 
-test: setup
+test: setup lint
 	$(PY) -m pytest -n 2 --dist loadfile tests
+
+# ruff (lint + format check) and mypy on the package; part of `make test`
+lint: setup
+	$(PY) -m ruff check geoalign tests bench
+	$(PY) -m ruff format --check geoalign tests bench
+	$(PY) -m mypy
 
 bench: setup
 	$(PY) bench/bench_sim.py

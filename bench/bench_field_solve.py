@@ -38,14 +38,31 @@ def main(argv: list[str]) -> None:
     use = [u for u in pickle.loads(cache.read_bytes()) if u.accepted]
     graph, initial = map_consistent_base(sc, gcfg, cfg)
     seconds = {}
-    for name, solver in (("python Gauss-Newton (stage)", optimize_python_factors), ("gtsam Levenberg-Marquardt", optimize)):
+    for name, solver in (
+        ("python Gauss-Newton (stage)", optimize_python_factors),
+        ("gtsam Levenberg-Marquardt", optimize),
+    ):
         t0 = time.perf_counter()
         # the robust solve runs twice (Huber, then Cauchy): 2 x iterations in all
-        final, values, _, _ = solve_with_field(graph, initial, use, sc.T, cfg.correction, (cfg.huber_k, cfg.cauchy_k),
-                                               cfg.prune_chi2, iterations, gcfg.stack_mb, max(cfg.submap_ranges_m), solver)
+        final, values, _, _ = solve_with_field(
+            graph,
+            initial,
+            use,
+            sc.T,
+            cfg.correction,
+            (cfg.huber_k, cfg.cauchy_k),
+            cfg.prune_chi2,
+            iterations,
+            gcfg.stack_mb,
+            max(cfg.submap_ranges_m),
+            solver,
+        )
         seconds[name] = (time.perf_counter() - t0) / (2 * iterations)
-        print(f"{name:30s} {seconds[name]:8.2f} s per iteration, final error {final.error(values):.1f} "
-              f"({sum(len(r) for r in sc.runs)} poses, {len(use)} registrations)", flush=True)
+        print(
+            f"{name:30s} {seconds[name]:8.2f} s per iteration, final error {final.error(values):.1f} "
+            f"({sum(len(r) for r in sc.runs)} poses, {len(use)} registrations)",
+            flush=True,
+        )
     gn, lm = seconds.values()
     print(f"ratio LM / Gauss-Newton per iteration: {lm / gn:.1f}")
 

@@ -27,16 +27,22 @@ def synthetic_graph(n: int, seed: int = 0):
     lap = 2 * np.pi * 100.0
     s = np.arange(n, dtype=float)
     ang = s / 100.0
-    T = pose_from_xyz_rpy(np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
-                          np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]))
-    drift = pose_from_xyz_rpy(np.column_stack([np.zeros(n), np.zeros(n), np.zeros(n)]),
-                              np.column_stack([np.zeros(n), np.zeros(n), np.cumsum(rng.normal(0, 2e-4, n))]))
+    T = pose_from_xyz_rpy(
+        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
+        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
+    )
+    drift = pose_from_xyz_rpy(
+        np.column_stack([np.zeros(n), np.zeros(n), np.zeros(n)]),
+        np.column_stack([np.zeros(n), np.zeros(n), np.cumsum(rng.normal(0, 2e-4, n))]),
+    )
     T_odom = T @ drift
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for k in range(n):
         values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
         if k:
-            graph.add(odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise()))
+            graph.add(
+                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
+            )
         if k % 10 == 0:
             graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
         j = k - int(round(lap))
@@ -55,8 +61,13 @@ def bench(n: int) -> dict:
     keys = [node_key(0, k) for k in range(0, n, max(1, n // 10))]
     marginal_sigmas(graph, result, keys, 1, 1024)
     t3 = time.perf_counter()
-    return {"nodes": n, "factors": graph.size(), "build_s": t1 - t0, "solve_s": t2 - t1,
-            "marginals_10_queries_s": t3 - t2}
+    return {
+        "nodes": n,
+        "factors": graph.size(),
+        "build_s": t1 - t0,
+        "solve_s": t2 - t1,
+        "marginals_10_queries_s": t3 - t2,
+    }
 
 
 def main() -> None:
@@ -71,8 +82,13 @@ def main() -> None:
     for c in ("nodes", "factors", "build s", "LM solve s", "10 marginal queries s"):
         table.add_column(c, justify="right")
     for r in rows:
-        table.add_row(f"{r['nodes']:,}", f"{r['factors']:,}", f"{r['build_s']:.2f}", f"{r['solve_s']:.2f}",
-                      f"{r['marginals_10_queries_s']:.2f}")
+        table.add_row(
+            f"{r['nodes']:,}",
+            f"{r['factors']:,}",
+            f"{r['build_s']:.2f}",
+            f"{r['solve_s']:.2f}",
+            f"{r['marginals_10_queries_s']:.2f}",
+        )
     Console().print(table)
     print(json.dumps({"bench": "graph", "rows": rows}))
 

@@ -3,7 +3,7 @@ templates vs the polar yaw representation (ratios).
 
     .venv/bin/python bench/bench_localize.py [--threads 1] [--store PATH]
 
-Prints medians over repeated runs. Speeds are quoted as ratios within this run (DESIGN §8), as
+Prints medians over repeated runs. Speeds are quoted as ratios within this run, as
 the shared 2-core machine's absolute timings vary several-fold with its load. With ``--store``
 it also times building one online raster (5 spins) and one aerial patch from a real store.
 Runs in well under 90 s on CPU; repeats the timings on CUDA when torch sees a GPU.
@@ -77,8 +77,10 @@ def bench_correlation(cfg, device: str, repeats: int) -> None:
         t_fft = median_time(lambda: run("fft"), repeats, device == "cuda")
         t_conv = median_time(lambda: run("conv"), repeats, device == "cuda")
         what = "train fwd+bwd" if grad else "inference fwd"
-        print(f"  {device} {what:13s} batch {batch}: fft {1000 * t_fft:7.1f} ms, conv {1000 * t_conv:7.1f} ms, "
-              f"conv/fft = {t_conv / t_fft:4.2f}")
+        print(
+            f"  {device} {what:13s} batch {batch}: fft {1000 * t_fft:7.1f} ms, conv {1000 * t_conv:7.1f} ms, "
+            f"conv/fft = {t_conv / t_fft:4.2f}"
+        )
 
 
 def bench_yaw_representation(device: str, repeats: int) -> None:
@@ -101,17 +103,19 @@ def bench_yaw_representation(device: str, repeats: int) -> None:
         t_frame = median_time(lambda m=model.eval(): localize(m, online, aerial), repeats, device == "cuda")
         model.train()
         times[rep] = (t_step, t_frame)
-        print(f"  {device} yaw {rep:7s}: train step (batch {c.batch}) {1000 * t_step:7.1f} ms, "
-              f"inference {1000 * t_frame:6.1f} ms/frame")
+        print(
+            f"  {device} yaw {rep:7s}: train step (batch {c.batch}) {1000 * t_step:7.1f} ms, "
+            f"inference {1000 * t_frame:6.1f} ms/frame"
+        )
     (rs, rf), (ps, pf) = times["rotated"], times["polar"]
     print(f"  {device} rotated / polar: train step {rs / ps:4.2f}x, inference {rf / pf:4.2f}x")
 
 
 def bench_samples(path: str, cfg) -> None:
     """Online raster (5 spins) and aerial patch from a store, per sample."""
+    from geoalign.evaluate.truth.labels import truth_labels
     from geoalign.io.store import DatasetStore
     from geoalign.localize import se2
-    from geoalign.evaluate.truth.labels import truth_labels
     from geoalign.localize.raster import AerialMaps, aerial_patch
     from geoalign.localize.samples import OnlineRasterBuilder, select_samples
 
@@ -138,8 +142,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = localizer_preset("demo")
-    print(f"demo grid {cfg.grid_m} m, raster {cfg.raster_px}^2, patch {cfg.patch_px}^2, "
-          f"{cfg.yaw_candidates} yaws, D={cfg.embed_dim}, widths {cfg.widths}, torch threads {args.threads}")
+    print(
+        f"demo grid {cfg.grid_m} m, raster {cfg.raster_px}^2, patch {cfg.patch_px}^2, "
+        f"{cfg.yaw_candidates} yaws, D={cfg.embed_dim}, widths {cfg.widths}, torch threads {args.threads}"
+    )
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:
         bench_latency(cfg, dev, args.repeats)

@@ -8,7 +8,7 @@ into a temporary folder first (about 15 s). Two parts, one run:
 2. 1 s submaps of the simulated drives (true poses) against the misregistered DSM, recovering the
    known misregistration E(x) from an identity start: DSM-with-walls target (GICP and VGICP) vs
    the raw airborne points (GICP) — accepted, non-degenerate, RMS error at the submap centre,
-   and the NEES of the reported covariances. Ratios matter, not absolute times (DESIGN §9).
+   and the NEES of the reported covariances. Ratios matter, not absolute times.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geoalign.registration.dsm_target import build_dsm_target
+from geoalign.io.pointcloud import read_ply_xyz
+from geoalign.io.store import DatasetStore
 from geoalign.registration import (
     RegistrationConfig,
     calibrate_covariance_scale,
@@ -35,9 +36,8 @@ from geoalign.registration import (
     register,
     tangent_error,
 )
+from geoalign.registration.dsm_target import build_dsm_target
 from geoalign.registration.submaps import submap_at_time
-from geoalign.io.pointcloud import read_ply_xyz
-from geoalign.io.store import DatasetStore
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 SUBMAP_S = 1.0
@@ -70,15 +70,23 @@ def bench_real_pair() -> list[dict]:
     P[:3, 3] = [1.0, 0.0, 0.0]
     rows = []
     for typ in ("GICP", "VGICP"):
-        cfg = RegistrationConfig(source_voxel_m=0.25, target_voxel_m=0.25, max_correspondence_distance_m=1.0,
-                                 registration_type=typ)
+        cfg = RegistrationConfig(
+            source_voxel_m=0.25, target_voxel_m=0.25, max_correspondence_distance_m=1.0, registration_type=typ
+        )
 
         def run(cfg: RegistrationConfig = cfg) -> object:  # preprocessing included, as a loop closure pays
             return register(prepare(src, cfg), prepare(tgt, cfg, "target"), T_ref @ P, cfg)
 
         dt, res = _median_time(run)
-        rows.append({"case": f"real pair small_gicp {typ}", "time_s": dt, "err_m": _err(res.T_target_source, T_ref)[0],
-                     "err_deg": _err(res.T_target_source, T_ref)[1], "accepted": int(res.accepted)})
+        rows.append(
+            {
+                "case": f"real pair small_gicp {typ}",
+                "time_s": dt,
+                "err_m": _err(res.T_target_source, T_ref)[0],
+                "err_deg": _err(res.T_target_source, T_ref)[1],
+                "accepted": int(res.accepted),
+            }
+        )
     rows.append(_open3d_peer(src, tgt, T_ref, P))
     return rows
 
@@ -124,8 +132,10 @@ def bench_dsm_targets(store: DatasetStore) -> list[dict]:
     targets = {"DSM+walls": build_dsm_target(store.read_dsm(), store.origin, None, cfg, with_walls=True)}
     t_walls = time.perf_counter() - t0
     targets["raw airborne points"] = prepare(store.read_dsm_points_local(), cfg, role="target")
-    print(f"targets built once: DSM+walls {len(targets['DSM+walls'])} pts in {t_walls:.1f} s, "
-          f"raw {len(targets['raw airborne points'])} pts")
+    print(
+        f"targets built once: DSM+walls {len(targets['DSM+walls'])} pts in {t_walls:.1f} s, "
+        f"raw {len(targets['raw airborne points'])} pts"
+    )
     subs = [(prepare(p, cfg), E) for p, E in _submaps(store)]
     cases = [("DSM+walls", "GICP"), ("DSM+walls", "VGICP"), ("raw airborne points", "GICP")]
     rows = [_run_case(subs, targets[name], replace(cfg, registration_type=typ), f"{name} {typ}") for name, typ in cases]
@@ -149,17 +159,30 @@ def _open3d_submap_case(subs, target, cfg: RegistrationConfig) -> dict:
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S.points))
         src.estimate_covariances(knn)  # outside the timing, as small_gicp's prepare() is in _run_case
         t0 = time.perf_counter()
-        T = np.asarray(reg.registration_generalized_icp(src, tgt, cfg.max_correspondence_distance_m, np.eye(4),
-                                                        reg.TransformationEstimationForGeneralizedICP(), criteria).transformation)
+        T = np.asarray(
+            reg.registration_generalized_icp(
+                src,
+                tgt,
+                cfg.max_correspondence_distance_m,
+                np.eye(4),
+                reg.TransformationEstimationForGeneralizedICP(),
+                criteria,
+            ).transformation
+        )
         times.append(time.perf_counter() - t0)
         C = np.eye(4)
         C[:3, 3] = S.points.mean(axis=0)
         e = tangent_error(T @ C, E @ C)
         ec.append(np.linalg.norm(e[3:]))
         yaw.append(np.degrees(e[2]))
-    return {"case": "submap vs DSM+walls Open3D GICP", "n": len(subs), "time_s": float(np.median(times)),
-            "rms_all_m": float(np.sqrt(np.mean(np.square(ec)))), "p50_m": float(np.median(ec)),
-            "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw))))}
+    return {
+        "case": "submap vs DSM+walls Open3D GICP",
+        "n": len(subs),
+        "time_s": float(np.median(times)),
+        "rms_all_m": float(np.sqrt(np.mean(np.square(ec)))),
+        "p50_m": float(np.median(ec)),
+        "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw)))),
+    }
 
 
 def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
@@ -183,12 +206,17 @@ def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
             covs.append(r.covariance_at_center)
             raw_covs.append(covariance_from_hessian(r.hessian, r.center, r.radius_m, unit)[0])
     n = len(subs)
-    row = {"case": f"submap vs {label}", "n": n, "time_s": float(np.median(times)),
-           "accepted": len(ec), "usable": int(sum(usable)),
-           "rms_m": float(np.sqrt(np.mean(np.square(ec)))) if ec else float("nan"),
-           "rms_all_m": float(np.sqrt(np.mean(np.square(every)))),  # accepted or not: to compare with Open3D
-           "p50_m": float(np.median(ec)) if ec else float("nan"),
-           "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw)))) if yaw else float("nan")}
+    row = {
+        "case": f"submap vs {label}",
+        "n": n,
+        "time_s": float(np.median(times)),
+        "accepted": len(ec),
+        "usable": int(sum(usable)),
+        "rms_m": float(np.sqrt(np.mean(np.square(ec)))) if ec else float("nan"),
+        "rms_all_m": float(np.sqrt(np.mean(np.square(every)))),  # accepted or not: to compare with Open3D
+        "p50_m": float(np.median(ec)) if ec else float("nan"),
+        "rms_yaw_deg": float(np.sqrt(np.mean(np.square(yaw)))) if yaw else float("nan"),
+    }
     if len(errs) >= 3:
         row["mean_nees"] = float(np.mean(nees(np.array(errs), np.array(covs))))
         row["s_calibrated"] = calibrate_covariance_scale(np.array(errs), np.array(raw_covs))
@@ -196,8 +224,21 @@ def _run_case(subs, target, cfg: RegistrationConfig, label: str) -> dict:
 
 
 def _print_table(rows: list[dict]) -> None:
-    cols = ["case", "n", "time_s", "accepted", "usable", "err_m", "err_deg", "rms_m", "rms_all_m", "p50_m", "rms_yaw_deg",
-            "mean_nees", "s_calibrated"]
+    cols = [
+        "case",
+        "n",
+        "time_s",
+        "accepted",
+        "usable",
+        "err_m",
+        "err_deg",
+        "rms_m",
+        "rms_all_m",
+        "p50_m",
+        "rms_yaw_deg",
+        "mean_nees",
+        "s_calibrated",
+    ]
     print(" | ".join(cols))
     for r in rows:
         cells = [f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
@@ -220,11 +261,13 @@ def main(argv: list[str]) -> None:
     by = {r["case"]: r for r in rows}
     g, v = by["real pair small_gicp GICP"], by["real pair small_gicp VGICP"]
     w, wv, raw = (by[f"submap vs {k}"] for k in ("DSM+walls GICP", "DSM+walls VGICP", "raw airborne points GICP"))
-    ratios = {"real VGICP/GICP time": v["time_s"] / g["time_s"],
-              "submap VGICP/GICP time": wv["time_s"] / w["time_s"],
-              "submap VGICP/GICP rms": wv["rms_m"] / w["rms_m"],
-              "submap raw/walls rms": raw["rms_m"] / w["rms_m"],
-              "submap raw/walls usable": raw["usable"] / max(w["usable"], 1)}
+    ratios = {
+        "real VGICP/GICP time": v["time_s"] / g["time_s"],
+        "submap VGICP/GICP time": wv["time_s"] / w["time_s"],
+        "submap VGICP/GICP rms": wv["rms_m"] / w["rms_m"],
+        "submap raw/walls rms": raw["rms_m"] / w["rms_m"],
+        "submap raw/walls usable": raw["usable"] / max(w["usable"], 1),
+    }
     if "time_s" in by["real pair Open3D GICP"]:
         ratios["real Open3D/small_gicp time"] = by["real pair Open3D GICP"]["time_s"] / g["time_s"]
         ratios["real Open3D/small_gicp error"] = by["real pair Open3D GICP"]["err_m"] / max(g["err_m"], 1e-9)

@@ -2,7 +2,7 @@
 
 Run: ``python bench/bench_sim.py``. Prints a table and one JSON line. Numbers are medians over
 repetitions; the Open3D row (when open3d is importable) is a peer measured in the same run, so
-compare the ratio, not the absolute figure (these machines' throughput varies, DESIGN §9).
+compare the ratio, not the absolute figure (these machines' throughput varies).
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +36,13 @@ def build_city_mesh(seed: int = 0) -> SceneMesh:
     rng = np.random.default_rng(seed)
     b = MeshBuilder()
     half = N_BLOCKS * BLOCK_M / 2 + 100.0
-    b.quad([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]],
-           SurfaceClass.GROUND, -1, (90, 110, 70), 0.25)
+    b.quad(
+        [[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]],
+        SurfaceClass.GROUND,
+        -1,
+        (90, 110, 70),
+        0.25,
+    )
     streets = (np.arange(N_BLOCKS + 1) - N_BLOCKS / 2) * BLOCK_M
     for s in streets:  # roads slightly above ground, paint slightly above roads
         for line in ([[-half, s], [half, s]], [[s, -half], [s, half]]):
@@ -50,8 +56,18 @@ def build_city_mesh(seed: int = 0) -> SceneMesh:
             for _ in range(12):  # 25 blocks x 12 = 300 buildings
                 size = rng.uniform(6.0, 18.0, 2)
                 c = np.array([bx, by]) + rng.uniform(size / 2, inner - size / 2)
-                b.box(c, size, rng.uniform(-0.1, 0.1), 0.0, rng.uniform(4.0, 40.0),
-                      SurfaceClass.WALL, SurfaceClass.ROOF, obj, (170, 160, 150), 0.5)
+                b.box(
+                    c,
+                    size,
+                    rng.uniform(-0.1, 0.1),
+                    0.0,
+                    rng.uniform(4.0, 40.0),
+                    SurfaceClass.WALL,
+                    SurfaceClass.ROOF,
+                    obj,
+                    (170, 160, 150),
+                    0.5,
+                )
                 obj += 1
     along = rng.uniform(-half + 20, half - 20, 450)
     which = rng.integers(0, len(streets), 450)
@@ -64,11 +80,18 @@ def build_city_mesh(seed: int = 0) -> SceneMesh:
             h = rng.uniform(3.0, 6.0)
             b.cylinder(p, 0.2, 0.0, h, SurfaceClass.TRUNK, obj, (90, 70, 50), 0.3, sides=6)
             r = rng.uniform(2.0, 4.0)
-            b.ellipsoid((p[0], p[1], h + r * 0.6), (r, r, r * 0.8), SurfaceClass.CANOPY, obj,
-                        (60, 120, 50), 0.4, n_lat=3, n_lon=6)
+            b.ellipsoid(
+                (p[0], p[1], h + r * 0.6),
+                (r, r, r * 0.8),
+                SurfaceClass.CANOPY,
+                obj,
+                (60, 120, 50),
+                0.4,
+                n_lat=3,
+                n_lon=6,
+            )
         else:  # poles
-            b.cylinder(p, 0.12, 0.0, rng.uniform(6.0, 9.0), SurfaceClass.POLE, obj, (140, 140, 140),
-                       0.6, sides=6)
+            b.cylinder(p, 0.12, 0.0, rng.uniform(6.0, 9.0), SurfaceClass.POLE, obj, (140, 140, 140), 0.6, sides=6)
         obj += 1
     return b.build()
 
@@ -97,8 +120,10 @@ def _median_time(fn: Callable[[int], Any], reps: int) -> float:
 
 def _spin_rays(cfg: LidarConfig, poses: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     dirs = spin_ray_directions(cfg)[0]
-    return [(np.broadcast_to(T[:3, 3], dirs.shape).astype(np.float32), (dirs @ T[:3, :3].T).astype(np.float32))
-            for T in poses]
+    return [
+        (np.broadcast_to(T[:3, 3], dirs.shape).astype(np.float32), (dirs @ T[:3, :3].T).astype(np.float32))
+        for T in poses
+    ]
 
 
 def bench_caster(caster: RayCaster, poses: np.ndarray, cfg: LidarConfig, reps: int = 30) -> dict[str, Any]:
@@ -108,10 +133,15 @@ def bench_caster(caster: RayCaster, poses: np.ndarray, cfg: LidarConfig, reps: i
     t = _median_time(lambda i: caster.cast(*rays[i % len(rays)], max_distance=cfg.max_range_m), reps)
     hit = np.mean([caster.cast(o, d, cfg.max_range_m).hit.mean() for o, d in rays])
     # the bare embreex call, to show what the RayCaster wrapper (dtype casts, masking) costs
-    scene = caster._scene
+    scene = caster.scene
     t_raw = _median_time(lambda i: scene.run(*rays[i % len(rays)], output=1), reps)
-    return {"rays_per_spin": n, "median_s": t, "rays_per_s": n / t, "hit_fraction": float(hit),
-            "raw_embreex_rays_per_s": n / t_raw}
+    return {
+        "rays_per_spin": n,
+        "median_s": t,
+        "rays_per_s": n / t,
+        "hit_fraction": float(hit),
+        "raw_embreex_rays_per_s": n / t_raw,
+    }
 
 
 def bench_lidar(sim: LidarSimulator, poses: np.ndarray, reps: int = 30) -> dict[str, Any]:
@@ -129,8 +159,9 @@ def bench_open3d(mesh: SceneMesh, poses: np.ndarray, cfg: LidarConfig, reps: int
     except ImportError:
         return None
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+    )
     rays = [o3d.core.Tensor(np.hstack([o, d])) for o, d in _spin_rays(cfg, poses)]
 
     def cast(i: int) -> None:
@@ -153,8 +184,7 @@ def bench_tiny_preset() -> dict[str, Any]:
         t0 = time.perf_counter()
         summary = simulate(load_sim_preset("tiny"), Path(tmp) / "tiny")
         wall = time.perf_counter() - t0
-    return {"wall_s": wall, "spins": summary.spins, "spins_per_s": summary.spins / wall,
-            "km": summary.length_km}
+    return {"wall_s": wall, "spins": summary.spins, "spins_per_s": summary.spins / wall, "km": summary.length_km}
 
 
 def _print_table(rows: list[tuple[str, str, str]]) -> None:
@@ -190,28 +220,50 @@ def main() -> None:
 
     rows = [
         ("mesh triangles", f"{mesh.n_triangles:,}", f"RayCaster build {t_build * 1e3:.1f} ms"),
-        ("RayCaster.cast rays/s", f"{caster_res['rays_per_s'] / 1e6:.2f} M",
-         f"{caster_res['rays_per_spin']:,} rays/spin, {caster_res['hit_fraction']:.0%} hit"),
-        ("embreex scene.run rays/s (raw)", f"{caster_res['raw_embreex_rays_per_s'] / 1e6:.2f} M",
-         "no wrapper conversions"),
-        ("LidarSimulator.scan spins/s", f"{lidar_res['spins_per_s']:.1f}",
-         f"{lidar_res['median_s'] * 1e3:.1f} ms/spin, {lidar_res['points_per_spin']:,.0f} pts"),
-        ("simulate --preset tiny", f"{tiny_res['wall_s']:.1f} s",
-         f"{tiny_res['spins']} spins ({tiny_res['spins_per_s']:.0f} spins/s end to end incl. aerial + writing)"),
+        (
+            "RayCaster.cast rays/s",
+            f"{caster_res['rays_per_s'] / 1e6:.2f} M",
+            f"{caster_res['rays_per_spin']:,} rays/spin, {caster_res['hit_fraction']:.0%} hit",
+        ),
+        (
+            "embreex scene.run rays/s (raw)",
+            f"{caster_res['raw_embreex_rays_per_s'] / 1e6:.2f} M",
+            "no wrapper conversions",
+        ),
+        (
+            "LidarSimulator.scan spins/s",
+            f"{lidar_res['spins_per_s']:.1f}",
+            f"{lidar_res['median_s'] * 1e3:.1f} ms/spin, {lidar_res['points_per_spin']:,.0f} pts",
+        ),
+        (
+            "simulate --preset tiny",
+            f"{tiny_res['wall_s']:.1f} s",
+            f"{tiny_res['spins']} spins ({tiny_res['spins_per_s']:.0f} spins/s end to end incl. aerial + writing)",
+        ),
     ]
     if o3d_res is None:
         rows.append(("Open3D RaycastingScene rays/s", "-", "open3d is not installed (peer skipped)"))
     else:
         ratio = caster_res["rays_per_s"] / o3d_res["rays_per_s"]
-        rows.append(("Open3D RaycastingScene rays/s", f"{o3d_res['rays_per_s'] / 1e6:.2f} M",
-                     f"open3d {o3d_res['version']}; embreex/open3d = {ratio:.2f}"))
+        rows.append(
+            (
+                "Open3D RaycastingScene rays/s",
+                f"{o3d_res['rays_per_s'] / 1e6:.2f} M",
+                f"open3d {o3d_res['version']}; embreex/open3d = {ratio:.2f}",
+            )
+        )
     _print_table(rows)
     if o3d_res is None:
         print("open3d is not installed: no peer ratio in this run")
 
     record = {
-        "bench": "sim", "cpu_count": os.cpu_count(), "triangles": mesh.n_triangles,
-        "caster": caster_res, "lidar": lidar_res, "open3d": o3d_res, "tiny_preset": tiny_res,
+        "bench": "sim",
+        "cpu_count": os.cpu_count(),
+        "triangles": mesh.n_triangles,
+        "caster": caster_res,
+        "lidar": lidar_res,
+        "open3d": o3d_res,
+        "tiny_preset": tiny_res,
         "embreex_over_open3d": None if o3d_res is None else caster_res["rays_per_s"] / o3d_res["rays_per_s"],
         "total_s": time.perf_counter() - t_start,
     }

@@ -64,17 +64,31 @@ def main(argv: list[str]) -> None:
 
             truth = SimTruth.of(store)
         rows = []
-        for name, c in (("ranges 30 m, then 60 m (stage)", cfg),
-                        ("one range, 60 m (peer)", dataclasses.replace(cfg, submap_ranges_m=(60.0,)))):
+        for name, c in (
+            ("ranges 30 m, then 60 m (stage)", cfg),
+            ("one range, 60 m (peer)", dataclasses.replace(cfg, submap_ranges_m=(60.0,))),
+        ):
             t1 = time.perf_counter()
             results = [register_node(store, sc, r, k, target, c) for r, k in picked]
             seconds = time.perf_counter() - t1
-            row = {"setting": name, "nodes": len(results), "nodes_per_s": len(results) / seconds,
-                   "accepted": sum(u.accepted for u in results), "degenerate": sum(u.degenerate for u in results)}
+            row = {
+                "setting": name,
+                "nodes": len(results),
+                "nodes_per_s": len(results) / seconds,
+                "accepted": sum(u.accepted for u in results),
+                "degenerate": sum(u.degenerate for u in results),
+            }
             if truth is not None:
                 ok = [u for u in results if u.accepted]
-                err = np.array([np.linalg.norm(u.T_map_vehicle[:2, 3] - truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0, :2, 3])
-                                for u in ok])
+                err = np.array(
+                    [
+                        np.linalg.norm(
+                            u.T_map_vehicle[:2, 3]
+                            - truth.map_poses_at(runs[u.run].run, runs[u.run].t[[u.node]])[0, :2, 3]
+                        )
+                        for u in ok
+                    ]
+                )
                 row["rms_error_m"] = rms(err)
                 row["rms_error_m_well_constrained"] = rms(err[[not u.degenerate for u in ok]])
             rows.append(row)

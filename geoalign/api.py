@@ -2,7 +2,9 @@
 
 Stages: ``build_graph``, ``align`` (with the truth evaluation attached when the store has truth).
 Localizer: ``train_localizer``, ``evaluate_localizer``, ``localize_spin``. Each opens nothing it
-is not given, prints nothing, and raises ``GeoalignError`` on bad input.
+is not given, prints nothing, and raises ``GeoalignError`` on bad input. The localizer's modules
+(torch) are imported inside the functions that need them, so the graph and the alignments start
+without loading torch.
 
 Label specs (``labels=``): ``truth`` (simulator truth in the map frame), ``world`` (true world
 poses against the unaligned aerial data: "no alignment" with perfect vehicle poses), ``none``
@@ -20,14 +22,21 @@ from typing import Any
 
 import numpy as np
 
+from geoalign.align.map_to_vehicle import MapToVehicleConfig
+from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
+from geoalign.align.vehicle_to_map import VehicleToMapConfig
+from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.truth import truth_judge
+from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
 from geoalign.graph.config import GraphConfig
+from geoalign.graph.stage import read_trajectories, run_graph_stage
+from geoalign.io.raster import read_raster
 from geoalign.io.stage import STAGES, StageOutcome
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig, check_modality, localizer_preset
-from geoalign.localize.labels import LabelSource, labels_from_poses_parquet
+from geoalign.localize.labels import LabelSource, labels_from_poses_parquet, labels_from_trajectories
 from geoalign.progress import NullProgress, Progress
 
 # the label-source names -> the stage that holds their poses
@@ -46,8 +55,6 @@ def build_graph(
     *, store: StoreLike, config: GraphConfig | None = None, progress: Progress | None = None, force: bool = False
 ) -> StageOutcome:
     """The self-consistent graph into ``graphs/self_consistent/`` (skipped when current)."""
-    from geoalign.graph.stage import run_graph_stage
-
     s = open_store(store)
     return run_graph_stage(
         s, config or GraphConfig(), progress or NullProgress(), force=force, judge=truth_judge("graph", s)
@@ -67,9 +74,6 @@ def align(
     ``config`` is that method's config (default: its defaults)."""
     s, progress = open_store(store), progress or NullProgress()
     if method == "vehicle-to-map":
-        from geoalign.align.vehicle_to_map import VehicleToMapConfig
-        from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
-
         return run_vehicle_to_map_stage(
             s,
             graph_config or GraphConfig(),
@@ -79,9 +83,6 @@ def align(
             judge=truth_judge(method, s),
         )
     if method == "map-to-vehicle":
-        from geoalign.align.map_to_vehicle import MapToVehicleConfig
-        from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
-
         return run_map_to_vehicle_stage(
             s, config or MapToVehicleConfig(), progress, force=force, judge=truth_judge(method, s)
         )
@@ -93,8 +94,6 @@ def align(
 
 def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource:
     """The label source named by ``spec`` (see the module docstring)."""
-    from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
-
     check_modality(modality)
     if spec == "truth":
         return truth_labels(store, modality)
@@ -103,10 +102,8 @@ def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource
     if spec == "map-to-vehicle":
         return warped_map_labels(store, modality)
     if spec in LABEL_SOURCES:
-        path = store.root / STAGES[LABEL_SOURCES[spec]].relative / "poses.parquet"
-        if not path.is_file():
-            raise GeoalignError(f"labels {spec!r} need {path}: run the {LABEL_SOURCES[spec]} stage first")
-        return labels_from_poses_parquet(store, path, modality, name=STAGES[LABEL_SOURCES[spec]].folder)
+        stage = LABEL_SOURCES[spec]
+        return labels_from_trajectories(store, STAGES[stage].folder, read_trajectories(store, stage), modality)
     path = Path(spec)
     if path.suffix == ".parquet":
         if not path.is_file():
@@ -124,24 +121,16 @@ def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource
 
 def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
     """Map-to-vehicle labels: the self-consistent poses with the aerial rasters warped to them."""
-    from geoalign.io.raster import read_raster
-
     warped = store.root / STAGES["map-to-vehicle"].relative
-    poses = store.root / STAGES["graph"].relative / "poses.parquet"
-    if not (warped / "dsm.tif").is_file() or not poses.is_file():
+    if not (warped / "dsm.tif").is_file():
         raise GeoalignError(
-            f"map-to-vehicle labels need {poses} and {warped}/dsm.tif: run `geoalign graph` "
-            "and `geoalign align --method map-to-vehicle` first"
+            f"map-to-vehicle labels need {warped}/dsm.tif: run `geoalign align --method map-to-vehicle` first"
         )
     rgb = read_raster(warped / "rgb.tif") if "rgb" in modality else None
-    return labels_from_poses_parquet(
-        store,
-        poses,
-        modality,
-        name="map-to-vehicle",
-        dsm=read_raster(warped / "dsm.tif"),
-        rgb=rgb,
-        truth_frame="self-consistent",
+    dsm = read_raster(warped / "dsm.tif")
+    poses = read_trajectories(store, "graph")
+    return labels_from_trajectories(
+        store, "map-to-vehicle", poses, modality, dsm=dsm, rgb=rgb, truth_frame="self-consistent"
     )
 
 

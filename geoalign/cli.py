@@ -9,6 +9,7 @@ import functools
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -95,6 +96,104 @@ def show(
     typer.echo(f"wrote {out}")
 
 
+import_app = typer.Typer(no_args_is_help=True, help="Bring real aerial data and drive logs into a dataset store.")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("aerial")
+@friendly_errors
+def import_aerial(
+    dataset: Path = typer.Argument(..., help="Dataset store (created if it does not exist)."),
+    dsm: list[str] = typer.Option(
+        ..., "--dsm", help="DSM: LAS/LAZ point tiles or GeoTIFFs; a path or a glob, repeatable."
+    ),
+    rgb: list[str] = typer.Option([], "--rgb", help="Orthophoto: GeoTIFF, or JPEG/PNG + world file; repeatable."),
+    crs: str = typer.Option(None, "--crs", help="The store's CRS (projected, metres); needed for a new store."),
+    source_crs: str = typer.Option(
+        None, "--source-crs", help="CRS of inputs that carry none (world files, LAS without a CRS record)."
+    ),
+    resolution: float = typer.Option(0.5, "--resolution", help="DSM cell size, metres."),
+    bounds: tuple[float, float, float, float] = typer.Option(
+        None, "--bounds", help="xmin ymin xmax ymax in the store CRS."
+    ),
+    z_unit: str = typer.Option(None, "--z-unit", help="Height unit of inputs without a vertical CRS: m | ft | us-ft."),
+    fill_gaps: bool = typer.Option(
+        False, "--fill-gaps", help="Fill small holes in a DSM rasterized from points (docs/import.md)."
+    ),
+    force: bool = typer.Option(False, "--force", help="Replace the store's aerial products."),
+) -> None:
+    """Aerial products into a store: a DSM from airborne LiDAR or GeoTIFFs, and orthophotos."""
+    from rich.console import Console
+
+    from geoalign.ingest.aerial import import_aerial as run_import
+    from geoalign.progress import RichProgress
+
+    progress = RichProgress()
+    with progress.running():
+        done = run_import(
+            dataset,
+            crs=crs,
+            dsm=dsm,
+            rgb=rgb,
+            source_crs=source_crs,
+            resolution=resolution,
+            bounds=bounds,
+            z_unit=z_unit,
+            fill_gaps=fill_gaps,
+            force=force,
+            progress=progress,
+        )
+    console = Console()
+    for note in done.notes:
+        console.print(f"[yellow]note:[/] {note}")
+    console.print(f"[green]wrote[/] the aerial products of {done.store} ({done.crs})")
+
+
+@import_app.command("drive")
+@friendly_errors
+def import_drive(
+    dataset: Path = typer.Argument(..., help="Dataset store (created if it does not exist)."),
+    path: Path = typer.Argument(
+        ..., help="The drive log: a KITTI raw date or drive folder, an AV2 log folder, a bag, a table folder."
+    ),
+    fmt: str = typer.Option(..., "--format", help="kitti | av2 | rosbag | table."),
+    run: str = typer.Option(None, "--run", help="Run name in the store (default: the log's name)."),
+    crs: str = typer.Option(None, "--crs", help="A new store's CRS (default: the UTM zone of the first fix)."),
+    lidar_topic: str = typer.Option(None, "--lidar-topic", help="rosbag: the sensor_msgs/PointCloud2 topic."),
+    gnss_topic: str = typer.Option(None, "--gnss-topic", help="rosbag: the sensor_msgs/NavSatFix topic."),
+    odometry_topic: str = typer.Option(
+        None, "--odometry-topic", help="rosbag: the nav_msgs/Odometry topic (absent: LiDAR odometry)."
+    ),
+    lidar_model: str = typer.Option(
+        None,
+        "--lidar-model",
+        help="The LiDAR, for logs that do not describe it: VLP-16 | VLP-32C | HDL-64E | OS1-64 | Pandar40P.",
+    ),
+    force: bool = typer.Option(False, "--force", help="Replace a run of the same name."),
+) -> None:
+    """One drive log into a store as a new run (GNSS, odometry or LiDAR odometry, LiDAR spins)."""
+    import dataclasses
+
+    from rich.console import Console
+
+    from geoalign.ingest import read_drive
+    from geoalign.ingest.drive_store import write_drive
+    from geoalign.ingest.lidar_models import lidar_model as named_lidar
+    from geoalign.progress import RichProgress
+
+    log = read_drive(fmt, path, lidar_topic=lidar_topic, gnss_topic=gnss_topic, odometry_topic=odometry_topic)
+    if lidar_model is not None:
+        log = dataclasses.replace(log, lidar=named_lidar(lidar_model))
+    progress = RichProgress()
+    with progress.running():
+        done = write_drive(dataset, log, run=run, crs=crs, force=force, progress=progress)
+    Console().print(
+        f"[green]{'created' if done.created_store else 'added to'}[/] {done.store}: run {done.run}, {done.spins} spins, "
+        f"{done.gnss_fixes} GNSS fixes, {done.length_m / 1000:.2f} km; odometry from {done.odometry_source}"
+        + (f"; {done.dropped_points} points beyond the store's range dropped" if done.dropped_points else "")
+    )
+
+
 CONFIG_HELP = "A stage config file (YAML, sections graph / vehicle_to_map / map_to_vehicle / localizer; geoalign/presets/stages.yaml)."
 
 
@@ -149,8 +248,16 @@ def align(
 
     configs = read_config_file(config)
     stage_cfg = configs.for_method(method)
-    given = {"vehicle-to-map": {"every": every, "unaries": unaries}, "map-to-vehicle": {"tile_m": tile}}[method]
-    stage_cfg = dataclasses.replace(stage_cfg, **{k: v for k, v in given.items() if v is not None})
+    options: dict[str, dict[str, Any]] = {
+        "vehicle-to-map": {"every": every, "unaries": unaries},
+        "map-to-vehicle": {"tile_m": tile},
+    }
+    flags = {"every": "--every", "unaries": "--unaries", "tile_m": "--tile"}
+    other = [flags[k] for m, opts in options.items() if m != method for k, v in opts.items() if v is not None]
+    if other:
+        raise GeoalignError(f"{', '.join(other)} do(es) not apply to --method {method}")
+    given = {k: v for k, v in options[method].items() if v is not None}
+    stage_cfg = dataclasses.replace(stage_cfg, **given)
     _run_stage(
         f"{method} alignment",
         lambda p: api.align(
@@ -242,12 +349,23 @@ def localize(
     modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
     offset: tuple[float, float, float] = typer.Option((0.5, -0.4, 1.5), "--offset", help="Prior offset: m, m, deg."),
     figure: Path = typer.Option(None, "--figure", help="Write the Fig. 5-style picture here."),
+    preset: str = typer.Option(
+        "demo", "--preset", help="The baseline's sample geometry: localizer preset tiny | demo | city."
+    ),
 ) -> None:
     """Localize one spin window from a perturbed prior: x, y, theta and their sigmas."""
     from geoalign import api
 
     shot = api.localize_spin(
-        store=dataset, model=model, run=run, spin=spin, labels=labels, modality=modality, offset=offset, figure=figure
+        store=dataset,
+        model=model,
+        run=run,
+        spin=spin,
+        labels=labels,
+        modality=modality,
+        offset=offset,
+        figure=figure,
+        preset=preset,
     )
     est = shot.estimate
     typer.echo(

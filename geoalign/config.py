@@ -10,13 +10,16 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import yaml
 
 from geoalign.errors import GeoalignError
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,7 @@ class AerialConfig:
 
 @dataclass(frozen=True)
 class MisregistrationConfig:
-    """Smooth field that shifts the aerial products against the true world (DESIGN §4)."""
+    """Smooth field that shifts the aerial products against the true world."""
 
     offset_m: tuple[float, float] = (0.6, -0.5)  # constant horizontal part (x east, y north)
     field_sigma_m: float = 0.5  # std of the random smooth part, per horizontal axis
@@ -162,7 +165,7 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "", base: 
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise GeoalignError(f"unknown config key(s) {unknown} in {where or cls.__name__}")
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     for name, value in data.items():
         default = getattr(base, name)
         if dataclasses.is_dataclass(default) and not isinstance(default, type):
@@ -171,7 +174,7 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "", base: 
             kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         else:
             kwargs[name] = value
-    return dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
+    return dataclasses.replace(base, **kwargs)
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

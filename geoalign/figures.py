@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+import numpy as np
 
 from geoalign.io.atomic import atomic_write
 
 
-def save_png(fig, path: Path, dpi: int = 90) -> Path:
+def save_png(fig, path: str | os.PathLike, dpi: int = 90) -> Path:
     """Write ``fig`` to ``path`` atomically (parents created) and close it."""
     import matplotlib.pyplot as plt
 
@@ -27,3 +30,22 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+ARROW_SCALE = 0.02  # correction arrows drawn x50
+
+
+def correction_arrows(ax, xy: np.ndarray, d: np.ndarray):
+    """Horizontal corrections ``d`` (N,2) drawn at ``xy`` (N,2), x50, coloured by length."""
+    return ax.quiver(
+        xy[:, 0],
+        xy[:, 1],
+        d[:, 0],
+        d[:, 1],
+        np.linalg.norm(d, axis=1),
+        angles="xy",
+        scale_units="xy",
+        scale=ARROW_SCALE,
+        cmap="viridis",
+        width=0.003,
+    )

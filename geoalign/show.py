@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoalign.figures import save_png
+from geoalign.figures import pyplot, save_png
 from geoalign.io.store import DatasetStore
 
 
@@ -36,48 +36,59 @@ def gnss_errors(store: DatasetStore, run: str) -> tuple[np.ndarray, np.ndarray, 
 
 
 def draw_dataset(store: DatasetStore, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """DSM and orthophoto with the drives (each only where the store holds it), a zoom, and the
+    GNSS error against truth when the store has truth."""
     from matplotlib.patches import Polygon
 
+    plt = pyplot()
     origin = store.meta.origin
-    dsm = store.read_dsm()
-    rgb = store.read_rgb()
+    dsm = store.read_dsm() if store.has_aerial else None
+    rgb = store.read_rgb() if "rgb" in store.meta.aerial else None
     tracks = _tracks(store)
     fig, axes = plt.subplots(2, 2, figsize=(15, 14))
     ax_dsm, ax_rgb, ax_zoom, ax_err = axes.ravel()
-    height = dsm.data[0] - np.nanmin(dsm.data[0])
-    im = ax_dsm.imshow(
-        height,
-        extent=_extent_local(dsm, origin),
-        cmap="terrain",
-        vmin=0,
-        vmax=max(10.0, np.nanpercentile(height, 99.5)),
+    if dsm is not None:
+        height = dsm.data[0] - np.nanmin(dsm.data[0])
+        im = ax_dsm.imshow(
+            height,
+            extent=_extent_local(dsm, origin),
+            cmap="terrain",
+            vmin=0,
+            vmax=max(10.0, np.nanpercentile(height, 99.5)),
+        )
+        fig.colorbar(im, ax=ax_dsm, fraction=0.04, label="DSM height above lowest point (m)")
+    if rgb is not None:
+        ax_rgb.imshow(np.moveaxis(rgb.data, 0, -1), extent=_extent_local(rgb, origin))
+    panels = (
+        (ax_dsm, "DSM and drives" if dsm is not None else "drives (no aerial DSM yet)"),
+        (ax_rgb, "orthophoto and held-out region" if rgb is not None else "no orthophoto"),
     )
-    fig.colorbar(im, ax=ax_dsm, fraction=0.04, label="DSM height above lowest point (m)")
-    ax_rgb.imshow(np.moveaxis(rgb.data, 0, -1), extent=_extent_local(rgb, origin))
-    for ax, title in ((ax_dsm, "DSM (airborne LiDAR, 0.5 m) and drives"), (ax_rgb, "orthophoto and held-out region")):
+    for ax, title in panels:
         for k, (run, xy) in enumerate(tracks.items()):
             ax.plot(xy[:, 0], xy[:, 1], lw=1.0, color=f"C{k}", label=run)
-        ax.add_patch(Polygon(np.asarray(store.meta.split.eval_region), fill=False, ec="red", lw=2, ls="--"))
+        if store.meta.split is not None:
+            ax.add_patch(Polygon(np.asarray(store.meta.split.eval_region), fill=False, ec="red", lw=2, ls="--"))
         ax.set_title(title)
         ax.set_xlabel("local east (m)")
         ax.set_ylabel("local north (m)")
-    ax_dsm.legend(loc="lower left", fontsize=8)
-    _zoom(ax_zoom, store, rgb, origin, tracks)
+        ax.set_aspect("equal")
+    if tracks:
+        ax_dsm.legend(loc="lower left", fontsize=8)
+        _zoom(ax_zoom, store, rgb if rgb is not None else dsm, origin, tracks)
     _gnss_panel(ax_err, store)
     fig.suptitle(f"{store.meta.name}: {len(tracks)} runs, CRS {store.meta.crs}")
     fig.tight_layout()
     save_png(fig, out)
 
 
-def _zoom(ax, store: DatasetStore, rgb, origin, tracks) -> None:
-    """A 120 m window of the orthophoto around the busiest place, GNSS fixes over the truth."""
+def _zoom(ax, store: DatasetStore, background, origin, tracks) -> None:
+    """A 120 m window around the busiest place (over the orthophoto, else the DSM), GNSS fixes
+    over the truth."""
     xy = np.vstack(list(tracks.values()))
     centre = np.median(xy, axis=0)
-    ax.imshow(np.moveaxis(rgb.data, 0, -1), extent=_extent_local(rgb, origin))
+    if background is not None:
+        image = np.moveaxis(background.data, 0, -1) if background.n_bands == 3 else background.data[0]
+        ax.imshow(image, extent=_extent_local(background, origin), cmap=None if background.n_bands == 3 else "gray")
     for k, run in enumerate(store.run_names):
         g = store.read_gnss(run).xyz_local
         ax.plot(tracks[run][:, 0], tracks[run][:, 1], color=f"C{k}", lw=1.2)

@@ -179,3 +179,12 @@ def test_a_bad_config_file_is_one_error_line(tmp_path, tiny_store):
     assert "invalid YAML at line" in line
     line = _one_error_line(runner.invoke(app, ["graph", str(tiny_store.root), "--config", str(tmp_path / "none.yaml")]))
     assert "config file not found" in line
+
+
+def test_an_option_of_the_other_alignment_method_is_refused(tiny_store):
+    line = _one_error_line(
+        runner.invoke(app, ["align", str(tiny_store.root), "--method", "map-to-vehicle", "--every", "5"])
+    )
+    assert "--every" in line and "map-to-vehicle" in line
+    line = _one_error_line(runner.invoke(app, ["align", str(tiny_store.root), "--tile", "40"]))
+    assert "--tile" in line and "vehicle-to-map" in line

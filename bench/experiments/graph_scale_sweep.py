@@ -35,10 +35,13 @@ def main(argv: list[str]) -> None:
         cfg = GraphConfig(scale_refinements=refinements, odometry_scaled=OdometryNoise(translation_per_m=along))
         result = build.build_self_consistent_graph(store, cfg)
         rep = graph_truth_report(store, [r.t for r in result.runs], result.T)
-        print(f"refinements {refinements}, along-track {100 * along:.1f} %·d: consistency "
-              f"{rep['consistency_rms_m']:.4f} m {rep['consistency_rms_deg']:.4f} deg, absolute "
-              f"{rep['abs_error_rms_m']:.3f} m, loops {len(loops)} pruned {len(result.pruned)}, "
-              f"{time.perf_counter() - t0:.0f} s, scales {[round(r.scale, 5) for r in result.runs]}", flush=True)
+        print(
+            f"refinements {refinements}, along-track {100 * along:.1f} %·d: consistency "
+            f"{rep['consistency_rms_m']:.4f} m {rep['consistency_rms_deg']:.4f} deg, absolute "
+            f"{rep['abs_error_rms_m']:.3f} m, loops {len(loops)} pruned {len(result.pruned)}, "
+            f"{time.perf_counter() - t0:.0f} s, scales {[round(r.scale, 5) for r in result.runs]}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -29,8 +29,17 @@ from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent
 from geoalign.io.store import DatasetStore
 from geoalign.progress import RichProgress
 
-SWEEP = ("pose", "field", "field:correlation_m=300", "field:correlation_m=100", "field:sigma_m=0.25",
-         "field:sigma_m=1", "field:spacing_m=40", "field:spacing_m=60", "field:correlation_m=300,spacing_m=40")
+SWEEP = (
+    "pose",
+    "field",
+    "field:correlation_m=300",
+    "field:correlation_m=100",
+    "field:sigma_m=0.25",
+    "field:sigma_m=1",
+    "field:spacing_m=40",
+    "field:spacing_m=60",
+    "field:correlation_m=300,spacing_m=40",
+)
 
 
 def variant(spec: str) -> VehicleToMapConfig:
@@ -81,11 +90,14 @@ def main(argv: list[str]) -> None:
         t0 = time.perf_counter()
         poses, sigmas, pruned = map_consistent_graph(sc, results, gcfg, cfg)
         t = v2m_truth_report(store, sc.runs, sc.T, poses, results, cfg.tau_s, sigmas)
-        print(f"{spec:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
-              f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
-              f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f} | error/sigma {t['map_consistent_error_over_sigma']:.2f} "
-              f"({t['map_consistent_error_over_sigma_at_degenerate']:.2f}) | pruned {len(pruned)} | "
-              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        print(
+            f"{spec:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
+            f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
+            f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f} | error/sigma {t['map_consistent_error_over_sigma']:.2f} "
+            f"({t['map_consistent_error_over_sigma_at_degenerate']:.2f}) | pruned {len(pruned)} | "
+            f"{time.perf_counter() - t0:.0f} s",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

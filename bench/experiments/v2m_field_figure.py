@@ -24,8 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from v2m_field import stage_inputs  # noqa: E402
 
 from geoalign.align.correction_field import field_at, map_poses  # noqa: E402
-from geoalign.align.vehicle_to_map import (VehicleToMapConfig, field_solution,  # noqa: E402
-                                           with_degenerate_reregistered)
+from geoalign.align.vehicle_to_map import VehicleToMapConfig, field_solution, with_degenerate_reregistered  # noqa: E402
 from geoalign.figures import save_png  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
 from geoalign.graph.factors import node_key  # noqa: E402
@@ -60,12 +59,24 @@ def main(root: Path, out: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(21, 6.5), layout="constrained")
     for ax, d, scale, vmax, title, label in (
-            (axes[0], d_true, 40.0, None, "true DSM misregistration d (arrows x40)", "|d| (m)"),
-            (axes[1], f - d_true, 400.0, 0.2, "solved field minus truth, affine part removed (x400)", "|f - d| (m)")):
+        (axes[0], d_true, 40.0, None, "true DSM misregistration d (arrows x40)", "|d| (m)"),
+        (axes[1], f - d_true, 400.0, 0.2, "solved field minus truth, affine part removed (x400)", "|f - d| (m)"),
+    ):
         ax.plot(drive[:, 0], drive[:, 1], ",", color="0.7")
         m = np.linalg.norm(d, axis=1)
-        qv = ax.quiver(q[:, 0], q[:, 1], d[:, 0], d[:, 1], m, angles="xy", scale_units="xy", scale=1 / scale,
-                       cmap="viridis", clim=(0.0, vmax or float(m.max())), width=0.004)
+        qv = ax.quiver(
+            q[:, 0],
+            q[:, 1],
+            d[:, 0],
+            d[:, 1],
+            m,
+            angles="xy",
+            scale_units="xy",
+            scale=1 / scale,
+            cmap="viridis",
+            clim=(0.0, vmax or float(m.max())),
+            width=0.004,
+        )
         fig.colorbar(qv, ax=ax, label=label, shrink=0.8)
         ax.set_title(title)
 
@@ -76,10 +87,22 @@ def main(root: Path, out: Path) -> None:
         e = np.linalg.norm(P[:, :2, 3] - truth.map_poses_at(run.run, run.t)[:, :2, 3], axis=1)
         sc_plot = ax.scatter(P[:, 0, 3], P[:, 1, 3], c=e, s=2, cmap="magma_r", vmin=0.0, vmax=0.2)
     for degenerate, colour in ((False, "k"), (True, "r")):
-        c = np.array([u.T_map_vehicle[:3, :3] @ u.feature_centre + u.T_map_vehicle[:3, 3]  # map frame, as the dots
-                      for u in results if u.accepted and u.degenerate == degenerate]).reshape(-1, 3)
-        ax.plot(c[:, 0], c[:, 1], "o", mfc="none", ms=3, color=colour,
-                label=f"feature centre ({'degenerate' if degenerate else 'well constrained'})")
+        c = np.array(
+            [
+                u.T_map_vehicle[:3, :3] @ u.feature_centre + u.T_map_vehicle[:3, 3]  # map frame, as the dots
+                for u in results
+                if u.accepted and u.degenerate == degenerate
+            ]
+        ).reshape(-1, 3)
+        ax.plot(
+            c[:, 0],
+            c[:, 1],
+            "o",
+            mfc="none",
+            ms=3,
+            color=colour,
+            label=f"feature centre ({'degenerate' if degenerate else 'well constrained'})",
+        )
     fig.colorbar(sc_plot, ax=ax, label="map-consistent horizontal error (m)", shrink=0.8)
     ax.legend(fontsize=8, loc="upper left")
     ax.set_title("map-consistent error; registrations' feature centres")

@@ -33,8 +33,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from v2m_field import stage_inputs  # noqa: E402
 
 from geoalign.align.node_result import NodeResult  # noqa: E402
-from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph,  # noqa: E402
-                                           node_submap, reregister_degenerate)
+from geoalign.align.vehicle_to_map import (  # noqa: E402
+    VehicleToMapConfig,
+    dsm_target_for,
+    map_consistent_graph,
+    node_submap,
+    reregister_degenerate,
+)
 from geoalign.evaluate.trajectory_metrics import rms  # noqa: E402
 from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report  # noqa: E402
 from geoalign.graph.config import GraphConfig  # noqa: E402
@@ -49,9 +54,12 @@ def centre_error(truth: SimTruth, run: str, t: float, T: np.ndarray, c: np.ndarr
 
 
 def show(name: str, t: dict[str, float]) -> None:
-    print(f"{name:34s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
-          f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
-          f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
+    print(
+        f"{name:34s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
+        f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
+        f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}",
+        flush=True,
+    )
 
 
 def main(root: Path) -> None:
@@ -86,7 +94,9 @@ def main(root: Path) -> None:
         p = T_world[:3, :3] @ u.feature_centre + T_world[:3, 3]
         where.append((u.run, p[0], p[1]))
 
-    print(f"1. {len(degenerate)} accepted degenerate registrations, error at their feature centres (RMS along / lateral):")
+    print(
+        f"1. {len(degenerate)} accepted degenerate registrations, error at their feature centres (RMS along / lateral):"
+    )
     for s in starts:
         e = np.array(errors[s])
         print(f"   from {s:16s} {rms(e[:, 2]):.3f} / {rms(e[:, 3]):.3f} m")
@@ -96,14 +106,18 @@ def main(root: Path) -> None:
     pairs = np.array([(i, j) for i, j in cKDTree(w[:, 1:]).query_pairs(8.0) if w[i, 0] != w[j, 0]])
     if len(pairs):
         corr = [np.corrcoef(e[pairs[:, 0], a], e[pairs[:, 1], a])[0, 1] for a in (0, 1)]
-        print(f"2. {len(pairs)} cross-run pairs with centres within 8 m: error correlation (map frame) x {corr[0]:+.2f}, "
-              f"y {corr[1]:+.2f}")
+        print(
+            f"2. {len(pairs)} cross-run pairs with centres within 8 m: error correlation (map frame) x {corr[0]:+.2f}, "
+            f"y {corr[1]:+.2f}"
+        )
 
     print("3. map-consistent graph (field), RMS at degenerate nodes against their neighbours:")
     show("   first pass", v2m_truth_report(store, runs, T_sc, poses, results, cfg.tau_s))
     step5, _ = reregister_degenerate(store, sc, results, poses, cfg)
-    for label, swapped in (("step 5 (the stage's rerun)", step5),
-                           ("started from the truth (oracle)", [oracle.get((u.run, u.node), u) for u in results])):
+    for label, swapped in (
+        ("step 5 (the stage's rerun)", step5),
+        ("started from the truth (oracle)", [oracle.get((u.run, u.node), u) for u in results]),
+    ):
         p, _, _ = map_consistent_graph(sc, swapped, gcfg, cfg, with_sigmas=False)
         show(f"   {label}", v2m_truth_report(store, runs, T_sc, p, results, cfg.tau_s))
 

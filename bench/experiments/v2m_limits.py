@@ -35,8 +35,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from geoalign.align.vehicle_to_map import (VehicleToMapConfig, dsm_target_for, map_consistent_graph, node_submap,
-                                           register_all, register_node)
+from geoalign.align.vehicle_to_map import (
+    VehicleToMapConfig,
+    dsm_target_for,
+    map_consistent_graph,
+    node_submap,
+    register_all,
+    register_node,
+)
 from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.evaluate.trajectory_metrics import rms
 from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report
@@ -54,9 +60,12 @@ LADDERS = ((60.0,), (30.0,), (20.0, 30.0, 60.0), (25.0, 60.0), (30.0, 60.0), (40
 
 
 def show(name: str, t: dict[str, float]) -> None:
-    print(f"{name:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
-          f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
-          f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}", flush=True)
+    print(
+        f"{name:40s} RMS {t['map_consistent_rms_m']:.4f} m {t['map_consistent_rms_deg']:.4f} deg | degenerate "
+        f"{t['map_consistent_rms_m_at_degenerate']:.4f} | neighbours {t['map_consistent_rms_m_near_degenerate']:.4f} "
+        f"| elsewhere {t['map_consistent_rms_m_elsewhere']:.4f}",
+        flush=True,
+    )
 
 
 def horizontal_errors(results, runs, truth) -> np.ndarray:
@@ -97,9 +106,13 @@ def main(argv: list[str]) -> None:
                 continue
             pw = ng @ Tw[:3, :3].T + Tw[:3, 3]
             F = rigid_2d_fit(pw, truth.field_dsm.apply(pw))
-            floor.setdefault((u.degenerate, cut), []).append(float(np.linalg.norm(F[:2, :2] @ Tw[:2, 3] + F[:2, 3] - Tm[:2, 3])))
+            floor.setdefault((u.degenerate, cut), []).append(
+                float(np.linalg.norm(F[:2, :2] @ Tw[:2, 3] + F[:2, 3] - Tm[:2, 3]))
+            )
     for (deg, cut), e in sorted(floor.items()):
-        print(f"   {'degenerate' if deg else 'well constrained':16s} points within {cut:4.0f} m: {rms(np.array(e)):.4f} m ({len(e)} nodes)")
+        print(
+            f"   {'degenerate' if deg else 'well constrained':16s} points within {cut:4.0f} m: {rms(np.array(e)):.4f} m ({len(e)} nodes)"
+        )
 
     print("2. range ladders, then the map-consistent graph:")
     for ladder in LADDERS:
@@ -113,14 +126,18 @@ def main(argv: list[str]) -> None:
 
     print("3./4. the degenerate registrations (60 m) against other targets:")
     c60 = dataclasses.replace(cfg, submap_ranges_m=(60.0,))
-    targets = {"DSM with walls (as built)": dsm_target_for(store, T_sc, c60),
-               "ideal 3-D target": ideal_target(store, truth, T_sc, degenerate, c60),
-               "DSM, no walls at vegetation": dsm_without_vegetation_walls(store, T_sc, c60)}
+    targets = {
+        "DSM with walls (as built)": dsm_target_for(store, T_sc, c60),
+        "ideal 3-D target": ideal_target(store, truth, T_sc, degenerate, c60),
+        "DSM, no walls at vegetation": dsm_without_vegetation_walls(store, T_sc, c60),
+    }
     for name, target in targets.items():
         redone = [register_node(store, sc, u.run, u.node, target, c60) for u in degenerate]
         e = horizontal_errors(redone, runs, truth)
-        print(f"   {name:28s} accepted {len(e)}/{len(redone)}, still degenerate {sum(v.degenerate for v in redone)}: "
-              f"along {rms(e[:, 0]):.3f} m, lateral {rms(e[:, 1]):.3f} m, horizontal {rms(np.linalg.norm(e, axis=1)):.3f} m")
+        print(
+            f"   {name:28s} accepted {len(e)}/{len(redone)}, still degenerate {sum(v.degenerate for v in redone)}: "
+            f"along {rms(e[:, 0]):.3f} m, lateral {rms(e[:, 1]):.3f} m, horizontal {rms(np.linalg.norm(e, axis=1)):.3f} m"
+        )
 
     print("5. at degenerate nodes, the field at the car from the true field at the non-ground points:")
     for name, e in field_at_car_oracles(store, runs, T_sc, truth, degenerate, cfg).items():
@@ -132,8 +149,10 @@ def main(argv: list[str]) -> None:
 
 def ladder_variants(store, sc, single, base, gcfg: GraphConfig, cfg: VehicleToMapConfig) -> None:
     runs, T_sc = sc.runs, sc.T
-    ladder = [a if (a.accepted and not a.degenerate) else (b if b.accepted or not a.accepted else a)
-              for a, b in zip(single[30.0], single[60.0])]  # as register_node with (30, 60)
+    ladder = [
+        a if (a.accepted and not a.degenerate) else (b if b.accepted or not a.accepted else a)
+        for a, b in zip(single[30.0], single[60.0])
+    ]  # as register_node with (30, 60)
 
     def solve(name: str, results, g: GraphConfig = gcfg, c: VehicleToMapConfig = cfg) -> None:
         poses, sigmas, _ = map_consistent_graph(sc, results, g, c)
@@ -145,10 +164,16 @@ def ladder_variants(store, sc, single, base, gcfg: GraphConfig, cfg: VehicleToMa
 
     solve("ladder (30, 60) as built", ladder)
     for f in (2.0, 4.0):
-        solve(f"degenerate unaries' covariance x{f:g}", [with_covariance(u, u.covariance * f) if u.degenerate else u
-                                                         for u in ladder])
+        solve(
+            f"degenerate unaries' covariance x{f:g}",
+            [with_covariance(u, u.covariance * f) if u.degenerate else u for u in ladder],
+        )
     for yaw in (0.01, 0.003):
-        solve(f"gyro odometry {yaw} deg/s", ladder, dataclasses.replace(gcfg, odometry=dataclasses.replace(gcfg.odometry, yaw_deg_per_s=yaw)))
+        solve(
+            f"gyro odometry {yaw} deg/s",
+            ladder,
+            dataclasses.replace(gcfg, odometry=dataclasses.replace(gcfg.odometry, yaw_deg_per_s=yaw)),
+        )
     distance = []
     for u in ladder:
         run = runs[u.run]
@@ -170,13 +195,13 @@ def ladder_variants(store, sc, single, base, gcfg: GraphConfig, cfg: VehicleToMa
         solve(f"degenerate re-registered, tau {tau:g} s", [v if v.accepted else u for u, v in zip(ladder, redone)])
 
 
-def field_at_car_oracles(store, runs, T_sc, truth: SimTruth, nodes, cfg: VehicleToMapConfig,
-                         length_m: float = 300.0) -> dict[str, list[float]]:
+def field_at_car_oracles(
+    store, runs, T_sc, truth: SimTruth, nodes, cfg: VehicleToMapConfig, length_m: float = 300.0
+) -> dict[str, list[float]]:
     """Horizontal error at the car of four predictions of the true field from its values at (up to
     300 of) each submap's non-ground points."""
     rng = np.random.default_rng(0)
-    out: dict[str, list[float]] = {"rigid fit": [], "mean (translation only)": [], "affine fit": [],
-                                   "kriging": []}
+    out: dict[str, list[float]] = {"rigid fit": [], "mean (translation only)": [], "affine fit": [], "kriging": []}
     for u in nodes:
         run = runs[u.run]
         Tw = truth.world_poses_at(run.run, run.t[[u.node]])[0]

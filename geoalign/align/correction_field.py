@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import gtsam
 import numpy as np
@@ -199,7 +200,7 @@ def measurement_factor(m: FieldMeasurement, kernel: str, k: float):
 
 def interpolate(values: gtsam.Values, corners: list[tuple[int, float]]) -> np.ndarray:
     """The field (4,) from its grid nodes' values and bilinear weights."""
-    return sum(w * values.atVector(k) for k, w in corners)
+    return cast(np.ndarray, sum(w * values.atVector(k) for k, w in corners))  # corners: never empty
 
 
 def field_at(values: gtsam.Values, grid: FieldGrid, xy: np.ndarray) -> np.ndarray:
@@ -300,7 +301,7 @@ def map_pose_sigmas(
             joint = marginals.jointMarginalCovariance(gtsam.KeyVector(all_keys))
             C = np.block([[joint.at(a, b) for b in all_keys] for a in all_keys])
             sig.append(np.sqrt(np.diag(J @ C @ J.T)))
-        sig = np.array(sig)
-        return np.column_stack([np.interp(np.arange(len(keys)), idx, sig[:, d]) for d in range(6)])
+        sigmas = np.array(sig)
+        return np.column_stack([np.interp(np.arange(len(keys)), idx, sigmas[:, d]) for d in range(6)])
 
     return with_large_stack(compute, stack_mb)

@@ -1,4 +1,4 @@
-"""Map-to-vehicle alignment: warp the aerial map into the frame of the vehicle map (DESIGN §7).
+"""Map-to-vehicle alignment: warp the aerial map into the frame of the vehicle map.
 
 The DSM and the vehicle LiDAR map are cut into ``tile_m`` tiles. Per tile, GICP registers the
 DSM's points (with walls, and only where the vehicle saw anything) to the vehicle points: a

@@ -10,11 +10,9 @@ import numpy as np
 from geoalign.align.map_to_vehicle import TileGrid, TileResult, tile_corrections
 from geoalign.align.warp import warp_raster
 from geoalign.displacement import DisplacementField
-from geoalign.figures import pyplot, save_png
+from geoalign.figures import correction_arrows, pyplot, save_png
 from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
-
-ARROW_SCALE = 0.02  # arrows x50
 
 
 def draw_map_to_vehicle(
@@ -32,18 +30,7 @@ def draw_map_to_vehicle(
     solved = tile_corrections(K, centers)
     fig, ax = plt.subplots(1, 1, figsize=(8, 7))
     status = np.array([t.status for t in tiles])
-    q = ax.quiver(
-        centers[:, 0],
-        centers[:, 1],
-        solved[:, 0],
-        solved[:, 1],
-        np.linalg.norm(solved[:, :2], axis=1),
-        angles="xy",
-        scale_units="xy",
-        scale=ARROW_SCALE,
-        cmap="viridis",
-        width=0.003,
-    )
+    q = correction_arrows(ax, centers[:, :2], solved[:, :2])
     fig.colorbar(q, ax=ax, label="horizontal correction (m)")
     for s, marker, colour in (("no data", "s", "0.8"), ("rejected", "x", "r")):
         m = status == s

@@ -64,6 +64,7 @@ def run_map_to_vehicle_stage(
     store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
 ) -> StageOutcome:
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
+    store.require_aerial("map-to-vehicle alignment")
     aerial = [
         store.root / AERIAL_FILES[k] for k in ("dsm", "rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()
     ]

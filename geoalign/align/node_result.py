@@ -74,7 +74,8 @@ class NodeResult:
         """The inverse of ``to_columns``."""
         _, T = columns_to_poses(cols)
         cov = columns_to_covariances(cols)
-        kinds = {f.name: f.type for f in dataclasses.fields(NodeResult) if f.name not in _ARRAYS}
+        # f.type is the annotation's text here (postponed annotations); str() only tells mypy so
+        kinds = {f.name: str(f.type) for f in dataclasses.fields(NodeResult) if f.name not in _ARRAYS}
         cast = {"int": int, "bool": bool, "str": str, "float": float}
         out = []
         for i in range(len(T)):

@@ -89,7 +89,7 @@ def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToM
     xy = np.vstack([T[:, :2, 3] for T in poses])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
     return build_dsm_target(
-        store.read_dsm(), store.meta.origin, (lo[0], lo[1], hi[0], hi[1]), cfg.registration, with_walls=cfg.with_walls
+        store.read_dsm(), store.origin, (lo[0], lo[1], hi[0], hi[1]), cfg.registration, with_walls=cfg.with_walls
     )
 
 
@@ -171,6 +171,7 @@ def reregister_degenerate(
     with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
         target = dsm_target_for(store, sc.T, cfg) if todo else None
         for i in todo:
+            assert target is not None  # built whenever todo is non-empty
             u = results[i]
             again = register_from(
                 store, sc, u.run, u.node, range_m=u.range_m, start=poses[u.run][u.node], target=target, cfg=cfg, reg=reg

@@ -9,7 +9,7 @@ import numpy as np
 
 from geoalign.align.node_result import NodeResult
 from geoalign.align.vehicle_to_map import VehicleToMapConfig, node_submap
-from geoalign.figures import pyplot, save_png
+from geoalign.figures import correction_arrows, pyplot, save_png
 from geoalign.geometry import transform_points
 from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
@@ -43,18 +43,7 @@ def draw_vehicle_to_map(
     ok = [u for u in results if u.accepted]
     p = np.array([T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
     d = np.array([poses[u.run][u.node][:2, 3] - T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
-    q = ax_q.quiver(
-        p[:, 0],
-        p[:, 1],
-        d[:, 0],
-        d[:, 1],
-        np.linalg.norm(d, axis=1),
-        angles="xy",
-        scale_units="xy",
-        scale=0.02,
-        cmap="viridis",
-        width=0.003,
-    )
+    q = correction_arrows(ax_q, p, d)
     fig.colorbar(q, ax=ax_q, label="correction (m)")
     bad = np.array([T_sc[u.run][u.node][:2, 3] for u in results if not u.accepted]).reshape(-1, 2)
     ax_q.plot(bad[:, 0], bad[:, 1], "rx", ms=5, label="rejected registration")

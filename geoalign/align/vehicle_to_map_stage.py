@@ -71,6 +71,7 @@ def run_vehicle_to_map_stage(
 ) -> StageOutcome:
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
+    store.require_aerial("vehicle-to-map alignment")
     sc_dir = store.root / STAGES["graph"].relative
     inputs = {
         "self_consistent": digest_files([sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"]),
@@ -111,7 +112,7 @@ def align_vehicle_to_map(
 
 
 def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
-    write_table(folder / "poses.parquet", result.trajectories().to_table())
+    result.trajectories().write(folder / "poses.parquet")
     write_table(folder / "nodes.parquet", node_table(result))
     draw_vehicle_to_map(store, result.sc, result.poses, result.results, result.cfg, folder)
     return v2m_report(result)
@@ -121,7 +122,8 @@ class Flusher:
     """Writes finished node results to the work folder in small atomic chunks (for resuming)."""
 
     def __init__(self, work: Path, inputs: dict[str, str]) -> None:
-        self.work, self.inputs, self.buffer = work, inputs, []
+        self.work, self.inputs = work, inputs
+        self.buffer: list[NodeResult] = []
         work.mkdir(parents=True, exist_ok=True)
         write_json(work / "inputs.json", inputs)
 

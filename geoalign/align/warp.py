@@ -43,11 +43,11 @@ def warp_raster(
 
 def _cast(values: np.ndarray, like: Raster) -> np.ndarray:
     dtype = like.data.dtype
-    has_nodata = like.nodata is not None and np.isfinite(like.nodata)
+    nodata = like.nodata if like.nodata is not None and np.isfinite(like.nodata) else None  # finite or None
     if np.issubdtype(dtype, np.floating):
-        return (np.where(np.isfinite(values), values, like.nodata) if has_nodata else values).astype(dtype)
+        return (np.where(np.isfinite(values), values, nodata) if nodata is not None else values).astype(dtype)
     info = np.iinfo(dtype)
-    fill = like.nodata if has_nodata else 0
+    fill = nodata if nodata is not None else 0
     filled = np.where(np.isfinite(values), np.rint(values), fill)
     return np.clip(filled, info.min, info.max).astype(dtype)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +45,9 @@ def align_all(
     store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress, seconds: dict[str, float]
 ) -> dict[str, dict]:
     """The graph and the alignments the methods need (each skipped when current); their reports."""
-    stages = [("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress))]
+    stages: list[tuple[str, Callable[..., Any]]] = [
+        ("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress))
+    ]
     for method in ("vehicle-to-map", "map-to-vehicle"):
         if method in methods:
             stages.append(
@@ -109,22 +112,10 @@ def train_and_evaluate(
     digest = _digest(trained.model_path)
     cached = _cached_result(results / f"{name}.json", digest)
     if cached is None:
-        result = api.evaluate_localizer(
-            store=store,
-            model=model_dir,
-            labels="truth",
-            modality=modality,
-            out=results,
-            name=name,
-            preset=plan.localizer,
-            max_samples=plan.max_eval_samples,
-            seed=plan.seed,
-            device=plan.device,
-            progress=progress,
-        )
-        _save_errors(results / f"{name}.npz", result)
+        evaluate_into(results, name, store=store, model=model_dir, modality=modality, plan=plan, progress=progress)
         _stamp(results / f"{name}.json", digest, time.perf_counter() - t0)
         cached = _cached_result(results / f"{name}.json", digest)
+        assert cached is not None  # just written and stamped with this digest
     return ModelOutcome(
         method,
         modality,
@@ -134,6 +125,34 @@ def train_and_evaluate(
         results / f"{name}.npz",
         time.perf_counter() - t0,
     )
+
+
+def evaluate_into(
+    results: Path,
+    name: str,
+    *,
+    store: DatasetStore,
+    model: str | Path,
+    modality: str,
+    plan: BenchmarkPlan,
+    progress: Progress,
+) -> None:
+    """``results/<name>.json|.md|.npz``: the model (or ``baseline``) judged from priors around the
+    truth on the aerial map as delivered, as every row of the table is."""
+    result = api.evaluate_localizer(
+        store=store,
+        model=model,
+        labels="truth",
+        modality=modality,
+        out=results,
+        name=name,
+        preset=plan.localizer,
+        max_samples=plan.max_eval_samples,
+        seed=plan.seed,
+        device=plan.device,
+        progress=progress,
+    )
+    _save_errors(results / f"{name}.npz", result)
 
 
 def _training_seconds(model_dir: Path) -> float | None:
@@ -173,22 +192,10 @@ def evaluate_baseline(store: DatasetStore, out: Path, plan: BenchmarkPlan, progr
     key = hashlib.sha256(json.dumps([plan.localizer, plan.max_eval_samples, plan.seed]).encode()).hexdigest()[:16]
     cached = _cached_result(path, key)
     if cached is None:
-        result = api.evaluate_localizer(
-            store=store,
-            model="baseline",
-            labels="truth",
-            modality="dsm",
-            out=results,
-            name=BASELINE,
-            preset=plan.localizer,
-            max_samples=plan.max_eval_samples,
-            seed=plan.seed,
-            device=plan.device,
-            progress=progress,
-        )
-        _save_errors(results / f"{BASELINE}.npz", result)
+        evaluate_into(results, BASELINE, store=store, model="baseline", modality="dsm", plan=plan, progress=progress)
         _stamp(path, key, 0.0)
         cached = _cached_result(path, key)
+        assert cached is not None  # just written and stamped with this key
     return ModelOutcome("baseline", "dsm", cached["metrics"], cached["info"], None, results / f"{BASELINE}.npz")
 
 

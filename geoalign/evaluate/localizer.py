@@ -12,7 +12,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -33,6 +33,10 @@ from geoalign.localize.labels import LabelSource
 from geoalign.localize.samples import LocalizerDataset, build_sample_set, fixed_keys
 from geoalign.localize.train import torch_threads
 from geoalign.progress import NullProgress, Progress
+
+if TYPE_CHECKING:
+    from geoalign.localize.baseline import NCCBaseline
+    from geoalign.localize.model import Localizer
 
 GEOMETRY = ("grid_m", "extent_m", "search_m", "yaw_range_deg", "yaw_candidates", "height_scale_m")
 
@@ -59,7 +63,7 @@ class EvalResult:
         return js, md
 
 
-def _check_geometry(model: torch.nn.Module, cfg: LocalizerConfig, modality: str) -> None:
+def _check_geometry(model: Localizer | NCCBaseline, cfg: LocalizerConfig, modality: str) -> None:
     mc = model.cfg.to_dict()
     diff = [k for k in GEOMETRY if mc[k] != cfg.to_dict()[k]]
     if diff:
@@ -79,7 +83,8 @@ def _predict(
     modality: str,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """(mu, sigma) per key in the prior frame, and the model's seconds per frame."""
-    loader = DataLoader(dataset, batch_sampler=[keys[i : i + batch] for i in range(0, len(keys), batch)])
+    batches = [keys[i : i + batch] for i in range(0, len(keys), batch)]
+    loader = DataLoader(dataset, batch_sampler=cast(Any, batches))  # torch's stubs want lists; arrays work
     model = model.to(dev).eval()
     mus, sigmas, spent = [], [], 0.0
     with torch_threads(threads), progress.stage(f"evaluate {modality}", total=len(keys)) as bar, torch.no_grad():
@@ -95,7 +100,7 @@ def _predict(
 
 def evaluate(
     store: DatasetStore,
-    model: torch.nn.Module,
+    model: Localizer | NCCBaseline,
     labels_for_prior: LabelSource,
     modality: str,
     cfg: LocalizerConfig,

@@ -1,4 +1,4 @@
-"""Localization metrics (DESIGN §8): per-axis RMS / P50 / P99 and horizontal recall.
+"""Localization metrics: per-axis RMS / P50 / P99 and horizontal recall.
 
 Errors are the estimate against the truth, expressed in the *true vehicle frame*: longitudinal
 along the vehicle's x axis, lateral along its y axis, yaw as the wrapped heading difference.

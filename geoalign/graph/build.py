@@ -68,7 +68,17 @@ def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearF
             if np.isfinite(run.gnss_xyz[k, 0]) and run.t[k] - last_gnss >= cfg.gnss.every_s - 1e-6:
                 graph.add(gnss_factor(key, run.gnss_xyz[k], run.gnss_sigma[k], cfg.gnss))
                 last_gnss = run.t[k]
+        graph.add(tilt_prior(node_key(r, 0), run.T_init[0], cfg.tilt_prior_deg))
     return graph, values
+
+
+def tilt_prior(key: int, T: np.ndarray, sigma_deg: float) -> gtsam.PriorFactorPose3:
+    """A weak prior on the first node's roll and pitch (gravity, as the IMU sees it), and on
+    nothing else: GNSS positions alone leave the roll about a straight stretch of road free, and a
+    short drive (a few fixes in a line) would give gtsam an indeterminate system."""
+    free_rad, free_m = 1e3, 1e6  # yaw and position: no information
+    sigmas = np.array([np.radians(sigma_deg), np.radians(sigma_deg), free_rad, free_m, free_m, free_m])
+    return gtsam.PriorFactorPose3(key, gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(sigmas))
 
 
 def _split(values: gtsam.Values, runs: list[RunNodes]) -> list[np.ndarray]:
@@ -98,7 +108,7 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
     t2 = time.perf_counter()
     estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
     for _ in range(cfg.scale_refinements):
-        # the odometry's scale error is one constant per run (DESIGN §6), which a chain of
+        # the odometry's scale error is one constant per run, which a chain of
         # independent increments can only absorb as loose along-track noise: fit it, then trust
         # the odometry along-track as much as its random walk deserves
         T_now = _split(estimate, runs)

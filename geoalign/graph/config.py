@@ -93,6 +93,7 @@ class GraphConfig:
     odometry_scaled: OdometryNoise = field(default_factory=scaled_odometry_noise)
     gnss: GnssNoise = field(default_factory=GnssNoise)
     loops: LoopConfig = field(default_factory=LoopConfig)
+    tilt_prior_deg: float = 5.0  # weak prior on each run's first roll/pitch (graph/build.py: tilt_prior)
     max_iterations: int = 100
     marginal_every: int = 10  # marginals at every n-th node, interpolated between
     gnss_outage: tuple[str, float, float] | None = None  # (run, start offset s, duration s): tests

@@ -8,6 +8,7 @@ import numpy as np
 
 from geoalign.geometry import quat_of
 from geoalign.io.atomic import atomic_write_text
+from geoalign.types import TrajectorySet
 
 
 def tum_text(t: np.ndarray, T: np.ndarray) -> str:
@@ -25,10 +26,11 @@ def kitti_text(T: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.9e}" for v in P[:3, :4].ravel()) + "\n" for P in T)
 
 
-def write_trajectories(folder: Path, runs: list[str], t: list[np.ndarray], T: list[np.ndarray]) -> None:
+def write_trajectories(folder: Path, trajectories: TrajectorySet) -> None:
+    """``tum/<run>.txt``, ``kitti/<run>.txt`` and ``kitti/<run>_times.txt`` of every run."""
     (Path(folder) / "tum").mkdir(parents=True, exist_ok=True)
     (Path(folder) / "kitti").mkdir(parents=True, exist_ok=True)
-    for name, ti, Ti in zip(runs, t, T):
-        atomic_write_text(Path(folder) / "tum" / f"{name}.txt", tum_text(ti, Ti))
-        atomic_write_text(Path(folder) / "kitti" / f"{name}.txt", kitti_text(Ti))
-        atomic_write_text(Path(folder) / "kitti" / f"{name}_times.txt", "".join(f"{x:.6f}\n" for x in ti))
+    for tr in trajectories:
+        atomic_write_text(Path(folder) / "tum" / f"{tr.run}.txt", tum_text(tr.t, tr.T))
+        atomic_write_text(Path(folder) / "kitti" / f"{tr.run}.txt", kitti_text(tr.T))
+        atomic_write_text(Path(folder) / "kitti" / f"{tr.run}_times.txt", "".join(f"{x:.6f}\n" for x in tr.t))

@@ -53,8 +53,9 @@ def gnss_factor(k: int, xyz: np.ndarray, reported_sigma: np.ndarray, noise: Gnss
 def robust_gaussian(covariance: np.ndarray, kernel: str, k: float):
     """A Gaussian noise model under a Huber (convex: safe from a far initial guess) or Cauchy
     (redescending: ignores outliers) kernel of width ``k`` sigmas."""
-    estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[kernel]
-    return gtsam.noiseModel.Robust.Create(estimator.Create(k), gtsam.noiseModel.Gaussian.Covariance(covariance))
+    m = gtsam.noiseModel.mEstimator
+    create = {"huber": m.Huber.Create, "cauchy": m.Cauchy.Create}[kernel]  # the classes' join has no Create
+    return gtsam.noiseModel.Robust.Create(create(k), gtsam.noiseModel.Gaussian.Covariance(covariance))
 
 
 def loop_factor(k_a: int, k_b: int, T_a_b: np.ndarray, covariance: np.ndarray, kernel: str, k: float):

@@ -114,7 +114,7 @@ def robust_two_stage(
     base: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
     n: int,
-    make_factor: Callable[[int, str], object],
+    make_factor: Callable[[int, str], gtsam.NonlinearFactor],
     residual2: Callable[[int, gtsam.Values], float],
     prune_chi2: float,
     max_iterations: int,

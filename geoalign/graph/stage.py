@@ -62,9 +62,10 @@ def run_graph_stage(
 
 def write_graph(store: DatasetStore, result: GraphResult, folder: Path) -> dict[str, Any]:
     """The graph's files into ``folder``; returns its report."""
-    write_table(folder / "poses.parquet", result.trajectories().to_table())
+    trajectories = result.trajectories()
+    trajectories.write(folder / "poses.parquet")
     write_table(folder / "loop_closures.parquet", loop_columns(store.run_names, result))
-    write_trajectories(folder, store.run_names, [r.t for r in result.runs], result.T)
+    write_trajectories(folder, trajectories)
     draw_graph(result, folder / "graph.png")
     return graph_report(result)
 
@@ -100,9 +101,20 @@ def graph_report(result: GraphResult) -> dict[str, Any]:
         "loop_closures_rejected": len(result.loops) - n_acc,
         "loop_closures_pruned": len(result.pruned),
         "median_sigma_xy_m": float(np.median(np.concatenate([s[:, 3:5] for s in result.sigma]))),
+        **gnss_residuals(result),
         "odometry_scale": {r.run: r.scale for r in result.runs},  # fitted (1.0 when not refined)
         "timings_s": result.timings,
     }
+
+
+def gnss_residuals(result: GraphResult) -> dict[str, float]:
+    """How far the graph sits from its GNSS fixes (horizontal, at the nodes with a fix): what a
+    store without truth can say about the absolute fit. GNSS bias and multipath are part of it."""
+    d = np.concatenate([np.linalg.norm(r.gnss_xyz[:, :2] - T[:, :2, 3], axis=1) for r, T in zip(result.runs, result.T)])
+    d = d[np.isfinite(d)]
+    if not len(d):
+        return {}
+    return {"gnss_residual_rms_m": float(np.sqrt(np.mean(d**2))), "gnss_residual_p95_m": float(np.percentile(d, 95))}
 
 
 def read_loop_closures(store: DatasetStore) -> list[LoopClosure]:

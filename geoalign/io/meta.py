@@ -18,9 +18,18 @@ DATASET_YAML = "dataset.yaml"
 AERIAL_FILES = {"dsm": "aerial/dsm.tif", "rgb": "aerial/rgb.tif", "dsm_points": "aerial/dsm.laz"}
 GNSS_COLUMNS = ("t", "easting", "northing", "height", "sigma_e", "sigma_n", "sigma_u")
 STAGE_KINDS = ("graphs", "aligned", "models", "reports")
-_REQUIRED_KEYS = ("schema_version", "name", "crs", "origin", "T_vehicle_lidar", "lidar", "runs")
-_OPTIONAL_KEYS = ("aerial", "split", "provenance")
+_REQUIRED_KEYS = ("schema_version", "name", "crs", "origin", "runs")
+# a store made by importing aerial data first has no sensor rig yet: lidar and T_vehicle_lidar
+# come with its first drive (and are then required)
+_OPTIONAL_KEYS = ("T_vehicle_lidar", "lidar", "aerial", "split", "provenance")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def check_run_name(run: str) -> str:
+    """``run`` if it is a valid run name (it becomes a folder name under runs/)."""
+    if not isinstance(run, str) or not _NAME_RE.match(run):
+        raise GeoalignError(f"invalid run name {run!r}: letters, digits, '_', '-', '.' only")
+    return run
 
 
 def _run_file(run: str, name: str) -> str:
@@ -109,9 +118,9 @@ class DatasetMeta:
     crs: str
     origin: tuple[float, float, float]  # map coordinates of the local frame's origin
     T_vehicle_lidar: np.ndarray
-    lidar: LidarInfo
+    lidar: LidarInfo | None  # None only in a store without runs
     runs: tuple[RunInfo, ...]
-    aerial: tuple[str, ...] = ("dsm",)  # products present: dsm (required), rgb, dsm_points
+    aerial: tuple[str, ...] = ("dsm",)  # products present: none yet, or dsm and optionally rgb, dsm_points
     split: Split | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
@@ -151,7 +160,7 @@ class DatasetMeta:
             "crs": self.crs,
             "origin": list(self.origin),
             "T_vehicle_lidar": self.T_vehicle_lidar.tolist(),
-            "lidar": {k: getattr(lidar, k) for k in LidarInfo.__dataclass_fields__},
+            **({"lidar": {k: getattr(lidar, k) for k in LidarInfo.__dataclass_fields__}} if lidar is not None else {}),
             "aerial": list(self.aerial),
             "runs": [{k: getattr(r, k) for k in RunInfo.__dataclass_fields__} for r in self.runs],
         }
@@ -174,6 +183,7 @@ class DatasetMeta:
         meta, problems = _parse_meta(data)
         if problems:
             raise GeoalignError("\n".join(problems))
+        assert meta is not None  # _parse_meta returns None only with problems
         return meta
 
 
@@ -184,7 +194,7 @@ def _parse_meta(data: Any) -> tuple[DatasetMeta | None, list[str]]:
         return None, [f"{w}: expected a mapping at the top level"]
     version = p.get(data, "schema_version", w)
     if version is None:
-        return None, p.items
+        return None, p.items or [f"{w}: schema_version must not be empty"]
     if version != SCHEMA_VERSION:
         # Another version may use other keys: report only this.
         return None, [f"schema version {version} is not supported (this geoalign reads version {SCHEMA_VERSION})"]
@@ -204,16 +214,18 @@ def _parse_meta(data: Any) -> tuple[DatasetMeta | None, list[str]]:
     origin = p.get(data, "origin", w)
     if origin is not None and not _is_vector(origin, 3):
         p.add(f"{w}: origin must be [E, N, H] (3 finite numbers), got {origin!r}")
-    T = p.get(data, "T_vehicle_lidar", w)
+    T = data.get("T_vehicle_lidar", np.eye(4).tolist())
     if T is not None:
         why = _rigid_problem(T)
         if why:
             p.add(f"{w}: T_vehicle_lidar is not a rigid 4x4 transform ({why})")
-    lidar = _parse_lidar(p, data.get("lidar"), f"{w}: lidar") if "lidar" in data else p.get(data, "lidar", w)
+    lidar = _parse_lidar(p, data.get("lidar"), f"{w}: lidar") if "lidar" in data else None
     runs = _parse_runs(p, p.get(data, "runs", w), w)
+    if runs and "lidar" not in data:
+        p.add(f"{w}: missing key 'lidar' (a store with runs needs its LiDAR's description)")
     aerial = tuple(data.get("aerial", ["dsm"]) or [])
-    if not set(aerial) <= set(AERIAL_FILES) or "dsm" not in aerial:
-        p.add(f"{w}: aerial must list 'dsm' and optionally 'rgb', 'dsm_points', got {list(aerial)}")
+    if not set(aerial) <= set(AERIAL_FILES) or (aerial and "dsm" not in aerial):
+        p.add(f"{w}: aerial must be empty or list 'dsm' and optionally 'rgb', 'dsm_points', got {list(aerial)}")
     split = _parse_split(p, data["split"], f"{w}: split") if data.get("split") is not None else None
     prov = data.get("provenance") or {}
     if not isinstance(prov, dict):

@@ -104,7 +104,7 @@ def read_laz(path: str | os.PathLike) -> tuple[np.ndarray, str | None, dict[str,
     except Exception as exc:  # laspy surfaces pyproj/VLR errors in several types
         raise GeoalignError(f"{path}: unreadable CRS in the LAS header ({exc})") from exc
     xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
-    extra = {
+    extra: dict[str, np.ndarray] = {
         "classification": np.asarray(las.classification, dtype=np.uint8),
         "intensity": np.asarray(las.intensity, dtype=np.uint16),
     }
@@ -153,6 +153,7 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if len(body) < n_vertex * dtype.itemsize:
         raise GeoalignError(f"{path}: PLY file is truncated ({len(body)} of {n_vertex * dtype.itemsize} data bytes)")
     rec = np.frombuffer(body, dtype=dtype, count=n_vertex)
+    assert dtype.names is not None  # a structured dtype, built from props
     return {name: rec[name].copy() for name in dtype.names}
 
 

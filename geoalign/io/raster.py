@@ -11,6 +11,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pyproj
@@ -92,7 +93,8 @@ class Raster:
         h, w = self.shape
         cols = np.array([0, w, w, 0], dtype=np.float64)
         rows = np.array([0, 0, h, h], dtype=np.float64)
-        xs, ys = self.transform @ (cols, rows)
+        # cast: affine's stubs type only float tuples, but it applies to arrays element-wise too
+        xs, ys = cast(Any, self.transform) @ (cols, rows)
         return float(np.min(xs)), float(np.min(ys)), float(np.max(xs)), float(np.max(ys))
 
     def xy_to_rowcol(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,7 +104,8 @@ class Raster:
 
     def rowcol_to_xy(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Map coordinates of continuous (row, col); integers give pixel centres."""
-        x, y = self.transform @ (np.asarray(col, dtype=np.float64) + 0.5, np.asarray(row, dtype=np.float64) + 0.5)
+        t = cast(Any, self.transform)  # see bounds(): the stubs miss array operands
+        x, y = t @ (np.asarray(col, dtype=np.float64) + 0.5, np.asarray(row, dtype=np.float64) + 0.5)
         return np.asarray(x), np.asarray(y)
 
     def _missing(self, v: np.ndarray) -> np.ndarray:

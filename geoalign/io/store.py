@@ -1,4 +1,4 @@
-"""The dataset store on disk (DESIGN §5, docs/data-format.md): metadata, readers and a writer.
+"""The dataset store on disk (docs/data-format.md): metadata, readers and a writer.
 
 The pipeline only ever opens a store through ``DatasetStore.open``, which validates everything it
 will need up front and reports all problems in one error. ``truth/`` is for the simulator and the
@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-import rasterio
 import yaml
 
 from geoalign.errors import GeoalignError
+from geoalign.io.aerial_checks import laz_problems, raster_problems
 from geoalign.io.atomic import atomic_write_text
 from geoalign.io.meta import (  # noqa: F401  (re-exported: the store's public names)
     _NAME_RE,
@@ -33,6 +33,7 @@ from geoalign.io.meta import (  # noqa: F401  (re-exported: the store's public n
     _parse_meta,
     _plain,
     _run_file,
+    check_run_name,
     points_in_polygon,
 )
 from geoalign.io.pointcloud import read_laz, write_laz
@@ -95,6 +96,7 @@ class DatasetStore:
         if problems:
             # one line, so the CLI's single error line names every problem
             raise GeoalignError(f"invalid dataset store {root}: " + "; ".join(problems))
+        assert meta is not None  # _parse_meta returns None only with problems
         return cls(root, meta)
 
     @property
@@ -120,7 +122,21 @@ class DatasetStore:
         self.meta.run(run)  # unknown run: clear error
         return self.root / _run_file(run, name)
 
+    @property
+    def has_aerial(self) -> bool:
+        """Whether the store holds an aerial DSM yet (a store may hold drives first)."""
+        return "dsm" in self.meta.aerial
+
+    def require_aerial(self, what: str) -> None:
+        """One clear error for a stage that needs the aerial map in a store that has none yet."""
+        if not self.has_aerial:
+            raise GeoalignError(
+                f"{what} needs an aerial DSM, and {self.root} has none yet: "
+                f"add one with `geoalign import aerial {self.root} --dsm FILE`"
+            )
+
     def read_dsm(self) -> Raster:
+        self.require_aerial("reading the DSM")
         return read_raster(self.root / AERIAL_FILES["dsm"])
 
     def read_rgb(self) -> Raster:
@@ -215,29 +231,18 @@ def _check_files(root: Path, meta: DatasetMeta) -> list[str]:
         if missing:
             problems.append(f"{rel}: missing column(s) {', '.join(missing)}")
 
-    def raster(rel: str, bands: int) -> None:
-        path = root / rel
-        if not path.is_file():
-            problems.append(f"missing {rel}")
-            return
-        try:
-            with rasterio.Env(GDAL_PAM_ENABLED="NO"), rasterio.open(path) as ds:
-                crs, count = ds.crs, ds.count
-        except rasterio.errors.RasterioError as exc:
-            problems.append(f"{rel}: not a readable GeoTIFF ({exc})")
-            return
-        if crs is None or not same_crs(crs.to_wkt(), meta.crs):
-            problems.append(
-                f"{rel}: CRS {crs.to_string() if crs else 'missing'} differs from dataset.yaml's {meta.crs}"
+    for kind, bands, dtype in (("dsm", 1, "float"), ("rgb", 3, "uint8")):
+        rel = AERIAL_FILES[kind]
+        if kind in meta.aerial:
+            path = root / rel
+            found = (
+                raster_problems(path, rel, meta.crs, bands=bands, dtype=dtype) if path.is_file() else [f"missing {rel}"]
             )
-        if count < bands:
-            problems.append(f"{rel}: has {count} band(s), needs {bands}")
-
-    raster(AERIAL_FILES["dsm"], 1)
-    if "rgb" in meta.aerial:
-        raster(AERIAL_FILES["rgb"], 3)
-    if "dsm_points" in meta.aerial and not (root / AERIAL_FILES["dsm_points"]).is_file():
-        problems.append(f"missing {AERIAL_FILES['dsm_points']}")
+            problems.extend(found)
+    if "dsm_points" in meta.aerial:
+        rel = AERIAL_FILES["dsm_points"]
+        path = root / rel
+        problems.extend(laz_problems(path, rel, meta.crs) if path.is_file() else [f"missing {rel}"])
     for run in meta.runs:
         table(_run_file(run.name, "gnss.parquet"), GNSS_COLUMNS)
         table(_run_file(run.name, "odometry.parquet"), POSE_COLUMNS)
@@ -331,7 +336,4 @@ class StoreWriter:
 
 
 def _safe(run: str) -> str:
-    """``run`` if it is a valid run name (it becomes a folder name)."""
-    if not isinstance(run, str) or not _NAME_RE.match(run):
-        raise GeoalignError(f"invalid run name {run!r}: letters, digits, '_', '-', '.' only")
-    return run
+    return check_run_name(run)

@@ -27,6 +27,8 @@ from geoalign.localize.raster import aerial_channels
 class NCCBaseline(nn.Module):
     """Same interface as ``Localizer``: forward(online, aerial) -> {mu, sigma, prob}."""
 
+    yaws: torch.Tensor  # a registered buffer (Module.__getattr__ is typed Tensor | Module)
+
     def __init__(
         self,
         cfg: LocalizerConfig,

@@ -115,7 +115,8 @@ class LocalizerConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise GeoalignError(f"unknown localizer config key(s) {unknown}")
-        return LocalizerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return LocalizerConfig(**kwargs)
 
     def sample_key(self) -> str:
         """Digest of the fields that shape an online raster (the cache key)."""

@@ -11,7 +11,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.model import Localizer
 from geoalign.localize.raster import ONLINE_CHANNELS, AerialMaps, AerialPatch, aerial_channels, aerial_patch
 from geoalign.localize.samples import OnlineRasterBuilder
+
+if TYPE_CHECKING:
+    from geoalign.localize.baseline import NCCBaseline
 
 
 class Estimate(NamedTuple):
@@ -63,7 +66,7 @@ def _as_tensor(a: np.ndarray | torch.Tensor | AerialPatch, what: str, channels: 
     return t
 
 
-def prepare_inputs(model: torch.nn.Module, online_raster, aerial_patch) -> tuple[torch.Tensor, torch.Tensor]:
+def prepare_inputs(model: Localizer | NCCBaseline, online_raster, aerial_patch) -> tuple[torch.Tensor, torch.Tensor]:
     cfg: LocalizerConfig = model.cfg
     on = _as_tensor(online_raster, "online raster", len(ONLINE_CHANNELS), cfg.raster_px)
     ae = _as_tensor(aerial_patch, "aerial patch", len(aerial_channels(model.modality)), cfg.patch_px)
@@ -73,7 +76,7 @@ def prepare_inputs(model: torch.nn.Module, online_raster, aerial_patch) -> tuple
 
 
 @torch.no_grad()
-def localize(model: torch.nn.Module, online_raster, aerial_patch) -> Estimate:
+def localize(model: Localizer | NCCBaseline, online_raster, aerial_patch) -> Estimate:
     """(x, y, θ, σx, σy, σθ) of the vehicle in the prior frame, from one online raster and patch."""
     on, ae = prepare_inputs(model, online_raster, aerial_patch)
     model.eval()
@@ -97,7 +100,7 @@ class WindowLocalization:
 
 
 def localize_window(
-    model: torch.nn.Module,
+    model: Localizer | NCCBaseline,
     *,
     builder: OnlineRasterBuilder,
     maps: AerialMaps,
@@ -138,7 +141,7 @@ def _view(a: np.ndarray) -> np.ndarray:
 
 
 def localization_figure(
-    model: torch.nn.Module, online_raster, aerial_patch, path: str | os.PathLike, title: str = ""
+    model: Localizer | NCCBaseline, online_raster, aerial_patch, path: str | os.PathLike, title: str = ""
 ) -> Path:
     """A PNG like the reference's Fig. 5: inputs, embeddings (first 3 PCA components), cost volume."""
     plt = pyplot()

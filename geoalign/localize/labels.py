@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import POSE_COLUMNS, columns_to_poses, read_table
 from geoalign.localize.config import check_modality
+from geoalign.types import TrajectorySet
 
 SIGMA_COLUMNS = ("sigma_x", "sigma_y", "sigma_yaw")
 
@@ -87,6 +89,7 @@ class LabelSource:
 def store_rasters(store: DatasetStore, modality: str) -> tuple[Raster, Raster | None]:
     """The store's DSM and, when the modality needs it, its orthophoto."""
     check_modality(modality)
+    store.require_aerial("the localizer")
     rgb = store.read_rgb() if "rgb" in modality else None
     return store.read_dsm(), rgb
 
@@ -94,7 +97,7 @@ def store_rasters(store: DatasetStore, modality: str) -> tuple[Raster, Raster | 
 def labels_from_poses(
     store: DatasetStore,
     name: str,
-    poses: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    poses: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
     modality: str,
     default_sigma: tuple[float, float, float] = (0.1, 0.1, math.radians(0.2)),
     dsm: Raster | None = None,
@@ -114,6 +117,15 @@ def labels_from_poses(
     if not runs:
         raise GeoalignError(f"label source {name!r} has no runs")
     return LabelSource(name, runs, store_dsm, store_rgb, truth_frame, tuple(store.origin))
+
+
+def labels_from_trajectories(
+    store: DatasetStore, name: str, trajectories: TrajectorySet, modality: str, **kwargs
+) -> LabelSource:
+    """Labels from a graph-like stage's trajectories: sigma (x, y, yaw) are the body-frame marginal
+    sigmas (tx, ty, rz)."""
+    poses = {tr.run: (tr.t, tr.T, tr.sigma[:, [3, 4, 2]]) for tr in trajectories}
+    return labels_from_poses(store, name, poses, modality, **kwargs)
 
 
 def labels_from_poses_parquet(

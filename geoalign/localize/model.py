@@ -62,6 +62,10 @@ class UNet(nn.Module):
 class Localizer(nn.Module):
     """Online encoder + geospatial encoder + cost volume (rotated templates or polar yaw) + Gaussian fit."""
 
+    # registered buffers (Module.__getattr__ is typed Tensor | Module)
+    yaws: torch.Tensor
+    online_scale: torch.Tensor
+
     def __init__(self, cfg: LocalizerConfig, modality: str) -> None:
         super().__init__()
         self.cfg, self.modality = cfg, check_modality(modality)

@@ -156,6 +156,7 @@ def aerial_patch(
         rel = np.clip(h - maps.origin[2] - z_vehicle, *cfg.dsm_range_m) / cfg.height_scale_m
         bands.append(np.where(missing, 0.0, rel))
     if "rgb" in modality:
+        assert maps.rgb is not None  # channels_available() above raised otherwise
         coords = _pixel_coords(maps.rgb, x_map, y_map, "orthophoto")
         for b in range(3):
             v = map_coordinates(maps.rgb.data[b], coords, order=1, mode="nearest", prefilter=False, output=np.float32)

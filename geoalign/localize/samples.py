@@ -20,6 +20,7 @@ from torch.utils.data import Dataset
 
 from geoalign.errors import GeoalignError
 from geoalign.io.atomic import PARTIAL_MARK, check_writable
+from geoalign.io.spins import SpinReader
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
@@ -102,7 +103,7 @@ class OnlineRasterBuilder:
 
     def __init__(self, store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig) -> None:
         self.store, self.labels, self.cfg = store, labels, cfg
-        self._readers: dict[str, object] = {}
+        self._readers: dict[str, SpinReader] = {}
         self._spins: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def _spin(self, run: str, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -213,6 +214,7 @@ def _build_online(
     n = cfg.raster_px
     shape = (len(index), 4, n, n)
     tmp = None
+    out: np.ndarray
     if path is not None:
         check_writable(path.parent)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -231,6 +233,7 @@ def _build_online(
                     empty[i] = True
                 bar.advance()
         if tmp is not None:
+            assert path is not None and isinstance(out, np.memmap)  # tmp is set only with path, for open_memmap
             out.flush()
             del out
             os.replace(tmp, path)

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -86,7 +86,7 @@ def _worker_init(_: int) -> None:
 def _loader(dataset: LocalizerDataset, keys: list[np.ndarray], workers: int) -> DataLoader:
     return DataLoader(
         dataset,
-        batch_sampler=keys,
+        batch_sampler=cast(Any, keys),  # torch's stubs want lists of indices; index arrays work the same
         num_workers=workers,
         worker_init_fn=_worker_init if workers else None,
         persistent_workers=False,
@@ -110,7 +110,9 @@ class _Run:
         self.cfg, self.device = cfg, device
         self.model = Localizer(cfg, modality).to(device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.step, self.losses, self.validation = 0, [], []
+        self.step = 0
+        self.losses: list[float] = []
+        self.validation: list[dict[str, float]] = []
 
     def state(self, labels_digest: str) -> dict[str, Any]:
         return {

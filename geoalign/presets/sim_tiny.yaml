@@ -10,7 +10,7 @@ drives:
   runs: 2
   run_length_m: 450.0
 lidar:
-  azimuth_resolution_deg: 1.0  # coarser than the sensor's 0.2 deg: a store of ~100 MB, not GBs
+  azimuth_resolution_deg: 1.0  # coarser than the sensor's 0.2 deg: a store of ~150 MB, not GBs
   max_range_m: 120.0
 aerial:
   margin_m: 40.0

@@ -1,10 +1,10 @@
 """The DSM as a registration target: a 2.5D surface with vertical faces at height steps.
 
 An airborne DSM sees roofs and ground but almost no walls, while a car's LiDAR sees mostly walls.
-Registering one to the other then pulls the walls onto roof edges (DESIGN §9: 0.38 m error). So the
-target gets points down every height step between neighbouring pixels, placed on the boundary
-between them: the walls have counterparts. ``dsm_points_in_bounds`` crops the raw airborne points
-so both targets can be compared (bench/bench_registration.py).
+Registering one to the other then pulls the walls onto roof edges. So the target gets points down
+every height step between neighbouring pixels, placed on the boundary between them: the walls have
+counterparts. ``dsm_points_in_bounds`` crops the raw airborne points so both targets can be
+compared (bench/bench_registration.py).
 """
 
 from __future__ import annotations

@@ -295,6 +295,7 @@ def _inlier_fit(
     if not np.all(np.isfinite(T)):
         return float("nan"), float("nan"), np.zeros(3)
     moved = source.points @ T[:3, :3].T + T[:3, 3]
+    assert target.tree is not None  # register() returned early for an empty target
     idx, sq = target.tree.batch_nearest_neighbor_search(moved, threads)
     idx = np.asarray(idx, dtype=np.int64).ravel()
     sq = np.asarray(sq, dtype=np.float64).ravel()

@@ -55,7 +55,9 @@ def route_path(
     roads: RoadNetwork, route: list[tuple[int, int]], cfg: DriveConfig
 ) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The lane-centre path (K,2) at 0.25 m spacing, its speed limit (K,), and junction indices."""
-    pieces, limits, junctions = [], [], []
+    pieces: list[np.ndarray] = []
+    limits: list[np.ndarray] = []
+    junctions: list[int] = []
     for i, (e, start) in enumerate(route):
         edge = roads.edges[e]
         line = resample_polyline(roads.oriented_polyline(e, start), 1.0)

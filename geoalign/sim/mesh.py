@@ -85,7 +85,8 @@ class MeshBuilder:
     def __init__(self) -> None:
         self._verts: list[np.ndarray] = []
         self._tris: list[np.ndarray] = []
-        self._attrs: list[tuple[int, int, tuple[int, int, int], float, int]] = []
+        # (class, object, RGB albedo, reflectivity, triangle count); albedo length is not checked here
+        self._attrs: list[tuple[int, int, tuple[int, ...], float, int]] = []
         self._n = 0
 
     def add(self, verts, tris, cls: SurfaceClass, obj: int, albedo, reflectivity: float) -> None:

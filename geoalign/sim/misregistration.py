@@ -1,4 +1,4 @@
-"""The smooth misregistration field of the aerial products (DESIGN §4, §6).
+"""The smooth misregistration field of the aerial products.
 
 The aerial data depicts the world point ``p`` at the map position ``E(p) = p + d(p)``, with
 ``d = (dx, dy, dz)`` a smooth field: a constant offset, a small rigid rotation about the area

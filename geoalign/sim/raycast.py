@@ -30,8 +30,8 @@ class RayCaster:
 
     def __init__(self, mesh: SceneMesh) -> None:
         self.mesh = mesh
-        self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self._scene, mesh.vertices.astype(np.float32), mesh.triangles.astype(np.int32))
+        self.scene = rtcore_scene.EmbreeScene()  # the Embree scene (the bench times it bare)
+        TriangleMesh(self.scene, mesh.vertices.astype(np.float32), mesh.triangles.astype(np.int32))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray, max_distance: float = np.inf) -> RayHits:
         """Cast rays from ``origins`` (N,3) along unit ``directions`` (N,3)."""
@@ -39,7 +39,7 @@ class RayCaster:
         d = np.ascontiguousarray(directions, dtype=np.float32)
         if len(o) == 0:
             return RayHits(np.zeros(0), np.zeros(0, dtype=np.int64))
-        out = self._scene.run(o, d, output=1)
+        out = self.scene.run(o, d, output=1)
         tri = out["primID"].astype(np.int64)
         dist = out["tfar"].astype(np.float64)
         miss = (out["geomID"] < 0) | (tri < 0) | ~(dist <= max_distance)

@@ -21,5 +21,6 @@ def choose_eval_region(xy: np.ndarray, fraction: float, candidates: int = 15) ->
             err = abs(inside - fraction)
             if err < best_err - 1e-9:
                 best, best_err = a, err
+    assert best is not None  # the first candidate's finite error always beats inf
     a, b = best, best + size
     return np.array([[a[0], a[1]], [b[0], a[1]], [b[0], b[1]], [a[0], b[1]]])

@@ -8,6 +8,7 @@ from functools import cached_property
 import numpy as np
 
 from geoalign.displacement import DisplacementField, field_from_raster
+from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses
 from geoalign.io.raster import read_raster
 from geoalign.io.store import DatasetStore
@@ -23,14 +24,12 @@ class SimTruth:
     @staticmethod
     def of(store: DatasetStore) -> SimTruth:
         if not store.has_truth:
-            from geoalign.errors import GeoalignError
-
             raise GeoalignError(f"{store.root} has no truth/ (only simulated stores do)")
         return SimTruth(store)
 
     def _field(self, name: str) -> DisplacementField:
         r = read_raster(self.store.truth_path(f"misregistration_{name}.tif"))
-        return field_from_raster(r.data, r.transform, tuple(self.store.meta.origin[:2]))
+        return field_from_raster(r.data, r.transform, self.store.meta.origin[:2])
 
     @cached_property
     def field_dsm(self) -> DisplacementField:

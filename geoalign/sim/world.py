@@ -1,4 +1,4 @@
-"""``simulate``: the whole synthetic world, written as one dataset store (DESIGN §5, §6).
+"""``simulate``: the whole synthetic world, written as one dataset store.
 
 Order: roads -> scene (two epochs) -> misregistration fields -> aerial DSM/points/RGB ->
 drives -> per run GNSS, odometry and LiDAR spins -> split -> truth. The store is written into a
@@ -18,7 +18,7 @@ from geoalign.config import SimConfig, to_dict
 from geoalign.displacement import DisplacementField
 from geoalign.io.atomic import atomic_dir, check_writable
 from geoalign.io.raster import Raster
-from geoalign.io.store import SCHEMA_VERSION, DatasetMeta, RunInfo, Split, StoreWriter
+from geoalign.io.store import SCHEMA_VERSION, DatasetMeta, LidarInfo, RunInfo, Split, StoreWriter
 from geoalign.progress import NullProgress, Progress
 from geoalign.sim.aerial import MapGrid, render_dsm, render_rgb, sample_dsm_points
 from geoalign.sim.drives import Drive, plan_routes, simulate_drive
@@ -156,15 +156,15 @@ def _write_run(writer, cfg: SimConfig, caster: RayCaster, drive: Drive, rng, pro
 
 def _meta(cfg: SimConfig, runs: list[RunInfo], region: np.ndarray) -> DatasetMeta:
     lc = cfg.lidar
-    lidar = {
-        "model": "Pandar40P-like (simulated)",
-        "channels": len(PANDAR40P_ELEVATIONS_DEG),
-        "elevations_deg": [float(e) for e in PANDAR40P_ELEVATIONS_DEG],
-        "rate_hz": lc.rate_hz,
-        "azimuth_resolution_deg": lc.azimuth_resolution_deg,
-        "max_range_m": lc.max_range_m,
-        "range_noise_m": lc.range_noise_m,
-    }
+    lidar = LidarInfo(
+        model="Pandar40P-like (simulated)",
+        channels=len(PANDAR40P_ELEVATIONS_DEG),
+        elevations_deg=tuple(float(e) for e in PANDAR40P_ELEVATIONS_DEG),
+        rate_hz=lc.rate_hz,
+        azimuth_resolution_deg=lc.azimuth_resolution_deg,
+        max_range_m=lc.max_range_m,
+        range_noise_m=lc.range_noise_m,
+    )
     return DatasetMeta(
         schema_version=SCHEMA_VERSION,
         name=cfg.name,

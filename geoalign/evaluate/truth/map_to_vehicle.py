@@ -25,11 +25,11 @@ from geoalign.align.map_to_vehicle import (
     solve_tile_graph,
     warp_field,
 )
-from geoalign.align.map_to_vehicle_figure import ARROW_SCALE, frame
+from geoalign.align.map_to_vehicle_figure import frame
 from geoalign.align.map_to_vehicle_stage import MapToVehicleResult
 from geoalign.displacement import DisplacementField
 from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
-from geoalign.figures import pyplot, save_png
+from geoalign.figures import correction_arrows, pyplot, save_png
 from geoalign.io.raster import Raster
 from geoalign.io.stage import STAGES, Judge
 from geoalign.io.store import DatasetStore
@@ -87,21 +87,13 @@ def truth_panels(grid: TileGrid, K: np.ndarray, centers: np.ndarray, pairs, ax_t
     i = np.concatenate([grid.index_of(T_sc[:, :2, 3]) for T_sc, _ in pairs])
     keep = i >= 0
     n = np.bincount(i[keep], minlength=len(grid))
-    mean = np.column_stack([np.bincount(i[keep], weights=need[keep, a], minlength=len(grid)) for a in (0, 1)])
+    # float64 (weighted bincount), though numpy's stubs type bincount as integer
+    mean: np.ndarray = np.column_stack(
+        [np.bincount(i[keep], weights=need[keep, a], minlength=len(grid)) for a in (0, 1)]
+    )
     has = n > 0
     mean[has] /= n[has, None]
-    q = ax_true.quiver(
-        centers[has, 0],
-        centers[has, 1],
-        mean[has, 0],
-        mean[has, 1],
-        np.linalg.norm(mean[has], axis=1),
-        angles="xy",
-        scale_units="xy",
-        scale=ARROW_SCALE,
-        cmap="viridis",
-        width=0.003,
-    )
+    q = correction_arrows(ax_true, centers[has, :2], mean[has])
     fig.colorbar(q, ax=ax_true, label="m")
     frame(ax_true, grid, "true correction where the vehicle drove (tile mean over graph nodes)")
     rms = per_tile_residual(grid, K, pairs)
