@@ -39,6 +39,9 @@ def friendly_errors(fn: Callable) -> Callable:
             _fail(str(exc))
         except PermissionError as exc:
             _fail(f"permission denied: {exc.filename or exc}")
+        except OSError as exc:  # a full disk, a vanished mount: the system's words and the file
+            where = f": {exc.filename}" if exc.filename else ""
+            _fail(f"{exc.strerror or exc}{where}")
         except KeyboardInterrupt:
             _fail("interrupted; nothing half-written was left behind")
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from geoalign.io.lock import leftovers
 from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
 
@@ -34,6 +35,7 @@ def dataset_summary(store: DatasetStore) -> dict[str, Any]:
         "eval_region_local": np.asarray(meta.split.eval_region).tolist() if meta.split else None,
         "eval_share_of_poses": float(store.in_eval_region(xy).mean()) if meta.split and len(xy) else None,
         "has_truth": store.has_truth,
+        "leftovers": [str(p.relative_to(store.root)) for p in leftovers(store.root)],
     }
 
 
@@ -66,6 +68,12 @@ def summary_table(s: dict[str, Any]):
         "none (no held-out region)" if share is None else f"held-out region, {100 * share:.1f}% of GNSS fixes inside",
     )
     t.add_row("truth", "yes (simulator)" if s["has_truth"] else "no")
+    if s["leftovers"]:
+        t.add_row(
+            "leftovers",
+            f"[yellow]{len(s['leftovers'])} from interrupted writes[/] (the next writing command "
+            f"removes them): {', '.join(s['leftovers'][:4])}" + (" ..." if len(s["leftovers"]) > 4 else ""),
+        )
     return t
 
 

@@ -305,3 +305,27 @@ def test_fill_gaps_closes_small_holes_only(real_data, tmp_path):
     r, c = new[0]
     window = b[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2]
     assert b[r, c] >= np.nanmin(window)
+
+
+def test_a_mosaic_of_tiles_in_mixed_crss(real_data, tmp_path):
+    """Two Eugene tiles, one in Oregon state plane (m, heights US feet), one geographic, mosaicked
+    into UTM 10N: every point of both, each converted from its own CRS."""
+    bmx, dd = real_data / "aerial/pdal/autzen-bmx-2010.las", real_data / "aerial/pdal/autzen-dd.las"
+    done = import_aerial(tmp_path / "s", crs="EPSG:32610", dsm=[str(bmx), str(dd)], resolution=10.0)
+    raw_bmx, _ = _raw(bmx)
+    raw_dd, _ = _raw(dd)
+    e1, n1 = pyproj.Transformer.from_crs("EPSG:2991", "EPSG:32610", always_xy=True).transform(
+        raw_bmx[:, 0], raw_bmx[:, 1]
+    )
+    e2, n2 = pyproj.Transformer.from_crs("EPSG:4326", "EPSG:32610", always_xy=True).transform(
+        raw_dd[:, 0], raw_dd[:, 1]
+    )
+    expected = np.vstack([np.column_stack([e1, n1, raw_bmx[:, 2] * US_FT]), np.column_stack([e2, n2, raw_dd[:, 2]])])
+    assert done.points_kept == len(expected) == 829 + 1065
+    got, _ = _store_points(tmp_path / "s")
+    # the same points in some order: match each expected point to its nearest stored one
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(got).query(expected)
+    assert d.max() < 0.01
+    _opened(tmp_path / "s", "EPSG:32610", ("dsm", "dsm_points"))

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from geoalign.cli import app
 from geoalign.io.store import DatasetStore
 
-runner = CliRunner()
+runner = CliRunner(env={"COLUMNS": "240"})  # wide: rich does not wrap the lines checked here
 
 
 @pytest.fixture(scope="module")
@@ -20,14 +20,16 @@ def kitti_store(real_data, tmp_path_factory):
     drive = real_data / "kitti_raw_2011_09_26_drive_0009" / "2011_09_26"
     result = runner.invoke(app, ["import", "drive", str(store), "--format", "kitti", str(drive), "--run", "drive_0009"])
     assert result.exit_code == 0, result.output
-    assert "created" in result.output and "20 spins" in result.output
+    said = " ".join(result.output.split())  # rich wraps long lines at the terminal width
+    assert "created" in said and "20 spins" in said and "odometry from oxts" in said
     return store
 
 
 def test_an_imported_kitti_drive_passes_info_and_builds_a_graph(kitti_store):
     result = runner.invoke(app, ["info", str(kitti_store)])
     assert result.exit_code == 0, result.output
-    assert "EPSG:32632" in result.output and "drive_0009" in result.output and "none yet" in result.output
+    said = " ".join(result.output.split())
+    assert "EPSG:32632" in said and "drive_0009" in said and "none yet" in said
     result = runner.invoke(app, ["graph", str(kitti_store)])
     assert result.exit_code == 0, result.output
     report = json.loads((kitti_store / "graphs" / "self_consistent" / "report.json").read_text())
@@ -60,4 +62,5 @@ def test_aerial_data_joins_a_store_of_drives(kitti_store, real_data, tmp_path):
     store = DatasetStore.open(kitti_store)
     assert store.has_aerial and store.read_dsm().crs == store.meta.crs
     result = runner.invoke(app, ["info", str(kitti_store)])
-    assert result.exit_code == 0 and "the DSM covers only 0.0%" in result.output  # Amsterdam is not Karlsruhe
+    said = " ".join(result.output.split())
+    assert result.exit_code == 0 and "the DSM covers only 0.0%" in said  # Amsterdam is not Karlsruhe

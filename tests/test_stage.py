@@ -8,7 +8,9 @@ import json
 import pytest
 import yaml
 
-from geoalign.io.stage import STAGES, Stage, digest_config, digest_files
+import geoalign.io.digests as digests
+from geoalign.io.digests import digest_files
+from geoalign.io.stage import STAGES, Stage, digest_config
 
 
 def make_stage(tmp_path, calls: list[str], inputs: dict[str, str], config: dict, fail: bool = False) -> Stage:
@@ -82,3 +84,17 @@ def test_numpy_values_in_a_config_are_written_as_plain_yaml(tmp_path) -> None:
     assert yaml.safe_load((out / "config.yaml").read_text()) == {
         "registration": {"sigma_floor_rot_rad": pytest.approx(np.deg2rad(0.05)), "counts": [1, 2]}
     }
+
+
+def test_a_byte_changed_in_the_middle_of_a_large_file_changes_its_digest(tmp_path, monkeypatch) -> None:
+    big = tmp_path / "points.bin"
+    big.write_bytes(bytes(5 << 20))  # 5 MiB of zeros: the old digest read only its first and last MiB
+    before = digest_files([big], store_root=tmp_path)
+    hashed = []
+    real = digests.content_sha256
+    monkeypatch.setattr(digests, "content_sha256", lambda p: hashed.append(p) or real(p))
+    assert digest_files([big], store_root=tmp_path) == before and hashed == []  # cached: a stat, no read
+    with open(big, "r+b") as fh:
+        fh.seek(5 << 19)
+        fh.write(b"\x01")
+    assert digest_files([big], store_root=tmp_path) != before and hashed == [big]

@@ -703,7 +703,10 @@ def test_gnss_nan_rows_rejected(tmp_path):
     cols = read_table(path)
     cols["northing"][[2, 5]] = np.nan
     pq.write_table(pa.table(cols), path)  # bypass the writer, which refuses NaN
-    store = DatasetStore.open(tmp_path / "ds")
+    # refused on open (what the graph would refuse, `geoalign info` says first), and on read
+    with pytest.raises(GeoalignError, match=r"invalid dataset store .*run r1: gnss.parquet has 2 row\(s\) with NaN"):
+        DatasetStore.open(tmp_path / "ds")
+    store = DatasetStore(tmp_path / "ds", DatasetMeta.from_yaml((tmp_path / "ds" / "dataset.yaml").read_text()))
     with pytest.raises(GeoalignError, match=r"run r1: gnss.parquet has 2 row\(s\) with NaN"):
         store.read_gnss("r1")
     store.read_gnss("r0")

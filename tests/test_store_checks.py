@@ -16,7 +16,7 @@ from geoalign.errors import GeoalignError
 from geoalign.io.raster import Raster, read_raster, write_raster
 from geoalign.io.store import DatasetStore
 
-runner = CliRunner()
+runner = CliRunner(env={"COLUMNS": "240"})  # wide: rich does not wrap the lines checked here
 
 
 @pytest.fixture()

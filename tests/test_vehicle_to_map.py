@@ -103,17 +103,36 @@ def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
 
     monkeypatch.setattr(v2m, "register_node", flaky)
     with pytest.raises(KeyboardInterrupt, match=r"^$"):  # flaky's bare Ctrl-C, passed through unwrapped
-        run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True)
+        run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress())  # another config: not current
     # the finished stage from before is untouched, and 25 results were kept for resuming
     assert (store.stage_dir("aligned", "vehicle_to_map") / "poses.parquet").is_file()
     calls["n"] = 0
     monkeypatch.setattr(
         v2m, "register_node", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1]
     )
-    resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress(), force=True).report
+    resumed = run_vehicle_to_map_stage(store, GRAPH, cfg, NullProgress()).report
     total = resumed["registered"]
     assert calls["n"] == total - 25
     assert not (store.root / "aligned" / ".vehicle_to_map.work").exists()
+
+
+def test_force_starts_clean_without_an_interrupted_runs_registrations(aligned, monkeypatch):
+    import geoalign.align.vehicle_to_map_stage as stage
+
+    store, _ = aligned
+    work = store.root / "aligned" / ".vehicle_to_map.work"
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "chunk_00000.parquet").write_bytes(b"registrations of an interrupted run")
+    seen = []
+
+    def stop(folder, inputs):  # the stage is about to look for earlier registrations: stop it there
+        seen.append(folder.exists())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stage, "load_work", stop)
+    with pytest.raises(KeyboardInterrupt, match=r"^$"):
+        run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress(), force=True)
+    assert seen == [False]
 
 
 def test_missing_graph_is_a_clear_error(tiny_store, tmp_path, copy_store):

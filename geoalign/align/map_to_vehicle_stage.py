@@ -34,10 +34,11 @@ from geoalign.align.warp import warp_points, warp_raster
 from geoalign.config import to_dict
 from geoalign.displacement import DisplacementField, field_from_raster
 from geoalign.graph.stage import read_trajectories
+from geoalign.io.digests import digest_files
 from geoalign.io.meta import AERIAL_FILES
 from geoalign.io.pointcloud import read_laz, write_laz
 from geoalign.io.raster import Raster, read_raster, write_raster
-from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, digest_files
+from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import write_table
 from geoalign.progress import Progress
@@ -65,22 +66,32 @@ def run_map_to_vehicle_stage(
 ) -> StageOutcome:
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("map-to-vehicle alignment")
-    aerial = [
-        store.root / AERIAL_FILES[k] for k in ("dsm", "rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()
-    ]
-    inputs = {
-        "self_consistent": digest_files([store.root / STAGES["graph"].relative / "poses.parquet"]),
-        "aerial": digest_files(aerial),
-        "config": digest_config(dataclasses.asdict(cfg)),
-    }
+    inputs = map_to_vehicle_inputs(store, cfg)
     stage = Stage(
         out=store.root / SPEC.relative,
         inputs=inputs,
         config={"map_to_vehicle": to_dict(cfg)},
         compute=lambda: align_map_to_vehicle(store, cfg, progress),
         write=lambda result, tmp: write_map_to_vehicle(store, result, tmp, progress),
+        store_root=store.root,
+        name=SPEC.name,
     )
     return stage.run(force=force, judge=judge)
+
+
+def map_to_vehicle_inputs(store: DatasetStore, cfg: MapToVehicleConfig) -> dict[str, str]:
+    """The stage's freshness key: the saved graph poses, every aerial product (by content), the config."""
+    aerial = [
+        store.root / AERIAL_FILES[k] for k in ("dsm", "rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()
+    ]
+    inputs = {
+        "self_consistent": digest_files(
+            [store.root / STAGES["graph"].relative / "poses.parquet"], store_root=store.root
+        ),
+        "aerial": digest_files(aerial, store_root=store.root),
+        "config": digest_config(dataclasses.asdict(cfg)),
+    }
+    return inputs
 
 
 def align_map_to_vehicle(store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress) -> MapToVehicleResult:

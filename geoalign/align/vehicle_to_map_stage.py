@@ -29,8 +29,9 @@ from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
 from geoalign.config import to_dict
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent, read_trajectories
+from geoalign.io.digests import digest_files
 from geoalign.io.meta import AERIAL_FILES
-from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, digest_files, write_json
+from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, write_json
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table, write_table
 from geoalign.progress import Progress
@@ -72,23 +73,34 @@ def run_vehicle_to_map_stage(
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("vehicle-to-map alignment")
-    sc_dir = store.root / STAGES["graph"].relative
-    inputs = {
-        "self_consistent": digest_files([sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"]),
-        "aerial": digest_files([store.root / AERIAL_FILES["dsm"]]),
-        "config": digest_config(dataclasses.asdict(cfg)),
-    }
+    inputs = vehicle_to_map_inputs(store, cfg)
     work = out.parent / f".{SPEC.folder}.work"
+    if force:  # --force starts clean: no registrations of an interrupted run are reused either
+        shutil.rmtree(work, ignore_errors=True)
     stage = Stage(
         out=out,
         inputs=inputs,
         config={"graph": to_dict(graph_cfg), "vehicle_to_map": to_dict(cfg)},
         compute=lambda: align_vehicle_to_map(store, graph_cfg, cfg, progress, work=work, inputs=inputs),
         write=lambda result, tmp: write_vehicle_to_map(store, result, tmp),
+        store_root=store.root,
+        name=SPEC.name,
     )
     outcome = stage.run(force=force, judge=judge)
     shutil.rmtree(work, ignore_errors=True)
     return outcome
+
+
+def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig) -> dict[str, str]:
+    """The stage's freshness key: the saved graph, the DSM (by content) and the config."""
+    sc_dir = store.root / STAGES["graph"].relative
+    return {
+        "self_consistent": digest_files(
+            [sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"], store_root=store.root
+        ),
+        "aerial": digest_files([store.root / AERIAL_FILES["dsm"]], store_root=store.root),
+        "config": digest_config(dataclasses.asdict(cfg)),
+    }
 
 
 def align_vehicle_to_map(

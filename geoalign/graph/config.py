@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from geoalign.errors import GeoalignError
 from geoalign.registration import RegistrationConfig
 
 
@@ -99,3 +100,16 @@ class GraphConfig:
     gnss_outage: tuple[str, float, float] | None = None  # (run, start offset s, duration s): tests
     stack_mb: int = 512  # gtsam recursion on large graphs overflows the default 8 MB stack
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        counts = {
+            "node_every": self.node_every,
+            "max_iterations": self.max_iterations,
+            "marginal_every": self.marginal_every,
+            "stack_mb": self.stack_mb,
+        }
+        bad = [f"{k} = {v}" for k, v in counts.items() if not (isinstance(v, int) and v >= 1)]
+        if self.scale_refinements < 0 or not self.tilt_prior_deg > 0:
+            bad.append(f"scale_refinements = {self.scale_refinements}, tilt_prior_deg = {self.tilt_prior_deg}")
+        if bad:
+            raise GeoalignError(f"invalid graph config: {', '.join(bad)} (counts must be >= 1, the tilt prior > 0)")

@@ -23,7 +23,8 @@ from geoalign.graph.export import write_trajectories
 from geoalign.graph.figure import draw_graph
 from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes, run_nodes
-from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, digest_files
+from geoalign.io.digests import digest_files
+from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import (
     columns_to_covariances,
@@ -43,7 +44,7 @@ def graph_inputs(store: DatasetStore, cfg: GraphConfig) -> dict[str, str]:
     files = [store.root / "dataset.yaml"] + [
         p for r in store.run_names for p in (store.root / "runs" / r).rglob("*") if p.is_file()
     ]
-    return {"store": digest_files(files), "config": digest_config(dataclasses.asdict(cfg))}
+    return {"store": digest_files(files, store_root=store.root), "config": digest_config(dataclasses.asdict(cfg))}
 
 
 def run_graph_stage(
@@ -56,6 +57,8 @@ def run_graph_stage(
         config={"graph": to_dict(cfg)},
         compute=lambda: build_self_consistent_graph(store, cfg, progress),
         write=lambda result, tmp: write_graph(store, result, tmp),
+        store_root=store.root,
+        name=SPEC.name,
     )
     return stage.run(force=force, judge=judge)
 

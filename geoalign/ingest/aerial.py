@@ -47,6 +47,7 @@ from geoalign.ingest.aerial_rasters import (
 from geoalign.ingest.crs import check_store_crs, same_crs
 from geoalign.io.aerial_checks import laz_problems, raster_problems
 from geoalign.io.atomic import atomic_write_text
+from geoalign.io.lock import store_lock
 from geoalign.io.meta import AERIAL_FILES, DATASET_YAML, DatasetMeta
 from geoalign.io.raster import Raster, crs_string
 from geoalign.io.store import DatasetStore, StoreWriter
@@ -255,10 +256,11 @@ def _swap_in(root: Path, staging: Path, yaml_text: str) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _write_store(root: Path, meta: DatasetMeta, dsm: _Dsm, *, rgb: Raster | None, progress: Progress) -> None:
-    """The products into a temporary folder in ``root``, then swapped in, dataset.yaml last."""
-    created_root = not root.exists()
-    root.mkdir(parents=True, exist_ok=True)
+def _write_store(
+    root: Path, meta: DatasetMeta, dsm: _Dsm, *, rgb: Raster | None, progress: Progress, created_root: bool
+) -> None:
+    """The products into a temporary folder in ``root``, then swapped in, dataset.yaml last; a
+    store folder this import made is removed again when it fails."""
     staging = root / f".aerial-import-{secrets.token_hex(4)}"
     try:
         with progress.stage("writing aerial products", 1) as bar:
@@ -351,5 +353,8 @@ def import_aerial(
     meta = meta if meta is not None else _new_meta(root, store_text, product.raster)
     names = [p.name for p in dsm_paths + rgb_paths]
     meta = dataclasses.replace(meta, provenance={**meta.provenance, "aerial_sources": names})
-    _write_store(root, meta, product, rgb=ortho, progress=progress)
+    made_root = not root.exists()
+    root.mkdir(parents=True, exist_ok=True)
+    with store_lock(root, "geoalign import aerial"):
+        _write_store(root, meta, product, rgb=ortho, progress=progress, created_root=made_root)
     return _summary(root, meta, product, ortho, created=created)

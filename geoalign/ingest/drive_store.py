@@ -22,6 +22,7 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import arc_length
 from geoalign.ingest.drive import DriveLog, Odometry
 from geoalign.io.atomic import atomic_dir, atomic_write_text
+from geoalign.io.lock import store_lock
 from geoalign.io.meta import DATASET_YAML, DatasetMeta, RunInfo, check_run_name
 from geoalign.io.spins import MAX_ABS_XYZ_M, SpinWriter
 from geoalign.io.store import DatasetStore
@@ -116,6 +117,25 @@ def write_drive(
     odometry = log.odometry or _lidar_odometry(log, progress)
     enh, sigma = gnss_in_crs(log, meta.crs)
     root.mkdir(parents=True, exist_ok=True)
+    with store_lock(root, "geoalign import drive"):
+        return _write_run(
+            root, meta, log, name=name, odometry=odometry, enh=enh, sigma=sigma, created=created, progress=progress
+        )
+
+
+def _write_run(
+    root: Path,
+    meta: DatasetMeta,
+    log: DriveLog,
+    *,
+    name: str,
+    odometry: Odometry,
+    enh: np.ndarray,
+    sigma: np.ndarray,
+    created: bool,
+    progress: Progress,
+) -> ImportedRun:
+    """The run's folder, then dataset.yaml (the caller holds the store's lock)."""
     try:
         with atomic_dir(root / "runs" / name, overwrite=True) as tmp:
             write_table(tmp / "gnss.parquet", _gnss_columns(log.gnss.t, enh, sigma))

@@ -25,6 +25,13 @@ _OPTIONAL_KEYS = ("T_vehicle_lidar", "lidar", "aerial", "split", "provenance")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """A YAML error in one line: what and where (PyYAML's own text spans several lines)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or type(exc).__name__
+    return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else str(problem)
+
+
 def check_run_name(run: str) -> str:
     """``run`` if it is a valid run name (it becomes a folder name under runs/)."""
     if not isinstance(run, str) or not _NAME_RE.match(run):
@@ -179,7 +186,7 @@ class DatasetMeta:
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise GeoalignError(f"dataset.yaml: invalid YAML ({exc})") from exc
+            raise GeoalignError(f"dataset.yaml: invalid YAML ({yaml_problem(exc)})") from exc
         meta, problems = _parse_meta(data)
         if problems:
             raise GeoalignError("\n".join(problems))

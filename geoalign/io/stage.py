@@ -23,6 +23,7 @@ import yaml
 
 import geoalign
 from geoalign.io.atomic import atomic_dir, atomic_write_text
+from geoalign.io.lock import store_lock
 
 R = TypeVar("R")
 
@@ -72,9 +73,18 @@ class Stage(Generic[R]):
     config: dict[str, Any]  # the effective config, written beside the output
     compute: Callable[[], R]
     write: Callable[[R, Path], dict[str, Any]]  # writes the files, returns the report
+    store_root: Path | None = None  # the store to lock while the stage runs (io/lock.py)
+    name: str = "a stage"
 
     def run(self, *, force: bool = False, judge: Judge | None = None) -> StageOutcome:
-        """Skip when current (unless ``force``); else compute, write atomically with report and meta."""
+        """Under the store's lock: skip when current (unless ``force``); else compute, write
+        atomically with report, config and meta."""
+        if self.store_root is None:
+            return self._run(force=force, judge=judge)
+        with store_lock(self.store_root, f"geoalign {self.name}"):
+            return self._run(force=force, judge=judge)
+
+    def _run(self, *, force: bool, judge: Judge | None) -> StageOutcome:
         if not force and is_current(self.out, self.inputs):
             return StageOutcome(read_stage_meta(self.out)["report"], True, self.out)
         t0 = time.perf_counter()
@@ -103,21 +113,6 @@ def _plain_tree(v: Any) -> Any:
     return _plain(v)
 
 
-def digest_files(paths: list[Path]) -> str:
-    """sha256 over the names, sizes and first/last MiB of files (big spin files stay cheap)."""
-    h = hashlib.sha256()
-    for p in sorted(Path(x) for x in paths):
-        h.update(str(p.name).encode())
-        size = p.stat().st_size
-        h.update(str(size).encode())
-        with open(p, "rb") as fh:
-            h.update(fh.read(1 << 20))
-            if size > 2 << 20:
-                fh.seek(-(1 << 20), 2)
-                h.update(fh.read())
-    return h.hexdigest()
-
-
 def digest_config(config: Any) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -139,10 +134,18 @@ def read_stage_meta(stage_dir: Path) -> dict[str, Any]:
 
 @contextmanager
 def stage_output(stage_dir: Path, overwrite: bool = True) -> Iterator[Path]:
-    """A temp folder that becomes ``stage_dir`` only if the block finishes."""
-    Path(stage_dir).parent.mkdir(parents=True, exist_ok=True)
-    with atomic_dir(Path(stage_dir), overwrite=overwrite) as tmp:
-        yield Path(tmp)
+    """A temp folder that becomes ``stage_dir`` only if the block finishes (a parent folder made
+    for it is removed again when it fails: a failed first graph leaves no empty ``graphs/``)."""
+    parent = Path(stage_dir).parent
+    made = not parent.exists()
+    parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with atomic_dir(Path(stage_dir), overwrite=overwrite) as tmp:
+            yield Path(tmp)
+    except BaseException:
+        if made and parent.is_dir() and not any(parent.iterdir()):
+            parent.rmdir()
+        raise
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

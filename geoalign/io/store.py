@@ -35,6 +35,7 @@ from geoalign.io.meta import (  # noqa: F401  (re-exported: the store's public n
     _run_file,
     check_run_name,
     points_in_polygon,
+    yaml_problem,
 )
 from geoalign.io.pointcloud import read_laz, write_laz
 from geoalign.io.raster import Raster, read_raster, same_crs, write_raster
@@ -89,7 +90,9 @@ class DatasetStore:
         try:
             data = yaml.safe_load(yml.read_text())
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
-            raise GeoalignError(f"invalid dataset store {root}: dataset.yaml: invalid YAML ({exc})") from exc
+            raise GeoalignError(
+                f"invalid dataset store {root}: dataset.yaml: invalid YAML ({yaml_problem(exc)})"
+            ) from exc
         meta, problems = _parse_meta(data)
         if meta is not None:
             problems = _check_files(root, meta)
@@ -97,7 +100,22 @@ class DatasetStore:
             # one line, so the CLI's single error line names every problem
             raise GeoalignError(f"invalid dataset store {root}: " + "; ".join(problems))
         assert meta is not None  # _parse_meta returns None only with problems
-        return cls(root, meta)
+        store = cls(root, meta)
+        problems = store._run_problems()
+        if problems:
+            raise GeoalignError(f"invalid dataset store {root}: " + "; ".join(problems))
+        return store
+
+    def _run_problems(self) -> list[str]:
+        """What reading each run's GNSS and odometry would refuse (NaN rows, times that go back)."""
+        problems = []
+        for run in self.run_names:
+            for read in (self.read_gnss, self.read_odometry):
+                try:
+                    read(run)
+                except GeoalignError as exc:
+                    problems.append(str(exc))
+        return problems
 
     @property
     def run_names(self) -> list[str]:
@@ -244,8 +262,11 @@ def _check_files(root: Path, meta: DatasetMeta) -> list[str]:
         path = root / rel
         problems.extend(laz_problems(path, rel, meta.crs) if path.is_file() else [f"missing {rel}"])
     for run in meta.runs:
+        n0 = len(problems)
         table(_run_file(run.name, "gnss.parquet"), GNSS_COLUMNS)
         table(_run_file(run.name, "odometry.parquet"), POSE_COLUMNS)
+        if len(problems) == n0:
+            problems += _run_table_problems(root, run.name)
         spins = _run_file(run.name, "spins")
         n0 = len(problems)
         table(f"{spins}/{INDEX_FILE}", INDEX_COLUMNS)
@@ -256,6 +277,25 @@ def _check_files(root: Path, meta: DatasetMeta) -> list[str]:
                 SpinReader(root / spins).close()
             except GeoalignError as exc:
                 problems.append(f"{spins}: {exc}")
+    return problems
+
+
+def _run_table_problems(root: Path, run: str) -> list[str]:
+    """What the graph would refuse in a run's tables: no GNSS rows, odometry rotations that are
+    not rotations (quaternions far from unit length)."""
+    problems = []
+    rel = _run_file(run, "gnss.parquet")
+    if pq.read_metadata(root / rel).num_rows == 0:
+        problems.append(f"{rel}: has no rows (a run needs GNSS fixes)")
+    rel = _run_file(run, "odometry.parquet")
+    cols = pq.read_table(root / rel, columns=["qx", "qy", "qz", "qw"])
+    q = np.column_stack([cols[c].to_numpy() for c in ("qx", "qy", "qz", "qw")]).astype(np.float64)
+    norm = np.linalg.norm(q, axis=1)
+    bad = ~(np.abs(norm - 1.0) < 1e-3)
+    if bad.any():
+        problems.append(
+            f"{rel}: {int(bad.sum())} quaternion(s) are not of unit length (first at row {int(np.argmax(bad))})"
+        )
     return problems
 
 

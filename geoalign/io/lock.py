@@ -1,0 +1,76 @@
+"""One writer at a time per store, and no leftovers from a killed one.
+
+``store_lock`` takes an exclusive ``flock`` on ``<store>/.geoalign/lock`` for a writing stage or
+an import; a second writer exits at once with one error line that says who holds it (the kernel
+drops the lock when its holder dies, even by kill -9). Holding it, the writer sweeps what a killed
+run left: temporary ``*.partial-*`` / ``*.old-*`` siblings of the store's files and folders and
+aerial-import staging folders. Localizer training is not locked: models train side by side and
+write only their own folders.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from geoalign.errors import GeoalignError
+from geoalign.io.atomic import PARTIAL_MARK
+
+LOCK_FILE = Path(".geoalign") / "lock"
+# where writers leave temporary siblings: the store itself and the folders its stages write into
+_SWEPT = ("", "graphs", "aligned", "runs", "runs/*", "runs/*/spins", "aerial")
+_MARKS = (PARTIAL_MARK, ".old-")
+
+
+def leftovers(root: Path) -> list[Path]:
+    """Temporary files and folders of interrupted writes in the store at ``root``."""
+    found: list[Path] = []
+    for pattern in _SWEPT:
+        for folder in sorted(Path(root).glob(pattern)) if pattern else [Path(root)]:
+            if folder.is_dir():
+                found += [p for p in folder.iterdir() if any(m in p.name for m in _MARKS)]
+    found += sorted(Path(root).glob(".aerial-import-*"))
+    return found
+
+
+def sweep_leftovers(root: Path) -> list[Path]:
+    """Remove ``leftovers(root)`` (call only while holding the store's lock); returns them."""
+    gone = leftovers(root)
+    for p in gone:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return gone
+
+
+@contextmanager
+def store_lock(root: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold the store's write lock for ``what`` (e.g. "geoalign graph"); sweep leftovers first."""
+    root = Path(root)
+    path = root / LOCK_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            raise GeoalignError(f"{root} is being written by {holder}; wait for it to finish") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{what} (pid {os.getpid()}, since {time.strftime('%H:%M:%S')}, {' '.join(sys.argv[:1])})\n")
+        fh.flush()
+        try:
+            sweep_leftovers(root)
+            yield
+        finally:
+            fh.seek(0)
+            fh.truncate()
+            fcntl.flock(fh, fcntl.LOCK_UN)
