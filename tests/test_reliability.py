@@ -129,3 +129,31 @@ def test_invalid_yaml_is_one_line_with_its_place(store) -> None:
     (store.root / "dataset.yaml").write_text("name: [tiny\ncrs: EPSG:32632\n")
     line = one_error(runner.invoke(app, ["info", str(store.root)]))
     assert "invalid YAML" in line and "line 2" in line
+
+
+def test_an_interrupted_graph_resumes_its_loop_closures(store, monkeypatch) -> None:
+    import geoalign.graph.build as build
+    from geoalign.graph.stage import run_graph_stage
+    from geoalign.progress import NullProgress
+
+    cfg = GraphConfig(node_every=4)
+    real, calls = build.verify_candidate, {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 27:
+            raise KeyboardInterrupt  # Ctrl-C after 26 verified candidates: 25 were flushed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(build, "verify_candidate", flaky)
+    with pytest.raises(KeyboardInterrupt, match=r"^$"):
+        run_graph_stage(store, cfg, NullProgress())
+    assert (store.root / "graphs" / ".self_consistent.work").is_dir()
+    calls["n"] = 0
+    monkeypatch.setattr(
+        build, "verify_candidate", lambda *a, **k: (calls.__setitem__("n", calls["n"] + 1), real(*a, **k))[1]
+    )
+    report = run_graph_stage(store, cfg, NullProgress()).report
+    total = report["loop_closures_accepted"] + report["loop_closures_rejected"]
+    assert total > 27 and calls["n"] == total - 25
+    assert not (store.root / "graphs" / ".self_consistent.work").exists()

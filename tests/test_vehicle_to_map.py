@@ -117,7 +117,7 @@ def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
 
 
 def test_force_starts_clean_without_an_interrupted_runs_registrations(aligned, monkeypatch):
-    import geoalign.align.vehicle_to_map_stage as stage
+    from geoalign.io.checkpoint import Checkpoint
 
     store, _ = aligned
     work = store.root / "aligned" / ".vehicle_to_map.work"
@@ -125,11 +125,11 @@ def test_force_starts_clean_without_an_interrupted_runs_registrations(aligned, m
     (work / "chunk_00000.parquet").write_bytes(b"registrations of an interrupted run")
     seen = []
 
-    def stop(folder, inputs):  # the stage is about to look for earlier registrations: stop it there
-        seen.append(folder.exists())
+    def stop(checkpoint):  # the stage is about to look for earlier registrations: stop it there
+        seen.append(checkpoint.work.exists())
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(stage, "load_work", stop)
+    monkeypatch.setattr(Checkpoint, "load", stop)
     with pytest.raises(KeyboardInterrupt, match=r"^$"):
         run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress(), force=True)
     assert seen == [False]

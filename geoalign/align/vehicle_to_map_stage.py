@@ -9,7 +9,6 @@ errors against the simulator's truth when the caller passes one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,11 +28,12 @@ from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
 from geoalign.config import to_dict
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent, read_trajectories
+from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.digests import digest_files
 from geoalign.io.meta import AERIAL_FILES
-from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config, write_json
+from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import read_table, write_table
+from geoalign.io.tables import write_table
 from geoalign.progress import Progress
 from geoalign.types import TrajectorySet
 
@@ -116,8 +116,10 @@ def align_vehicle_to_map(
     ``work``, finished registrations are flushed there and an interrupted run with the same
     ``inputs`` resumes from them."""
     sc = load_self_consistent(store, graph_cfg)
-    done, flush = ({}, None) if work is None else (load_work(work, inputs or {}), Flusher(work, inputs or {}))
-    first_pass = register_all(store, sc, cfg, done=done, progress=progress, on_result=flush)
+    checkpoint = registrations_checkpoint(work, inputs or {}) if work is not None else None
+    done = checkpoint.load() if checkpoint is not None else {}
+    record = checkpoint.record if checkpoint is not None else None
+    first_pass = register_all(store, sc, cfg, done=done, progress=progress, on_result=record)  # type: ignore[arg-type]
     results, again = with_degenerate_reregistered(store, sc, first_pass, graph_cfg, cfg, progress)
     poses, sigmas, pruned = map_consistent_graph(sc, results, graph_cfg, cfg)
     return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg)
@@ -130,33 +132,16 @@ def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder
     return v2m_report(result)
 
 
-class Flusher:
-    """Writes finished node results to the work folder in small atomic chunks (for resuming)."""
-
-    def __init__(self, work: Path, inputs: dict[str, str]) -> None:
-        self.work, self.inputs = work, inputs
-        self.buffer: list[NodeResult] = []
-        work.mkdir(parents=True, exist_ok=True)
-        write_json(work / "inputs.json", inputs)
-
-    def __call__(self, result: NodeResult) -> None:
-        self.buffer.append(result)
-        if len(self.buffer) >= _FLUSH_EVERY:
-            n = len(list(self.work.glob("chunk_*.parquet")))
-            write_table(self.work / f"chunk_{n:05d}.parquet", NodeResult.to_columns(self.buffer))
-            self.buffer = []
-
-
-def load_work(work: Path, inputs: dict[str, str]) -> dict[tuple[int, int], NodeResult]:
-    """Results of an interrupted run with the same inputs (anything else is discarded)."""
-    if not (work / "inputs.json").is_file() or json.loads((work / "inputs.json").read_text()) != inputs:
-        shutil.rmtree(work, ignore_errors=True)
-        return {}
-    done = {}
-    for chunk in sorted(work.glob("chunk_*.parquet")):
-        for r in NodeResult.from_columns(read_table(chunk)):
-            done[(r.run, r.node)] = r
-    return done
+def registrations_checkpoint(work: Path, inputs: dict[str, str]) -> Checkpoint[NodeResult]:
+    """Where finished registrations wait for a resumed run: flushed every 25 nodes."""
+    return Checkpoint(
+        work,
+        inputs,
+        to_columns=NodeResult.to_columns,
+        from_columns=NodeResult.from_columns,
+        key=lambda r: (r.run, r.node),
+        every=_FLUSH_EVERY,
+    )
 
 
 def node_table(result: VehicleToMapResult) -> dict[str, np.ndarray]:

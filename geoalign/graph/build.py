@@ -22,6 +22,7 @@ from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_facto
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
 from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
 from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
+from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.store import DatasetStore
 from geoalign.progress import NullProgress, Progress
 from geoalign.types import TrajectorySet
@@ -85,7 +86,11 @@ def _split(values: gtsam.Values, runs: list[RunNodes]) -> list[np.ndarray]:
     return [pose_matrices(values, [node_key(r, k) for k in range(len(run))]) for r, run in enumerate(runs)]
 
 
-def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress: Progress | None = None) -> GraphResult:
+def build_self_consistent_graph(
+    store: DatasetStore, cfg: GraphConfig, progress: Progress | None = None, *, checkpoint: Checkpoint | None = None
+) -> GraphResult:
+    """The self-consistent graph of every run (module docstring); ``checkpoint`` keeps the loop
+    closures' registrations for a resumed run."""
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -97,7 +102,7 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
     loops: list[LoopClosure] = []
     if cfg.loops.enabled:
         t1 = time.perf_counter()
-        loops = _verify_loops(store, runs, T_est, cfg, progress)
+        loops = _verify_loops(store, runs, T_est, cfg, progress, checkpoint)
         timings["loop_closures_s"] = time.perf_counter() - t1
     accepted = [i for i, lc in enumerate(loops) if lc.accepted]
     if cfg.loops.inject_false_fraction > 0:
@@ -124,14 +129,22 @@ def build_self_consistent_graph(store: DatasetStore, cfg: GraphConfig, progress:
     return GraphResult(runs, _split(estimate, runs), sigma, loops, pruned, timings)
 
 
-def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress) -> list[LoopClosure]:
+def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress, checkpoint=None) -> list[LoopClosure]:
+    """GICP of every loop candidate; with a ``checkpoint`` (io/checkpoint.py), candidates an
+    interrupted run verified are reused and new ones recorded."""
     reg = cfg.loops.registration
     candidates = find_candidates(runs, T_est, cfg.loops)
     cache = SubmapCache(store, runs, cfg.loops, reg)
+    done = checkpoint.load() if checkpoint is not None else {}
     out = []
     with progress.stage("loop closures (GICP)", len(candidates)) as stage:
         for cand in candidates:
-            out.append(verify_candidate(cache, cand, T_est, cfg.loops, reg))
+            lc = done.get(tuple(cand))
+            if lc is None:
+                lc = verify_candidate(cache, cand, T_est, cfg.loops, reg)
+                if checkpoint is not None:
+                    checkpoint.record(lc)
+            out.append(lc)
             stage.advance()
     return out
 

@@ -23,6 +23,7 @@ from geoalign.graph.export import write_trajectories
 from geoalign.graph.figure import draw_graph
 from geoalign.graph.loops import LoopClosure
 from geoalign.graph.nodes import RunNodes, run_nodes
+from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.digests import digest_files
 from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
@@ -50,17 +51,36 @@ def graph_inputs(store: DatasetStore, cfg: GraphConfig) -> dict[str, str]:
 def run_graph_stage(
     store: DatasetStore, cfg: GraphConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
 ) -> StageOutcome:
-    """Build (unless current) and save the self-consistent graph."""
+    """Build (unless current) and save the self-consistent graph; the loop closures' registrations
+    are checkpointed, so an interrupted graph resumes (``force`` starts clean)."""
+    inputs = graph_inputs(store, cfg)
+    checkpoint = loops_checkpoint(store.root / SPEC.kind / f".{SPEC.folder}.work", inputs)
+    if force:
+        checkpoint.clear()
     stage = Stage(
         out=store.root / SPEC.relative,
-        inputs=graph_inputs(store, cfg),
+        inputs=inputs,
         config={"graph": to_dict(cfg)},
-        compute=lambda: build_self_consistent_graph(store, cfg, progress),
+        compute=lambda: build_self_consistent_graph(store, cfg, progress, checkpoint=checkpoint),
         write=lambda result, tmp: write_graph(store, result, tmp),
         store_root=store.root,
         name=SPEC.name,
     )
-    return stage.run(force=force, judge=judge)
+    outcome = stage.run(force=force, judge=judge)
+    checkpoint.clear()
+    return outcome
+
+
+def loops_checkpoint(work: Path, inputs: dict[str, str]) -> Checkpoint[LoopClosure]:
+    """Where verified loop closures wait for a resumed run: flushed every 25 candidates."""
+    return Checkpoint(
+        work,
+        inputs,
+        to_columns=LoopClosure.to_columns,
+        from_columns=LoopClosure.from_columns,
+        key=lambda lc: lc.key,
+        every=25,
+    )
 
 
 def write_graph(store: DatasetStore, result: GraphResult, folder: Path) -> dict[str, Any]:
