@@ -157,3 +157,34 @@ def test_an_interrupted_graph_resumes_its_loop_closures(store, monkeypatch) -> N
     total = report["loop_closures_accepted"] + report["loop_closures_rejected"]
     assert total > 27 and calls["n"] == total - 25
     assert not (store.root / "graphs" / ".self_consistent.work").exists()
+
+
+def test_a_graph_killed_with_sigkill_resumes_to_the_same_answer(store, tmp_path) -> None:
+    """kill -9 once the first loop closures are flushed; the next run sweeps nothing it should
+    keep, resumes, and gives the poses of an uninterrupted run (to small_gicp's thread noise)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from geoalign.graph.stage import read_trajectories
+
+    args = [sys.executable, "-m", "geoalign.cli", "graph", str(store.root), "--node-every", "4"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    work = store.root / "graphs" / ".self_consistent.work"
+    deadline = time.time() + 300
+    while not list(work.glob("chunk_*.parquet")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the graph finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (store.root / "graphs" / "self_consistent").exists()  # nothing half-written to read
+    resumed = subprocess.run(args, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert not work.exists()
+    after_kill = read_trajectories(store)
+    fresh = subprocess.run([*args, "--force"], capture_output=True, text=True)  # uninterrupted, from scratch
+    assert fresh.returncode == 0, fresh.stderr
+    for a, b in zip(after_kill, read_trajectories(store), strict=True):
+        assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 1e-3

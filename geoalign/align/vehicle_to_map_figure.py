@@ -39,7 +39,7 @@ def draw_vehicle_to_map(
             label=f"{run.run}",
         )
         deg = [u.node for u in results if u.run == r and u.degenerate]
-        ax_c.plot(ts[deg], np.zeros(len(deg)), "|", color="k", ms=8)
+        ax_c.plot(ts[deg], np.full(len(deg), -0.02 * (r + 1)), "|", color=f"C{r}", ms=8)
     ok = [u for u in results if u.accepted]
     p = np.array([T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)
     d = np.array([poses[u.run][u.node][:2, 3] - T_sc[u.run][u.node][:2, 3] for u in ok]).reshape(-1, 2)

@@ -38,14 +38,17 @@ def draw_graph(result: GraphResult, out: Path) -> None:
         ax_gnss.plot(ts, np.hypot(sigma[:, 3], sigma[:, 4]), color=f"C{r}", lw=1, label=f"{run.run}: graph sigma (xy)")
     n_ok = sum(1 for i, lc in enumerate(result.loops) if lc.accepted and i not in pruned)
     ax_map.set_title(
-        f"self-consistent graph: {result.nodes} nodes, {n_ok} loop closures "
-        f"(black; grey: rejected/pruned; red: injected false)"
+        f"self-consistent graph: {result.nodes} nodes, {n_ok} loop closures\n"
+        f"(black; grey: rejected/pruned; red: injected false)",
+        fontsize=10,
     )
     ax_map.set_aspect("equal")
     ax_map.legend(fontsize=8)
     ax_map.set_xlabel("local east (m)")
     ax_map.set_ylabel("local north (m)")
-    ax_gnss.set_title("horizontal distance of the GNSS fixes from the graph, and the graph's marginal sigma")
+    ax_gnss.set_title(
+        "GNSS fixes' horizontal distance from the graph (dots)\nand the graph's marginal sigma (lines)", fontsize=10
+    )
     ax_gnss.set_xlabel("time since run start (s)")
     ax_gnss.set_ylabel("m")
     ax_gnss.legend(fontsize=7, ncol=2)
