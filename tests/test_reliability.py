@@ -47,15 +47,18 @@ def fake_graph_outputs(store) -> None:
 
 def test_a_changed_dsm_makes_both_alignments_stale(store) -> None:
     fake_graph_outputs(store)
-    v2m, m2v = vehicle_to_map_inputs(store, VehicleToMapConfig()), map_to_vehicle_inputs(store, MapToVehicleConfig())
+    v2m, m2v = (
+        vehicle_to_map_inputs(store, VehicleToMapConfig(), GraphConfig()),
+        map_to_vehicle_inputs(store, MapToVehicleConfig()),
+    )
     dsm = read_raster(store.root / "aerial" / "dsm.tif")
     (store.root / "aerial" / "dsm.tif").unlink()
     write_raster(
         store.root / "aerial" / "dsm.tif", Raster(dsm.data + 0.5, dsm.transform, dsm.crs, dsm.nodata, ("height",))
     )
-    assert vehicle_to_map_inputs(store, VehicleToMapConfig())["aerial"] != v2m["aerial"]
+    assert vehicle_to_map_inputs(store, VehicleToMapConfig(), GraphConfig())["aerial"] != v2m["aerial"]
     assert map_to_vehicle_inputs(store, MapToVehicleConfig())["aerial"] != m2v["aerial"]
-    assert vehicle_to_map_inputs(store, VehicleToMapConfig(every=5))["config"] != v2m["config"]
+    assert vehicle_to_map_inputs(store, VehicleToMapConfig(every=5), GraphConfig())["config"] != v2m["config"]
 
 
 def test_bytes_zeroed_in_the_middle_of_the_spins_make_the_graph_stale(tiny_store, tmp_path) -> None:

@@ -115,3 +115,41 @@ def test_meta_without_a_sensor_rig_is_only_valid_without_runs(tiny_store) -> Non
         DatasetMeta.from_yaml(meta.to_yaml())
     empty = dataclasses.replace(meta, runs=(), aerial=())
     assert DatasetMeta.from_yaml(empty.to_yaml()).lidar is None
+
+
+def test_run_names_may_not_carry_the_marks_of_temporary_files(tiny_store) -> None:
+    from geoalign.io.meta import DatasetMeta, check_run_name
+
+    with pytest.raises(GeoalignError, match="'.partial-' and '.old-' are reserved"):
+        check_run_name("run.old-town")
+    runs = tuple(dataclasses.replace(r, name="drive.partial-1") for r in tiny_store.meta.runs[:1])
+    with pytest.raises(GeoalignError, match="the marks of temporary files"):
+        DatasetMeta.from_yaml(dataclasses.replace(tiny_store.meta, runs=runs).to_yaml())
+
+
+def test_a_store_with_runs_needs_its_extrinsic(tiny_store) -> None:
+    from geoalign.io.meta import DatasetMeta
+
+    text = yaml.safe_load(tiny_store.meta.to_yaml())
+    text.pop("T_vehicle_lidar")
+    with pytest.raises(GeoalignError, match="missing key 'T_vehicle_lidar'"):
+        DatasetMeta.from_yaml(yaml.safe_dump(text))
+
+
+def test_a_failed_first_import_leaves_the_folder_free_for_the_next(real_data, tmp_path, monkeypatch) -> None:
+    import geoalign.ingest.drive_store as drive_store
+    from geoalign.ingest.kitti import read_kitti
+
+    folder = tmp_path / "mine"
+    folder.mkdir()  # the user made it, empty
+    log = read_kitti(real_data / "kitti_raw_2011_09_26_drive_0009" / "2011_09_26")
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(drive_store, "_write_spins", broken)
+    with pytest.raises(OSError, match="No space left"):
+        drive_store.write_drive(folder, log, run="d9")
+    monkeypatch.undo()
+    done = drive_store.write_drive(folder, log, run="d9")
+    assert done.created_store and DatasetStore.open(folder).run_names == ["d9"]

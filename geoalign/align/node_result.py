@@ -3,15 +3,12 @@ table form (the vehicle-to-map resume chunks)."""
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from geoalign.io.tables import columns_to_covariances, columns_to_poses, covariances_to_columns, poses_to_columns
+from geoalign.io.tables import columns_to_records, records_to_columns
 from geoalign.registration import RegistrationResult
-
-_ARRAYS = ("T_map_vehicle", "covariance", "feature_centre")  # stored as pose, covariance and xyz columns
 
 
 @dataclass(frozen=True)
@@ -55,31 +52,13 @@ class NodeResult:
     @staticmethod
     def to_columns(results: list[NodeResult]) -> dict[str, np.ndarray]:
         """A table of ``results``: the scalar fields, then pose, covariance and feature-centre columns."""
-        cols = {
-            f.name: np.array([getattr(r, f.name) for r in results], dtype=object if f.type == "str" else None)
-            for f in dataclasses.fields(NodeResult)
-            if f.name not in _ARRAYS
-        }
-        cols.update(
-            {f"feature_centre_{a}": np.array([r.feature_centre[i] for r in results]) for i, a in enumerate("xyz")}
+        return records_to_columns(
+            results, NodeResult, pose="T_map_vehicle", covariance="covariance", vectors=("feature_centre",)
         )
-        cols.update(
-            poses_to_columns(np.zeros(len(results)), np.array([r.T_map_vehicle for r in results]).reshape(-1, 4, 4))
-        )
-        cols.update(covariances_to_columns(np.array([r.covariance for r in results]).reshape(-1, 6, 6)))
-        return cols
 
     @staticmethod
     def from_columns(cols: dict[str, np.ndarray]) -> list[NodeResult]:
         """The inverse of ``to_columns``."""
-        _, T = columns_to_poses(cols)
-        cov = columns_to_covariances(cols)
-        # f.type is the annotation's text here (postponed annotations); str() only tells mypy so
-        kinds = {f.name: str(f.type) for f in dataclasses.fields(NodeResult) if f.name not in _ARRAYS}
-        cast = {"int": int, "bool": bool, "str": str, "float": float}
-        out = []
-        for i in range(len(T)):
-            scalars = {name: cast[kind](cols[name][i]) for name, kind in kinds.items()}
-            centre = np.array([cols[f"feature_centre_{a}"][i] for a in "xyz"], dtype=np.float64)
-            out.append(NodeResult(T_map_vehicle=T[i], covariance=cov[i], feature_centre=centre, **scalars))
-        return out
+        return columns_to_records(
+            cols, NodeResult, pose="T_map_vehicle", covariance="covariance", vectors=("feature_centre",)
+        )

@@ -9,7 +9,6 @@ errors against the simulator's truth when the caller passes one.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -73,10 +72,8 @@ def run_vehicle_to_map_stage(
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("vehicle-to-map alignment")
-    inputs = vehicle_to_map_inputs(store, cfg)
+    inputs = vehicle_to_map_inputs(store, cfg, graph_cfg)
     work = out.parent / f".{SPEC.folder}.work"
-    if force:  # --force starts clean: no registrations of an interrupted run are reused either
-        shutil.rmtree(work, ignore_errors=True)
     stage = Stage(
         out=out,
         inputs=inputs,
@@ -85,14 +82,13 @@ def run_vehicle_to_map_stage(
         write=lambda result, tmp: write_vehicle_to_map(store, result, tmp),
         store_root=store.root,
         name=SPEC.name,
+        work=work,
     )
-    outcome = stage.run(force=force, judge=judge)
-    shutil.rmtree(work, ignore_errors=True)
-    return outcome
+    return stage.run(force=force, judge=judge)
 
 
-def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig) -> dict[str, str]:
-    """The stage's freshness key: the saved graph, the DSM (by content) and the config."""
+def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig, graph_cfg: GraphConfig) -> dict[str, str]:
+    """The stage's freshness key: the saved graph, the DSM (by content), its config and the graph's."""
     sc_dir = store.root / STAGES["graph"].relative
     return {
         "self_consistent": digest_files(
@@ -100,6 +96,7 @@ def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig) -> dict[
         ),
         "aerial": digest_files([store.root / AERIAL_FILES["dsm"]], store_root=store.root),
         "config": digest_config(dataclasses.asdict(cfg)),
+        "graph_config": digest_config(dataclasses.asdict(graph_cfg)),  # its noise models shape the solve
     }
 
 

@@ -13,7 +13,7 @@ from geoalign.geometry import arc_length, interpolate_poses, invert, wrap_angle,
 from geoalign.graph.config import LoopConfig
 from geoalign.graph.nodes import RunNodes, scale_odometry
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import columns_to_covariances, columns_to_poses, covariances_to_columns, poses_to_columns
+from geoalign.io.tables import columns_to_records, records_to_columns
 from geoalign.registration import RegistrationConfig, prepare, register
 from geoalign.registration.submaps import accumulate_spins
 
@@ -41,45 +41,12 @@ class LoopClosure:
     @staticmethod
     def to_columns(loops: list[LoopClosure]) -> dict[str, np.ndarray]:
         """A table of ``loops``: scalar fields, then the measurement's pose and covariance columns."""
-        cols: dict[str, np.ndarray] = {
-            name: np.array([getattr(lc, name) for lc in loops], dtype=object if name == "reason" else None)
-            for name in _SCALARS
-        }
-        cols.update(poses_to_columns(np.zeros(len(loops)), np.array([lc.T_a_b for lc in loops]).reshape(-1, 4, 4)))
-        cols.update(covariances_to_columns(np.array([lc.covariance for lc in loops]).reshape(-1, 6, 6)))
-        return cols
+        return records_to_columns(loops, LoopClosure, pose="T_a_b", covariance="covariance")
 
     @staticmethod
     def from_columns(cols: dict[str, np.ndarray]) -> list[LoopClosure]:
         """The inverse of ``to_columns``."""
-        _, T = columns_to_poses(cols)
-        cov = columns_to_covariances(cols)
-        kinds = {
-            "reason": str,
-            "inlier_ratio": float,
-            "jump_m": float,
-            "accepted": bool,
-            "degenerate": bool,
-            "injected": bool,
-        }
-        return [
-            LoopClosure(T_a_b=T[i], covariance=cov[i], **{n: kinds.get(n, int)(cols[n][i]) for n in _SCALARS})
-            for i in range(len(T))
-        ]
-
-
-_SCALARS = (
-    "run_a",
-    "node_a",
-    "run_b",
-    "node_b",
-    "accepted",
-    "reason",
-    "inlier_ratio",
-    "jump_m",
-    "degenerate",
-    "injected",
-)
+        return columns_to_records(cols, LoopClosure, pose="T_a_b", covariance="covariance")
 
 
 def find_candidates(runs: list[RunNodes], T_est: list[np.ndarray], cfg: LoopConfig) -> list[tuple[int, int, int, int]]:

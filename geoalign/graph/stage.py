@@ -55,8 +55,6 @@ def run_graph_stage(
     are checkpointed, so an interrupted graph resumes (``force`` starts clean)."""
     inputs = graph_inputs(store, cfg)
     checkpoint = loops_checkpoint(store.root / SPEC.kind / f".{SPEC.folder}.work", inputs)
-    if force:
-        checkpoint.clear()
     stage = Stage(
         out=store.root / SPEC.relative,
         inputs=inputs,
@@ -65,10 +63,9 @@ def run_graph_stage(
         write=lambda result, tmp: write_graph(store, result, tmp),
         store_root=store.root,
         name=SPEC.name,
+        work=checkpoint.work,
     )
-    outcome = stage.run(force=force, judge=judge)
-    checkpoint.clear()
-    return outcome
+    return stage.run(force=force, judge=judge)
 
 
 def loops_checkpoint(work: Path, inputs: dict[str, str]) -> Checkpoint[LoopClosure]:

@@ -47,7 +47,7 @@ from geoalign.ingest.aerial_rasters import (
 from geoalign.ingest.crs import check_store_crs, same_crs
 from geoalign.io.aerial_checks import laz_problems, raster_problems
 from geoalign.io.atomic import atomic_write_text
-from geoalign.io.lock import store_lock
+from geoalign.io.lock import holds_only_bookkeeping, store_lock
 from geoalign.io.meta import AERIAL_FILES, DATASET_YAML, DatasetMeta
 from geoalign.io.raster import Raster, crs_string
 from geoalign.io.store import DatasetStore, StoreWriter
@@ -120,7 +120,7 @@ def _existing_meta(root: Path, crs: str | None, force: bool) -> DatasetMeta | No
     if not (root / DATASET_YAML).is_file():
         if crs is None:
             raise GeoalignError(f"{root}: no dataset store yet; pass --crs (a projected CRS in metres) to create one")
-        if root.exists() and any(root.iterdir()):
+        if root.exists() and not holds_only_bookkeeping(root):
             raise GeoalignError(f"{root} is not a dataset store (no {DATASET_YAML}) and not empty: name a new folder")
         check_store_crs(crs)
         return None
@@ -340,7 +340,7 @@ def import_aerial(
         raise GeoalignError(f"--resolution must be a positive number of metres, got {resolution}")
     meta = _existing_meta(root, crs, force)
     store_text = meta.crs if meta is not None else str(crs)
-    store = check_store_crs(store_text)
+    store = check_store_crs(store_text, "--crs" if meta is None else "the store's CRS")
     dsm_paths, rgb_paths = expand_inputs(dsm, "dsm"), expand_inputs(rgb, "rgb")
     if not dsm_paths:
         raise GeoalignError("no DSM given: pass --dsm FILE (LAS/LAZ tiles or GeoTIFF)")
@@ -356,5 +356,9 @@ def import_aerial(
     made_root = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     with store_lock(root, "geoalign import aerial"):
-        _write_store(root, meta, product, rgb=ortho, progress=progress, created_root=made_root)
+        fresh = _existing_meta(root, store_text, force)  # another import may have changed the store since
+        if fresh is not None:
+            meta = dataclasses.replace(fresh, provenance={**fresh.provenance, "aerial_sources": names})
+            created = False
+        _write_store(root, meta, product, rgb=ortho, progress=progress, created_root=made_root and created)
     return _summary(root, meta, product, ortho, created=created)

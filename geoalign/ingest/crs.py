@@ -43,11 +43,12 @@ def parse_crs(text: object, what: str) -> pyproj.CRS:
         raise GeoalignError(f"{what}: invalid CRS {text!r} ({exc})") from exc
 
 
-def check_store_crs(text: str) -> pyproj.CRS:
-    """The store's CRS, which must be projected with metre axes (the pipeline works in metres)."""
-    crs = parse_crs(text, "--crs")
+def check_store_crs(text: str, what: str = "--crs") -> pyproj.CRS:
+    """The store's CRS, which must be 2D projected with metre axes: the pipeline works in metres,
+    and heights stay in their sources' vertical datums (``what`` names where the CRS came from)."""
+    crs = parse_crs(text, what)
     if not crs.is_projected or crs.is_compound or not _metre_axes(crs):
-        raise GeoalignError(f"--crs {text}: a store's CRS must be a 2D projected CRS in metres (e.g. a UTM zone)")
+        raise GeoalignError(f"{what} {text}: a store's CRS must be a 2D projected CRS in metres (e.g. a UTM zone)")
     return crs
 
 

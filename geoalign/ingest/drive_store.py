@@ -20,9 +20,10 @@ import pyproj
 
 from geoalign.errors import GeoalignError
 from geoalign.geometry import arc_length
+from geoalign.ingest.crs import check_store_crs
 from geoalign.ingest.drive import DriveLog, Odometry
 from geoalign.io.atomic import atomic_dir, atomic_write_text
-from geoalign.io.lock import store_lock
+from geoalign.io.lock import holds_only_bookkeeping, store_lock
 from geoalign.io.meta import DATASET_YAML, DatasetMeta, RunInfo, check_run_name
 from geoalign.io.spins import MAX_ABS_XYZ_M, SpinWriter
 from geoalign.io.store import DatasetStore
@@ -67,9 +68,7 @@ def gnss_in_crs(log: DriveLog, crs: str) -> tuple[np.ndarray, np.ndarray]:
 def new_store_meta(log: DriveLog, crs: str | None, name: str) -> DatasetMeta:
     """The metadata of a store created by importing ``log`` (no runs yet)."""
     crs = crs or utm_crs_for(float(log.gnss.lat_deg[0]), float(log.gnss.lon_deg[0]))
-    c = pyproj.CRS.from_user_input(crs)
-    if not c.is_projected or c.axis_info[0].unit_name not in ("metre", "meter"):
-        raise GeoalignError(f"--crs {crs}: a store's CRS must be projected, in metres (e.g. a UTM zone)")
+    check_store_crs(crs)  # the same rule as the aerial import's
     enh, _ = gnss_in_crs(log, crs)
     origin = (float(np.round(enh[0, 0], -2)), float(np.round(enh[0, 1], -2)), float(np.round(enh[0, 2])))
     return DatasetMeta(
@@ -103,48 +102,48 @@ def write_drive(
 ) -> ImportedRun:
     """Add ``log`` to the store at ``root`` (created if absent) as run ``run`` (default: the log's name)."""
     root, progress = Path(root), progress or NullProgress()
-    created = not (root / DATASET_YAML).is_file()
-    if created and root.exists() and any(root.iterdir()):
-        raise GeoalignError(f"{root} is not a dataset store (no {DATASET_YAML}) and not empty: name a new folder")
-    meta = new_store_meta(log, crs, root.name) if created else DatasetStore.open(root).meta
-    if not created and crs is not None and pyproj.CRS.from_user_input(crs) != pyproj.CRS.from_user_input(meta.crs):
-        raise GeoalignError(f"--crs {crs} differs from the store's {meta.crs}; leave --crs out to use the store's")
-    check_same_rig(meta, log)
     name = check_run_name(run or log.name)
-    replacing = any(r.name == name for r in meta.runs)
-    if replacing and not force:
-        raise GeoalignError(f"run {name!r} is already in {root}; use --force to replace it or --run to name another")
+    target_meta(root, log, crs=crs, name=name, force=force)  # fail fast, before the odometry
     odometry = log.odometry or _lidar_odometry(log, progress)
-    enh, sigma = gnss_in_crs(log, meta.crs)
     root.mkdir(parents=True, exist_ok=True)
     with store_lock(root, "geoalign import drive"):
-        return _write_run(
-            root, meta, log, name=name, odometry=odometry, enh=enh, sigma=sigma, created=created, progress=progress
-        )
+        # again under the lock: another import may have changed the store since
+        created = not (root / DATASET_YAML).is_file()
+        meta = target_meta(root, log, crs=crs, name=name, force=force)
+        try:
+            return _write_run(root, meta, log, name=name, odometry=odometry, created=created, progress=progress)
+        except BaseException:
+            if created:  # nothing of a store this import began may stay behind
+                shutil.rmtree(root / "runs" / name, ignore_errors=True)
+                if holds_only_bookkeeping(root):
+                    shutil.rmtree(root, ignore_errors=True)
+            raise
+
+
+def target_meta(root: Path, log: DriveLog, *, crs: str | None, name: str, force: bool) -> DatasetMeta:
+    """The metadata the run goes into (a new store's, or the store's), after every check."""
+    if not (root / DATASET_YAML).is_file():
+        if root.exists() and not holds_only_bookkeeping(root):
+            raise GeoalignError(f"{root} is not a dataset store (no {DATASET_YAML}) and not empty: name a new folder")
+        return new_store_meta(log, crs, root.name)
+    meta = DatasetStore.open(root).meta
+    if crs is not None and pyproj.CRS.from_user_input(crs) != pyproj.CRS.from_user_input(meta.crs):
+        raise GeoalignError(f"--crs {crs} differs from the store's {meta.crs}; leave --crs out to use the store's")
+    check_same_rig(meta, log)
+    if any(r.name == name for r in meta.runs) and not force:
+        raise GeoalignError(f"run {name!r} is already in {root}; use --force to replace it or --run to name another")
+    return meta
 
 
 def _write_run(
-    root: Path,
-    meta: DatasetMeta,
-    log: DriveLog,
-    *,
-    name: str,
-    odometry: Odometry,
-    enh: np.ndarray,
-    sigma: np.ndarray,
-    created: bool,
-    progress: Progress,
+    root: Path, meta: DatasetMeta, log: DriveLog, *, name: str, odometry: Odometry, created: bool, progress: Progress
 ) -> ImportedRun:
     """The run's folder, then dataset.yaml (the caller holds the store's lock)."""
-    try:
-        with atomic_dir(root / "runs" / name, overwrite=True) as tmp:
-            write_table(tmp / "gnss.parquet", _gnss_columns(log.gnss.t, enh, sigma))
-            write_table(tmp / "odometry.parquet", poses_to_columns(odometry.t, odometry.T_odom_vehicle))
-            spins, t_span, dropped = _write_spins(tmp / "spins", log, progress)
-    except BaseException:
-        if created:  # nothing of a store this import began may stay behind
-            shutil.rmtree(root, ignore_errors=True)
-        raise
+    enh, sigma = gnss_in_crs(log, meta.crs)
+    with atomic_dir(root / "runs" / name, overwrite=True) as tmp:
+        write_table(tmp / "gnss.parquet", _gnss_columns(log.gnss.t, enh, sigma))
+        write_table(tmp / "odometry.parquet", poses_to_columns(odometry.t, odometry.T_odom_vehicle))
+        spins, t_span, dropped = _write_spins(tmp / "spins", log, progress)
     info = RunInfo(name, t_span[0], t_span[1], spins, float(arc_length(enh[:, :2])[-1]))
     runs = tuple(r for r in meta.runs if r.name != name) + (info,)
     T_rig = log.T_vehicle_lidar if not meta.runs else meta.T_vehicle_lidar

@@ -52,9 +52,13 @@ class DigestCache:
         return sha
 
     def save(self) -> None:
+        """Best effort: a read-only store is still read (its digests are computed again next time)."""
         if self.changed:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(self.path, json.dumps(self.entries, sort_keys=True))
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(self.path, json.dumps(self.entries, sort_keys=True))
+            except OSError:
+                return
             self.changed = False
 
 

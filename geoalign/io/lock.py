@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import shutil
 import sys
 import time
@@ -20,12 +21,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from geoalign.errors import GeoalignError
-from geoalign.io.atomic import PARTIAL_MARK
 
 LOCK_FILE = Path(".geoalign") / "lock"
 # where writers leave temporary siblings: the store itself and the folders its stages write into
 _SWEPT = ("", "graphs", "aligned", "runs", "runs/*", "runs/*/spins", "aerial")
-_MARKS = (PARTIAL_MARK, ".old-")
+# exactly what atomic_dir / atomic_write leave: <name>.partial-<8 hex>[.ext] and <name>.old-<8 hex>
+LEFTOVER = re.compile(r".+(\.partial-|\.old-)[0-9a-f]{8}(\.[A-Za-z0-9]+)?$")
 
 
 def leftovers(root: Path) -> list[Path]:
@@ -34,9 +35,16 @@ def leftovers(root: Path) -> list[Path]:
     for pattern in _SWEPT:
         for folder in sorted(Path(root).glob(pattern)) if pattern else [Path(root)]:
             if folder.is_dir():
-                found += [p for p in folder.iterdir() if any(m in p.name for m in _MARKS)]
+                found += [p for p in folder.iterdir() if LEFTOVER.match(p.name)]
     found += sorted(Path(root).glob(".aerial-import-*"))
     return found
+
+
+def holds_only_bookkeeping(root: Path) -> bool:
+    """Whether ``root`` holds nothing but geoalign's own lock/cache folder (and an empty runs/):
+    a folder a failed or concurrent first import left, still free to become a store."""
+    rest = [p for p in Path(root).iterdir() if p.name != LOCK_FILE.parts[0]]
+    return all(p.name == "runs" and p.is_dir() and not any(p.iterdir()) for p in rest)
 
 
 def sweep_leftovers(root: Path) -> list[Path]:

@@ -36,6 +36,8 @@ def check_run_name(run: str) -> str:
     """``run`` if it is a valid run name (it becomes a folder name under runs/)."""
     if not isinstance(run, str) or not _NAME_RE.match(run):
         raise GeoalignError(f"invalid run name {run!r}: letters, digits, '_', '-', '.' only")
+    if ".partial-" in run or ".old-" in run:  # the marks of temporary files (io/lock.py sweeps them)
+        raise GeoalignError(f"invalid run name {run!r}: '.partial-' and '.old-' are reserved")
     return run
 
 
@@ -230,6 +232,8 @@ def _parse_meta(data: Any) -> tuple[DatasetMeta | None, list[str]]:
     runs = _parse_runs(p, p.get(data, "runs", w), w)
     if runs and "lidar" not in data:
         p.add(f"{w}: missing key 'lidar' (a store with runs needs its LiDAR's description)")
+    if runs and "T_vehicle_lidar" not in data:
+        p.add(f"{w}: missing key 'T_vehicle_lidar' (a store with runs needs its LiDAR's extrinsic)")
     aerial = tuple(data.get("aerial", ["dsm"]) or [])
     if not set(aerial) <= set(AERIAL_FILES) or (aerial and "dsm" not in aerial):
         p.add(f"{w}: aerial must be empty or list 'dsm' and optionally 'rgb', 'dsm_points', got {list(aerial)}")
@@ -300,6 +304,8 @@ def _parse_runs(p: _Problems, runs: Any, w: str) -> tuple[RunInfo, ...]:
         name = p.get(r, "name", where)
         if name is not None and (not isinstance(name, str) or not _NAME_RE.match(name)):
             p.add(f"{where}: run name {name!r} must be letters, digits, '_', '-', '.'")
+        elif name is not None and (".partial-" in name or ".old-" in name):
+            p.add(f"{where}: run name {name!r} holds '.partial-' or '.old-', the marks of temporary files")
         elif name in seen:
             p.add(f"{where}: duplicate run name {name!r}")
         seen.add(name)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -73,20 +74,31 @@ class Stage(Generic[R]):
     config: dict[str, Any]  # the effective config, written beside the output
     compute: Callable[[], R]
     write: Callable[[R, Path], dict[str, Any]]  # writes the files, returns the report
-    store_root: Path | None = None  # the store to lock while the stage runs (io/lock.py)
+    store_root: Path | None = None  # the store to lock while the stage computes (io/lock.py)
     name: str = "a stage"
+    work: Path | None = None  # its resume folder: cleared under the lock on --force and when done
 
     def run(self, *, force: bool = False, judge: Judge | None = None) -> StageOutcome:
-        """Under the store's lock: skip when current (unless ``force``); else compute, write
-        atomically with report, config and meta."""
+        """Skip when current (unless ``force``; a read-only store can still be read); else, under
+        the store's lock, check again, compute, and write atomically with report, config and meta."""
+        if not force and is_current(self.out, self.inputs):
+            return StageOutcome(read_stage_meta(self.out)["report"], True, self.out)
         if self.store_root is None:
             return self._run(force=force, judge=judge)
         with store_lock(self.store_root, f"geoalign {self.name}"):
             return self._run(force=force, judge=judge)
 
     def _run(self, *, force: bool, judge: Judge | None) -> StageOutcome:
-        if not force and is_current(self.out, self.inputs):
+        if not force and is_current(self.out, self.inputs):  # another writer finished it meanwhile
             return StageOutcome(read_stage_meta(self.out)["report"], True, self.out)
+        if force and self.work is not None:  # --force starts clean, resume folder included
+            shutil.rmtree(self.work, ignore_errors=True)
+        outcome = self._compute_and_write(judge)
+        if self.work is not None:
+            shutil.rmtree(self.work, ignore_errors=True)
+        return outcome
+
+    def _compute_and_write(self, judge: Judge | None) -> StageOutcome:
         t0 = time.perf_counter()
         result = self.compute()
         with stage_output(self.out) as tmp:

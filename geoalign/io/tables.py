@@ -5,8 +5,10 @@ Free-form metadata travels as one JSON document under the schema key ``geoalign`
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -144,4 +146,38 @@ def columns_to_covariances(cols: dict[str, np.ndarray], prefix: str = "cov_") ->
     out = np.zeros((n, 6, 6))
     for i, j in zip(*np.triu_indices(6)):
         out[:, i, j] = out[:, j, i] = cols[f"{prefix}{i}{j}"]
+    return out
+
+
+_CASTS: dict[str, type] = {"int": int, "bool": bool, "str": str, "float": float}
+
+
+def records_to_columns(
+    items: Sequence[Any], cls: type, *, pose: str, covariance: str, vectors: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
+    """A table of dataclass records: their scalar fields (int, bool, str, float) as columns, the
+    (4,4) ``pose`` field as pose columns, the (6,6) ``covariance`` field as ``cov_`` columns and
+    each (3,) field of ``vectors`` as ``<name>_x|y|z``."""
+    scalars = [f.name for f in dataclasses.fields(cls) if f.name not in (pose, covariance, *vectors)]
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(cls)}  # annotations are text here
+    cols = {n: np.array([getattr(x, n) for x in items], dtype=object if kinds[n] == "str" else None) for n in scalars}
+    for v in vectors:
+        cols.update({f"{v}_{a}": np.array([getattr(x, v)[i] for x in items]) for i, a in enumerate("xyz")})
+    cols.update(poses_to_columns(np.zeros(len(items)), np.array([getattr(x, pose) for x in items]).reshape(-1, 4, 4)))
+    cols.update(covariances_to_columns(np.array([getattr(x, covariance) for x in items]).reshape(-1, 6, 6)))
+    return cols
+
+
+def columns_to_records(
+    cols: dict[str, np.ndarray], cls: type, *, pose: str, covariance: str, vectors: tuple[str, ...] = ()
+) -> list[Any]:
+    """The inverse of ``records_to_columns``."""
+    _, T = columns_to_poses(cols)
+    cov = columns_to_covariances(cols)
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(cls) if f.name not in (pose, covariance, *vectors)}
+    out = []
+    for i in range(len(T)):
+        fields: dict[str, Any] = {n: _CASTS[k](cols[n][i]) for n, k in kinds.items()}
+        fields.update({v: np.array([cols[f"{v}_{a}"][i] for a in "xyz"], dtype=np.float64) for v in vectors})
+        out.append(cls(**fields, **{pose: T[i], covariance: cov[i]}))
     return out
