@@ -1,0 +1,234 @@
+"""Seed sweep: the graph and both alignments on one simulator preset, world by world, against truth.
+
+Run: ``python bench/bench_seeds.py [--preset tiny] [--seeds 0-9 | --seeds 0,1,2] [--out DIR]
+[--force] [--v2m-worst 0.06] [--v2m-median 0.04] [--m2v-worst 0.08]``. Each seed's world is
+simulated into ``DIR/<preset>-seed<N>`` (default a temporary folder, removed at the end; a store
+already there for the same preset and seed is reused, and so are its current stage outputs unless
+``--force``), then run through the library API: ``build_graph``, ``align`` vehicle-to-map and
+``align`` map-to-vehicle, each timed (tiny: about 2 min a seed on 2 cores). One row per seed as it
+finishes: the self-consistent graph's error against the map-frame truth and its consistency
+between passes, vehicle-to-map's RMS error (all nodes, at degenerate places) and its error / sigma
+(1 for honest sigmas), map-to-vehicle's residual, and seconds per step. Then median, P90 and worst
+per column (worst: the largest, for error / sigma the farthest from 1), the targets as a pass/fail
+line, and one JSON line. A step that fails does not stop the sweep: its row carries the error and
+the seed counts as a failure against the targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from geoalign.api import align, build_graph
+from geoalign.config import PRESETS, load_sim_preset
+from geoalign.io.store import DatasetStore
+from geoalign.sim.world import simulate
+
+# (column key, header, stage, report key or None for a time, format)
+COLUMNS = (
+    ("sc_map_m", "sc vs map m", "graph", "abs_error_map_rms_m", "{:.3f}"),
+    ("consistency_m", "consist. m", "graph", "consistency_rms_m", "{:.3f}"),
+    ("v2m_m", "v2m m", "vehicle-to-map", "map_consistent_rms_m", "{:.3f}"),
+    ("v2m_degenerate_m", "v2m degen m", "vehicle-to-map", "map_consistent_rms_m_at_degenerate", "{:.3f}"),
+    ("v2m_err_over_sigma", "err/sigma", "vehicle-to-map", "map_consistent_error_over_sigma", "{:.2f}"),
+    ("m2v_m", "m2v resid m", "map-to-vehicle", "residual_rms_m", "{:.3f}"),
+    ("sim_s", "sim s", "sim", None, "{:.0f}"),
+    ("graph_s", "graph s", "graph", None, "{:.0f}"),
+    ("v2m_s", "v2m s", "vehicle-to-map", None, "{:.0f}"),
+    ("m2v_s", "m2v s", "map-to-vehicle", None, "{:.0f}"),
+    ("total_s", "total s", None, None, "{:.0f}"),
+)
+WIDTH = 11
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``0-9`` (inclusive), ``0,1,2``, or a mix (``0-3,7``)."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
+    return seeds
+
+
+def world_store(preset: str, seed: int, path: Path) -> tuple[DatasetStore, bool]:
+    """The simulated store at ``path`` (reused when it holds this preset and seed); True if reused."""
+    if path.exists():
+        store = DatasetStore.open(path)
+        prov = store.meta.provenance
+        if prov.get("preset") != preset or prov.get("seed") != seed:
+            raise RuntimeError(
+                f"{path} holds preset {prov.get('preset')!r} seed {prov.get('seed')!r}, not {preset!r} seed {seed}"
+            )
+        return store, True
+    simulate(load_sim_preset(preset, seed), path)
+    return DatasetStore.open(path), False
+
+
+def run_seed(preset: str, seed: int, path: Path, force: bool) -> dict[str, Any]:
+    """Simulate (or reuse) one world and run the three stages; a failed step is recorded, not raised."""
+    row: dict[str, Any] = {"seed": seed, "store": str(path), "errors": {}, "reused": [], "reports": {}}
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    try:
+        store, reused = world_store(preset, seed, path)
+        row["sim_s"] = time.perf_counter() - t0
+        if reused:
+            row["reused"].append("sim")
+    except Exception as e:
+        row["errors"]["sim"] = f"{type(e).__name__}: {e}"
+        traceback.print_exc(file=sys.stderr)
+        row["total_s"] = time.perf_counter() - t_all
+        return row
+    steps = (
+        ("graph", "graph_s", lambda: build_graph(store=store, force=force)),
+        ("vehicle-to-map", "v2m_s", lambda: align(store=store, method="vehicle-to-map", force=force)),
+        ("map-to-vehicle", "m2v_s", lambda: align(store=store, method="map-to-vehicle", force=force)),
+    )
+    for stage, time_key, fn in steps:
+        t0 = time.perf_counter()
+        try:
+            outcome = fn()
+        except Exception as e:
+            row["errors"][stage] = f"{type(e).__name__}: {e}"
+            traceback.print_exc(file=sys.stderr)
+            continue
+        finally:
+            row[time_key] = time.perf_counter() - t0
+        if outcome.reused:
+            row["reused"].append(stage)
+        row["reports"][stage] = outcome.report
+    for key, _, stage, report_key, _ in COLUMNS:
+        if report_key is not None:
+            value = row["reports"].get(stage, {}).get(report_key)
+            row[key] = float(value) if value is not None else math.nan
+    row["total_s"] = time.perf_counter() - t_all
+    return row
+
+
+def cell(row: dict[str, Any], key: str, stage: str | None, fmt: str) -> str:
+    if stage is not None and (stage in row["errors"] or "sim" in row["errors"]):
+        return "error"
+    value = row.get(key)
+    if value is None or not math.isfinite(value):
+        return "-"
+    text = fmt.format(value)
+    return text + "*" if stage in row["reused"] and key.endswith("_s") else text
+
+
+def print_row(first: str, cells: list[str]) -> None:
+    print(f"{first:>7} " + " ".join(f"{c:>{WIDTH}}" for c in cells), flush=True)
+
+
+def print_seed(row: dict[str, Any]) -> None:
+    print_row(str(row["seed"]), [cell(row, key, stage, fmt) for key, _, stage, _, fmt in COLUMNS])
+    for stage, message in row["errors"].items():
+        print(f"{'':>7} error: {stage}: {message}", flush=True)
+
+
+def finite(rows: list[dict[str, Any]], key: str) -> np.ndarray:
+    values = np.array([r.get(key, math.nan) for r in rows], dtype=float)
+    return values[np.isfinite(values)]
+
+
+def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Median, P90 and worst per column over the seeds that have it (worst of error / sigma: the
+    farthest from 1)."""
+    out: dict[str, dict[str, float]] = {}
+    for key, *_ in COLUMNS:
+        v = finite(rows, key)
+        if not len(v):
+            out[key] = {"median": math.nan, "p90": math.nan, "worst": math.nan}
+            continue
+        worst = v[np.argmax(np.abs(np.log(v)))] if key == "v2m_err_over_sigma" else v.max()
+        out[key] = {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "worst": float(worst)}
+    return out
+
+
+def judge_targets(
+    rows: list[dict[str, Any]], stats: dict[str, dict[str, float]], args: argparse.Namespace
+) -> tuple[bool, list[str]]:
+    failed = [r["seed"] for r in rows if r["errors"]]
+    checks = (
+        ("vehicle-to-map worst", stats["v2m_m"]["worst"], args.v2m_worst),
+        ("vehicle-to-map median", stats["v2m_m"]["median"], args.v2m_median),
+        ("map-to-vehicle worst", stats["m2v_m"]["worst"], args.m2v_worst),
+    )
+    parts, ok = [], not failed
+    for name, value, limit in checks:
+        good = math.isfinite(value) and value <= limit
+        ok &= good
+        parts.append(f"{name} {value:.3f} <= {limit:.3f} m {'ok' if good else 'FAIL'}")
+    parts.append(f"failed seeds {len(failed)}" + (f" ({', '.join(map(str, failed))})" if failed else ""))
+    return ok, parts
+
+
+def plain(v: Any) -> Any:
+    """NaN as null, so the JSON line is strict JSON."""
+    if isinstance(v, dict):
+        return {k: plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [plain(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser(description="graph and both alignments over the seeds of a simulator preset")
+    ap.add_argument("--preset", default="tiny", choices=PRESETS)
+    ap.add_argument("--seeds", type=parse_seeds, default=list(range(10)), help="0-9 or 0,1,2 (default 0-9)")
+    ap.add_argument("--out", type=Path, default=None, help="keep the stores here (default: a temporary folder)")
+    ap.add_argument("--force", action="store_true", help="recompute stages whose output in a reused store is current")
+    ap.add_argument("--v2m-worst", type=float, default=0.06, help="target: vehicle-to-map worst RMS (m)")
+    ap.add_argument("--v2m-median", type=float, default=0.04, help="target: vehicle-to-map median RMS (m)")
+    ap.add_argument("--m2v-worst", type=float, default=0.08, help="target: map-to-vehicle worst residual (m)")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out if args.out is not None else Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"preset {args.preset}, seeds {', '.join(map(str, args.seeds))}; stores in {out}", flush=True)
+        print_row("seed", [header for _, header, *_ in COLUMNS])
+        rows = []
+        for seed in args.seeds:
+            rows.append(run_seed(args.preset, seed, out / f"{args.preset}-seed{seed}", args.force))
+            print_seed(rows[-1])
+    stats = summary(rows)
+    for name in ("median", "p90", "worst"):
+        print_row(
+            name,
+            [cell({"errors": {}, "reused": [], key: stats[key][name]}, key, None, fmt) for key, *_, fmt in COLUMNS],
+        )
+    if any(r["reused"] for r in rows):
+        print("* reused: a store or current stage output already in --out (seconds are not compute time)")
+    ok, parts = judge_targets(rows, stats, args)
+    print(f"targets: {'PASS' if ok else 'FAIL'}: " + "; ".join(parts))
+    result = {
+        "bench": "seeds",
+        "preset": args.preset,
+        "seeds": args.seeds,
+        "rows": [{k: v for k, v in r.items() if k != "reports"} for r in rows],
+        "summary": stats,
+        "targets": {"v2m_worst_m": args.v2m_worst, "v2m_median_m": args.v2m_median, "m2v_worst_m": args.m2v_worst},
+        "pass": ok,
+    }
+    print(json.dumps(plain(result)))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
