@@ -12,6 +12,7 @@ from its azimuth for sensors whose logs keep no per-point times (KITTI).
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -19,7 +20,6 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert
 from geoalign.ingest.drive import Odometry
 
-_SMALL = 1e-8  # rad: below this, the series of the SE(3) coefficients is used (no 0/0)
 
 
 def _coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,18 +47,9 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
-    """The twist (6,) ``[rotation vector, translation]`` of one rigid transform (4, 4)."""
-    T = np.asarray(T, dtype=np.float64)
-    phi = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    theta = float(np.linalg.norm(phi))
-    if theta < _SMALL:
-        c = 1.0 / 12.0
-    else:
-        c = (1.0 - theta * np.sin(theta) / (2.0 * (1.0 - np.cos(theta)))) / theta**2
-    t = T[:3, 3]
-    cross = np.cross(phi, t)
-    u = t - 0.5 * cross + c * np.cross(phi, cross)  # V^-1 t
-    return np.concatenate([phi, u])
+    """The twist (6,) ``[rotation vector, translation]`` of one rigid transform (4, 4): gtsam's
+    Pose3 logarithm, the inverse of ``se3_exp`` (which is vectorised here for per-point times)."""
+    return np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(T, dtype=np.float64))), dtype=np.float64)
 
 
 def sensor_twist(odometry: Odometry, t: float, T_vehicle_sensor: np.ndarray, *, span_s: float) -> np.ndarray:
