@@ -21,7 +21,6 @@ from geoalign.geometry import interpolate_poses, invert
 from geoalign.ingest.drive import Odometry
 
 
-
 def _coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(1 - cos t)/t^2 and (t - sin t)/t^3, the left Jacobian's coefficients, stable near 0."""
     small = theta < 1e-4
