@@ -46,6 +46,7 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import invert
 from geoalign.ingest.deskew import azimuth_times, deskew, se3_exp, sensor_twist
 from geoalign.ingest.drive import DriveLog, GnssFixes, LidarSweep, Odometry
+from geoalign.ingest.spin_files import read_velodyne_bin
 from geoalign.io.meta import LidarInfo
 
 # HDL-64E S2: an upper block of 32 lasers at 1/3 deg from +2 deg and a lower block of 32 at 1/2
@@ -250,17 +251,6 @@ class KittiSweeps:
         twist = sensor_twist(self.odometry, frame.t, self.T_vehicle_lidar, span_s=frame.period_s)
         intensity = np.clip(np.rint(points[:, 3] * 255.0), 0, 255).astype(np.uint8)
         return LidarSweep(t=frame.t, xyz=deskew(xyz, t_point, frame.t, twist), intensity=intensity, ring=ring_of(xyz))
-
-
-def read_velodyne_bin(path: Path) -> np.ndarray:
-    """(M, 4) float32 x, y, z, reflectance of one .bin spin."""
-    try:
-        raw = np.fromfile(path, dtype="<f4")
-    except OSError as exc:
-        raise GeoalignError(f"{path}: cannot read ({exc.strerror or exc})") from exc
-    if raw.size % 4:
-        raise GeoalignError(f"{path}: size is not a multiple of 16 bytes (x, y, z, reflectance float32)")
-    return raw.reshape(-1, 4)
 
 
 def velodyne_frames(drive_dir: Path) -> tuple[list[KittiFrame], dict[str, int]]:

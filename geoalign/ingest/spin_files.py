@@ -166,12 +166,20 @@ def _read_las(path: Path) -> dict[str, np.ndarray]:
     return fields
 
 
-def _read_kitti_bin(path: Path) -> dict[str, np.ndarray]:
-    """x, y, z and reflectance (scaled to 0-255) of a KITTI-style float32 .bin spin."""
-    raw = np.fromfile(path, dtype="<f4")
+def read_velodyne_bin(path: Path) -> np.ndarray:
+    """(M, 4) float32 x, y, z, reflectance of one .bin spin."""
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except OSError as exc:
+        raise GeoalignError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     if raw.size % 4:
         raise GeoalignError(f"{path}: size is not a multiple of 16 bytes (x, y, z, reflectance float32)")
-    pts = raw.reshape(-1, 4)
+    return raw.reshape(-1, 4)
+
+
+def _read_kitti_bin(path: Path) -> dict[str, np.ndarray]:
+    """x, y, z and reflectance (scaled to 0-255) of a KITTI-style float32 .bin spin."""
+    pts = read_velodyne_bin(path)
     intensity = np.clip(np.rint(pts[:, 3] * 255.0), 0, 255)
     return {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "intensity": intensity}
 
