@@ -20,6 +20,7 @@ import pyproj
 from geoalign.errors import GeoalignError
 from geoalign.ingest.aerial_rasters import Grid
 from geoalign.ingest.crs import epsg_unit_factor, parse_crs, source_frame, to_store_xy, xy_transformer
+from geoalign.io.pointcloud import read_las_data
 from geoalign.progress import Progress
 
 LAS_SUFFIXES = (".las", ".laz")
@@ -40,18 +41,6 @@ class PointSet:
     @property
     def dropped(self) -> int:
         return self.dropped_noise + self.dropped_withheld
-
-
-def _read_las(path: Path) -> laspy.LasData:
-    """The whole file; a truncated or corrupt one is one error naming it."""
-    backend = laspy.LazBackend.Lazrs if path.suffix.lower() == ".laz" else None
-    try:
-        las = laspy.read(path, laz_backend=backend) if backend else laspy.read(path)
-    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError) as exc:  # lazrs: RuntimeError
-        raise GeoalignError(f"{path}: not a readable LAS/LAZ file, truncated or corrupt? ({exc})") from exc
-    if len(las.points) != las.header.point_count:
-        raise GeoalignError(f"{path}: truncated: {len(las.points)} of {las.header.point_count} points readable")
-    return las
 
 
 def _file_crs(las: laspy.LasData, path: Path, source_crs: str | None) -> pyproj.CRS:
@@ -89,7 +78,7 @@ def read_tile(
 ) -> tuple[np.ndarray, np.ndarray, int, int, str | None]:
     """One tile's kept points (N,3) in the store's CRS and metres, their classes, the noise and
     withheld counts dropped, and a note when the height unit was assumed."""
-    las = _read_las(path)
+    las = read_las_data(path)
     crs = _file_crs(las, path, source_crs)
     declared = declared_z_unit(las.header) if not crs.is_compound else None
     frame = source_frame(crs, name=path.name, z_unit=z_unit, declared_z=declared)

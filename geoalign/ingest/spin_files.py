@@ -18,13 +18,12 @@ import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-import laspy
 import numpy as np
 
 from geoalign.errors import GeoalignError
 from geoalign.ingest.drive import LidarSweep
 from geoalign.io.meta import LidarInfo
-from geoalign.io.pointcloud import read_ply
+from geoalign.io.pointcloud import read_las_data, read_ply
 
 SPIN_SUFFIXES = (".pcd", ".ply", ".las", ".laz", ".bin")
 TIMES_FILE = "times.csv"
@@ -153,10 +152,7 @@ def _pcd_ascii(fh, dtype: np.dtype, n: int, path: Path) -> np.ndarray:
 
 def _read_las(path: Path) -> dict[str, np.ndarray]:
     """x, y, z, intensity (0-255) and, when the file has that extra dimension, ring of a LAS/LAZ file."""
-    try:
-        las = laspy.read(path)
-    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:  # lazrs: RuntimeError
-        raise GeoalignError(f"{path}: not a readable LAS/LAZ file ({exc})") from exc
+    las = read_las_data(path)
     intensity = np.asarray(las.intensity, dtype=np.float32)
     if intensity.size and intensity.max() > 255:
         intensity = np.round(intensity * (255.0 / 65535.0))  # a 16-bit intensity scale

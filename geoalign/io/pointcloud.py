@@ -90,15 +90,24 @@ def _checked(values: np.ndarray, n: int, dtype: type, name: str) -> np.ndarray:
     return v.astype(dtype)
 
 
+def read_las_data(path: Path) -> laspy.LasData:
+    """The whole LAS/LAZ file (lazrs for .laz); a truncated or corrupt one is one error naming it."""
+    backend = laspy.LazBackend.Lazrs if Path(path).suffix.lower() == ".laz" else None
+    try:
+        las = laspy.read(path, laz_backend=backend) if backend else laspy.read(path)
+    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError, EOFError) as exc:  # lazrs: RuntimeError
+        raise GeoalignError(f"{path}: not a readable LAS/LAZ file, truncated or corrupt? ({exc})") from exc
+    if len(las.points) != las.header.point_count:
+        raise GeoalignError(f"{path}: truncated: {len(las.points)} of {las.header.point_count} points readable")
+    return las
+
+
 def read_laz(path: str | os.PathLike) -> tuple[np.ndarray, str | None, dict[str, np.ndarray]]:
     """Points (N,3) float64, the header CRS ('AUTH:CODE'/WKT or None), and per-point extras."""
     path = Path(path)
     if not path.is_file():
         raise GeoalignError(f"point cloud not found: {path}")
-    try:
-        las = laspy.read(path)
-    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:  # lazrs: RuntimeError
-        raise GeoalignError(f"{path}: not a readable LAS/LAZ file ({exc})") from exc
+    las = read_las_data(path)
     try:
         crs = las.header.parse_crs()
     except Exception as exc:  # laspy surfaces pyproj/VLR errors in several types
