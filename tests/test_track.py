@@ -1,0 +1,175 @@
+"""The tracker: the SE(2) filter on synthetic measurements (known truth, noisy odometry, outliers,
+a stretch of bad measurements), the sigma calibration, and the whole loop on the tiny store."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from geoalign.localize import se2
+from geoalign.track.calibration import per_axis_scale, read_sigma_scale
+from geoalign.track.config import TrackerConfig
+from geoalign.track.ekf import log_between
+from geoalign.track.filter import Measurement, TrackFilter, odometry_cov
+
+SIGMA = np.array([0.15, 0.15, math.radians(0.3)])  # the synthetic matcher's true 1-sigma
+
+
+def drive(n: int, rng: np.random.Generator, cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(truth (n,3), measured odometry increments (n-1,3)): 5 m steps along a winding road; the
+    odometry's errors are drawn from the filter's own process noise, so the filter is exact."""
+    truth = [np.array([0.0, 0.0, 0.3])]
+    odometry = []
+    for k in range(n - 1):
+        step = np.array([5.0, 0.0, math.radians(4.0) * math.sin(k / 15.0)])
+        truth.append(se2.compose(truth[-1], step))
+        noise = rng.multivariate_normal(np.zeros(3), odometry_cov(step, cfg))
+        odometry.append(se2.compose(step, noise))
+    return np.array(truth), np.array(odometry)
+
+
+def measure(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return np.array([se2.compose(p, rng.normal(0.0, SIGMA)) for p in truth])
+
+
+def outlier(pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A wrong match: 1.5-3.5 m off in a random direction, up to 3 degrees."""
+    a, r = rng.uniform(0, 2 * np.pi), rng.uniform(1.5, 3.5)
+    return se2.compose(pose, np.array([r * np.cos(a), r * np.sin(a), math.radians(rng.uniform(-3, 3))]))
+
+
+def run_filter(cfg: TrackerConfig, truth: np.ndarray, odometry: np.ndarray, meas: np.ndarray, prior: np.ndarray):
+    f = TrackFilter(cfg, prior, np.diag([1.5**2, 1.5**2, math.radians(1.5) ** 2]))
+    steps = []
+    for k in range(len(truth)):
+        if k:
+            f.predict(odometry[k - 1])
+        steps.append(f.correct(Measurement(meas[k], SIGMA)))
+    return steps
+
+
+def errors(truth: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    return np.array([log_between(t, p) for t, p in zip(truth, poses)])
+
+
+def test_the_filter_rejects_outliers_beats_the_raw_measurements_and_is_consistent() -> None:
+    cfg = TrackerConfig()
+    rng = np.random.default_rng(3)
+    truth, odometry = drive(400, rng, cfg)
+    meas = measure(truth, rng)
+    bad = rng.random(len(truth)) < 0.06
+    bad[:5] = False  # the acquisition needs two good windows
+    meas[bad] = [outlier(p, rng) for p in truth[bad]]
+    steps = run_filter(cfg, truth, odometry, meas, se2.compose(truth[0], np.array([2.0, -2.0, math.radians(2.5)])))
+    mode = np.array([s.mode for s in steps])
+    accepted = np.array([s.accepted for s in steps])
+    assert mode[0] == "acquiring" and mode[1] == "tracking" and (mode[1:] == "tracking").all()
+    tracking = np.arange(len(truth)) >= 2
+    assert not (accepted & bad).any()  # every outlier (>= 1.5 m off) is gated out
+    assert accepted[tracking & ~bad].mean() > 0.97  # and almost no good measurement
+    filtered = errors(truth, np.array([s.pose for s in steps]))[tracking]
+    raw = errors(truth, meas)[tracking & ~bad]
+    rms_f, rms_r = np.sqrt(np.mean(filtered**2, axis=0)), np.sqrt(np.mean(raw**2, axis=0))
+    assert (rms_f < 0.8 * rms_r).all(), (rms_f, rms_r)
+    cov = np.array([s.cov for s in steps])[tracking]
+    nees = np.einsum("ni,nij,nj->n", filtered, np.linalg.inv(cov), filtered)
+    assert 2.3 < nees.mean() < 3.8, nees.mean()  # its dof is 3
+
+
+def test_a_stretch_of_bad_measurements_loses_the_track_and_it_is_reacquired() -> None:
+    cfg = TrackerConfig()
+    rng = np.random.default_rng(5)
+    truth, odometry = drive(160, rng, cfg)
+    meas = measure(truth, rng)
+    stretch = np.arange(60, 80)
+    meas[stretch] = [outlier(p, rng) for p in truth[stretch]]
+    steps = run_filter(cfg, truth, odometry, meas, truth[0])
+    mode = np.array([s.mode for s in steps])
+    assert (mode[2:62] == "tracking").all()
+    assert (mode[60 + cfg.lost_after - 1 : 80] == "lost").all()  # lost after lost_after rejections
+    assert not any(s.accepted for s in steps[60:80])  # no bad one was believed, not even while lost
+    assert mode[81] == "tracking" and steps[81].reacquired  # two good windows agree: re-acquired
+    assert (mode[81:] == "tracking").all()
+    err = errors(truth, np.array([s.pose for s in steps]))
+    sigma = np.sqrt(np.array([np.diag(s.cov) for s in steps]))
+    assert (np.abs(err[60:80]) < 4 * sigma[60:80]).all()  # while lost the odometry carries the pose, honestly
+    assert np.sqrt(np.mean(err[90:, :2] ** 2)) < 0.12
+
+
+def test_per_axis_scale_recovers_a_known_miscalibration_despite_outliers() -> None:
+    rng = np.random.default_rng(0)
+    z = rng.normal(0.0, 1.0, (3000, 3)) * np.array([0.4, 0.5, 2.0])  # sigma 2.5x, 2x too big, 2x too small
+    z[:60] *= 25.0  # 2 % gross outliers
+    scale, inliers = per_axis_scale(z)
+    assert scale == pytest.approx([0.4, 0.5, 2.0], rel=0.06)
+    assert 0.015 < 1 - inliers.mean() < 0.04
+
+
+def test_a_model_without_calibration_keeps_its_sigma(tmp_path) -> None:
+    assert (read_sigma_scale(tmp_path) == 1.0).all()
+    (tmp_path / "calibration.json").write_text(json.dumps({"sigma_scale": [0.5, 0.5, -1]}))
+    from geoalign.errors import GeoalignError
+
+    with pytest.raises(GeoalignError, match="positive"):
+        read_sigma_scale(tmp_path)
+
+
+# --- the whole loop on the tiny store ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tiny_store, tmp_path_factory):
+    """A tiny DSM model trained on the truth labels (600 steps, as test_localize_train's)."""
+    from geoalign.evaluate.truth.labels import truth_labels
+    from geoalign.localize.config import localizer_preset
+    from geoalign.localize.train import train
+
+    cfg = localizer_preset("tiny", steps=600, val_every=600, checkpoint_every=600)
+    out = tmp_path_factory.mktemp("track") / "model"
+    train(tiny_store, truth_labels(tiny_store, "dsm"), "dsm", cfg, out)
+    return out
+
+
+def test_tracking_a_tiny_run_from_a_3m_prior(tiny_store, tiny_model, tmp_path) -> None:
+    from geoalign import api
+    from geoalign.io.tables import read_table
+
+    offset = (2.0, -2.0, 2.5)  # 2.8 m and 2.5 degrees off: beyond the model's ±2.4 m search
+    res = api.track_run(
+        store=tiny_store.root, model=tiny_model, run="run_01", labels="truth", start_offset=offset, out=tmp_path
+    )
+    r = res.report
+    keys = ("rms_lateral_m", "rms_longitudinal_m", "rms_yaw_deg", "p99_lateral_m", "p99_longitudinal_m")
+    for k in keys + ("p99_yaw_deg", "lost_fraction", "nees_filtered", "nees_raw", "hz", "acquire_s", "reacquire_s"):
+        assert k in r, k
+    # measured 0.23 / 0.21 m, 0.6 deg RMS: far below the cold start's 2.8 m and 2.5 deg
+    assert math.hypot(r["rms_lateral_m"], r["rms_longitudinal_m"]) < 0.3 * math.hypot(*offset[:2])
+    assert r["rms_yaw_deg"] < 0.5 * offset[2]
+    assert r["lost_fraction"] < 0.1 and r["acquire_s"] <= 2.0 and r["hz"] > 0
+    assert 0.3 < r["nees_raw"] < 10 and 0.3 < r["nees_filtered"] < 30  # finite, the right order
+    cal = json.loads((tiny_model / "calibration.json").read_text())  # stored beside the model
+    assert r["sigma_scale"] == pytest.approx(cal["sigma_scale"])
+    assert 2.0 < cal["nees_after"] < 4.0 and cal["samples"] >= 10
+    table = read_table(tmp_path / "trajectory.parquet", ["t", "x", "y", "yaw", "sigma_x", "sigma_y", "sigma_yaw"])
+    assert len(table["t"]) == r["frames"] and (table["sigma_x"] > 0).all()
+    assert len((tmp_path / "trajectory.tum").read_text().splitlines()) == r["frames"]
+    assert (tmp_path / "track.png").stat().st_size > 30_000
+    assert json.loads((tmp_path / "report.json").read_text())["frames"] == r["frames"]
+
+
+def test_track_command_bad_input(tiny_store, tmp_path) -> None:
+    from geoalign.cli import app
+
+    runner = CliRunner()
+    for args, words in (
+        (["--model", str(tmp_path / "none"), "--run", "run_00"], "no trained model"),
+        (["--model", str(tmp_path / "none"), "--run", "run_99"], "unknown run 'run_99'"),
+    ):
+        result = runner.invoke(app, ["track", str(tiny_store.root), "--labels", "truth", *args])
+        lines = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+        assert result.exit_code == 2 and len(lines) == 1 and "Traceback" not in result.output, result.output
+        assert words in lines[0]
