@@ -6,9 +6,12 @@ directory, so the final ``os.replace``/``os.rename`` stays on one filesystem and
 
 from __future__ import annotations
 
+import fcntl
 import os
+import re
 import secrets
 import shutil
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,6 +19,8 @@ from pathlib import Path
 from geoalign.errors import GeoalignError
 
 PARTIAL_MARK = ".partial-"
+# a temporary folder younger than this may belong to a writer that has not locked it yet
+_SWEEP_MIN_AGE_S = 10.0
 
 
 def _partial_name(final: Path) -> Path:
@@ -88,15 +93,45 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     atomic_write_bytes(path, text.encode(encoding))
 
 
+def sweep_dead_partials(final: Path) -> list[Path]:
+    """Remove the temporary folders ``<final>.partial-<8 hex>`` of killed writers: each live writer
+    holds an flock on its folder (``atomic_dir``), which the kernel drops when the writer dies."""
+    pattern = re.compile(re.escape(final.name) + re.escape(PARTIAL_MARK) + "[0-9a-f]{8}$")
+    gone = []
+    for path in final.parent.glob(final.name + PARTIAL_MARK + "*") if final.parent.is_dir() else []:
+        if not pattern.match(path.name) or not path.is_dir() or path.is_symlink():
+            continue
+        try:
+            if time.time() - path.stat().st_mtime < _SWEEP_MIN_AGE_S:
+                continue
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            continue  # its writer is alive
+        finally:
+            os.close(fd)
+        _remove(path)
+        gone.append(path)
+    return gone
+
+
 @contextmanager
 def atomic_dir(final_dir: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary sibling directory that becomes ``final_dir`` only if the block succeeds."""
+    """Yield a temporary sibling directory that becomes ``final_dir`` only if the block succeeds.
+    The folder is flocked while it is written, so a later writer of ``final_dir`` can tell a killed
+    writer's leftover (swept) from a live one's (kept)."""
     final = Path(final_dir)
     if final.exists() and not overwrite:
         raise GeoalignError(f"{final} already exists (use overwrite/--force to replace it)")
     _ensure_parent(final)
+    sweep_dead_partials(final)
     tmp = _partial_name(final)
     tmp.mkdir()
+    lock_fd = os.open(tmp, os.O_RDONLY)
+    fcntl.flock(lock_fd, fcntl.LOCK_EX)
     try:
         yield tmp
         if final.exists():
@@ -116,3 +151,5 @@ def atomic_dir(final_dir: str | os.PathLike, overwrite: bool = False) -> Iterato
     except BaseException:
         _remove(tmp)
         raise
+    finally:
+        os.close(lock_fd)

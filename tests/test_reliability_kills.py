@@ -1,0 +1,130 @@
+"""kill -9 at a random point of a writing stage or import, then the same command again: it sweeps
+what the killed run left, resumes what it finished, and ends where an uninterrupted run ends.
+Also a killed ``simulate``'s temporary store, and two writers racing for one store."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geoalign.io.atomic import atomic_dir
+from geoalign.io.store import DatasetStore
+
+CLI = [sys.executable, "-m", "geoalign.cli"]
+QUICK_GRAPH = ["--node-every", "4"]
+
+
+def kill_when(proc: subprocess.Popen, ready, extra_s: float, timeout_s: float = 300.0) -> None:
+    """SIGKILL ``proc`` ``extra_s`` after ``ready()`` first holds; fail if it finished first."""
+    deadline = time.time() + timeout_s
+    while not ready() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(extra_s)
+    assert proc.poll() is None, "the command finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def run_ok(args: list[str]) -> None:
+    done = subprocess.run(args, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_vehicle_to_map_killed_at_a_random_point_resumes_to_the_same_answer(tiny_store, tmp_path, copy_store):
+    store = copy_store(tiny_store, tmp_path / "s")
+    quick = tmp_path / "quick.yaml"  # a coarse graph and few registrations: the test is about resuming
+    quick.write_text(
+        "graph: {node_every: 4}\nvehicle_to_map: {every: 8, submap_ranges_m: [30.0], reregister_degenerate: false}\n"
+    )
+    run_ok([*CLI, "graph", str(store.root), "--config", str(quick)])
+    align = [*CLI, "align", str(store.root), "--method", "vehicle-to-map", "--config", str(quick)]
+    work = store.root / "aligned" / ".vehicle_to_map.work"
+    extra = float(np.random.default_rng().uniform(0.0, 2.0))  # a different point of the stage each run
+    proc = subprocess.Popen(align, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kill_when(proc, lambda: bool(list(work.glob("chunk_*.parquet"))), extra)
+    assert not (store.root / "aligned" / "vehicle_to_map").exists()  # nothing half-written to read
+    run_ok(align)
+    assert not work.exists() and not list((store.root / "aligned").glob("*.partial-*"))
+    from geoalign.graph.stage import read_trajectories
+
+    resumed = read_trajectories(store, "vehicle-to-map")
+    run_ok([*align, "--force"])  # uninterrupted, from scratch
+    for a, b in zip(resumed, read_trajectories(store, "vehicle-to-map"), strict=True):
+        assert a.run == b.run
+        assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 2e-3
+
+
+def test_an_aerial_import_killed_at_a_random_point_leaves_nothing_half_done(real_data, tmp_path):
+    src = real_data / "aerial/ahn4_amsterdam/ahn_2496_9727.laz"
+    root = tmp_path / "s"
+    args = [*CLI, "import", "aerial", str(root), "--dsm", str(src), "--crs", "EPSG:28992", "--source-crs", "EPSG:28992"]
+    extra = float(np.random.default_rng().uniform(0.0, 0.5))
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kill_when(proc, lambda: bool(list(root.glob(".aerial-import-*"))), extra)
+    with pytest.raises(Exception):  # noqa: B017 - whatever the kill left is not a store
+        DatasetStore.open(root)
+    run_ok(args)
+    after_kill = DatasetStore.open(root).read_dsm().data
+    assert not list(root.glob(".aerial-import-*")) and not list(root.glob("aerial.*-*"))
+    fresh = tmp_path / "fresh"
+    run_ok([*args[:5], str(fresh), *args[6:]])
+    np.testing.assert_array_equal(after_kill, DatasetStore.open(fresh).read_dsm().data)
+
+
+HOLD = textwrap.dedent(
+    """
+    import sys, time
+    from geoalign.io.atomic import atomic_dir
+    with atomic_dir(sys.argv[1]) as tmp:
+        (tmp / "half.bin").write_bytes(b"x" * 1000)
+        print(tmp, flush=True)
+        time.sleep(600)
+    """
+)
+
+
+def test_a_killed_writers_temporary_store_is_swept_and_a_live_ones_kept(tmp_path):
+    """What a kill -9 of ``simulate`` leaves (``<store>.partial-*``) goes on the next write of that
+    store; the temporary folder of a writer still running is left alone."""
+    out = tmp_path / "world"
+    writers = [
+        subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True) for _ in "ab"
+    ]
+    dead, live = (Path(w.stdout.readline().strip()) for w in writers)  # type: ignore[union-attr]
+    os.kill(writers[0].pid, signal.SIGKILL)
+    writers[0].wait()
+    try:
+        old = time.time() - 60
+        for p in (dead, live):
+            os.utime(p, (old, old))  # past the age a just-created folder is spared for
+        with atomic_dir(out) as tmp:
+            (tmp / "meta.json").write_text("{}")
+        assert not dead.exists(), "the killed writer's folder was not swept"
+        assert live.is_dir() and (live / "half.bin").is_file(), "a live writer's folder was swept"
+        assert (out / "meta.json").is_file()
+    finally:
+        writers[1].kill()
+        writers[1].wait()
+
+
+def test_two_graph_runs_at_once_one_computes_the_other_is_told(tiny_store, tmp_path, copy_store):
+    store = copy_store(tiny_store, tmp_path / "s")
+    args = [*CLI, "graph", str(store.root), *QUICK_GRAPH]
+    procs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(p.wait(), *p.communicate()) for p in procs]
+    codes = sorted(rc for rc, _, _ in results)
+    # either both finished in turn (the second found the first's graph current) or one was refused
+    refused = [err for rc, _, err in results if rc == 2]
+    assert codes in ([0, 0], [0, 2]), results
+    for err in refused:
+        assert "is being written by geoalign graph" in err and len(err.strip().splitlines()) == 1
+    assert (store.root / "graphs" / "self_consistent" / "poses.parquet").is_file()
+    assert not list((store.root / "graphs").glob("*.partial-*")) and not list((store.root / "graphs").glob("*.old-*"))
