@@ -173,3 +173,21 @@ def test_track_command_bad_input(tiny_store, tmp_path) -> None:
         lines = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
         assert result.exit_code == 2 and len(lines) == 1 and "Traceback" not in result.output, result.output
         assert words in lines[0]
+
+
+def test_benchmark_tracked_rows(tiny_store, tiny_model, tmp_path) -> None:
+    """``geoalign benchmark --track``: each model tracks every run; its row scores the held-out frames."""
+    from geoalign.evaluate.benchmark import track_all
+    from geoalign.evaluate.benchmark_plan import BenchmarkPlan, BenchmarkResult
+    from geoalign.evaluate.benchmark_report import results_table
+    from geoalign.progress import NullProgress
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "vehicle-to-map-dsm").symlink_to(tiny_model)  # stands in for a benchmark model
+    plan = BenchmarkPlan("tiny", "tiny", ("vehicle-to-map",), ("dsm",), track=True)
+    tracks = track_all(tiny_store, tmp_path, plan, NullProgress())
+    assert len(tracks) == 1 and tracks[0].metrics["n"] > 10
+    assert tracks[0].metrics["horizontal"]["rms_m"] < 1.0  # against a 2.8 m cold start
+    assert set(tracks[0].info["runs"]) == set(tiny_store.run_names)
+    table = results_table(BenchmarkResult(tmp_path, plan, {}, tracks=tracks))
+    assert "| vehicle-to-map (tracked) | dsm |" in table

@@ -165,6 +165,16 @@ class TrackRunResult:
     report: dict[str, Any]
     out_dir: Path
     files: dict[str, Path]
+    errors: np.ndarray | None = None  # (N,3) filtered pose vs truth [lon m, lat m, yaw rad]; None without truth
+    held_out: np.ndarray | None = None  # (N,) frames in the held-out region
+
+    def held_out_errors(self) -> np.ndarray:
+        """(M,3) errors of the held-out frames from the first acquisition on (as the report scores)."""
+        if self.errors is None or self.held_out is None:
+            raise GeoalignError("this track has no truth to score against")
+        tracking = ~self.log.lost
+        after = np.arange(len(self.log)) >= (int(np.argmax(tracking)) if tracking.any() else len(self.log))
+        return self.errors[self.held_out & after]
 
 
 def _sigma_scale(
@@ -251,10 +261,16 @@ def run_track(
         }
     )
     if figure:
+        region = np.asarray(store.meta.split.eval_region) if store.meta.split is not None else None
         files["figure"] = track_figure(
-            log, _figure_maps(store, maps), out_dir / "track.png", errors=err, title=f"{run} ({labels.name})"
+            log,
+            _figure_maps(store, maps),
+            out_dir / "track.png",
+            errors=err,
+            title=f"{run} ({labels.name})",
+            region=region,
         )
     report_path = out_dir / "report.json"
     write_metrics_json(report_path, report)
     files["report"] = report_path
-    return TrackRunResult(log, report, out_dir, files)
+    return TrackRunResult(log, report, out_dir, files, err, held_out)

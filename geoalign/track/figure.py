@@ -52,12 +52,14 @@ def track_figure(
     title: str = "",
     ellipse_every: int = 0,
     ellipse_scale: float = 0.0,
+    region: np.ndarray | None = None,
 ) -> Path:
     """A PNG: left, the path over the orthophoto (colour: horizontal error in m if ``errors``
     (N,3) [lon m, lat m, yaw rad] are given, else the filter's 1-sigma), 3-sigma ellipses of the
     position every ``ellipse_every`` frames, magnified ``ellipse_scale`` times (defaults chosen
     so they read at the run's scale), lost frames as red crosses; right (with ``errors``): the
-    lateral, longitudinal and yaw errors over time inside the filter's ±3-sigma band."""
+    lateral, longitudinal and yaw errors over time inside the filter's ±3-sigma band. ``region``
+    (M,2), local frame: a polygon (the held-out region) drawn dashed."""
     plt = pyplot()
     xy = log.pose[:, :2]
     lo, hi = xy.min(0) - 25.0, xy.max(0) + 25.0
@@ -68,7 +70,7 @@ def track_figure(
         ellipse_scale = max(1.0, round(0.02 * span / max(3.0 * typical, 1e-3)))
     panels = 2 if errors is not None else 1
     fig = plt.figure(figsize=(8.5 + 6.5 * (panels - 1), 8.0))
-    ax = fig.add_subplot(1, panels, 1) if panels == 1 else fig.add_axes((0.07, 0.07, 0.48, 0.85))
+    ax = fig.add_subplot(1, panels, 1) if panels == 1 else fig.add_axes((0.06, 0.16, 0.5, 0.78))
     _background(ax, maps, lo, hi)
     if errors is not None:
         value, label = np.hypot(errors[:, 0], errors[:, 1]), "horizontal error vs truth (m)"
@@ -77,7 +79,13 @@ def track_figure(
     vmax = float(np.percentile(value, 99)) or 1.0
     ax.plot(xy[:, 0], xy[:, 1], "-", color="white", lw=2.5, alpha=0.6, zorder=2)
     pts = ax.scatter(xy[:, 0], xy[:, 1], c=value, cmap="plasma", vmin=0, vmax=vmax, s=10, zorder=3)
-    fig.colorbar(pts, ax=ax, fraction=0.04, pad=0.01, label=label)
+    if panels == 1:
+        fig.colorbar(pts, ax=ax, fraction=0.04, pad=0.01, label=label)
+    else:
+        fig.colorbar(pts, cax=fig.add_axes((0.12, 0.06, 0.38, 0.018)), orientation="horizontal", label=label)
+    if region is not None and len(region) > 2:
+        ring = np.vstack([region, region[:1]])
+        ax.plot(ring[:, 0], ring[:, 1], "--", color="white", lw=1.2, zorder=2, label="held-out region")
     for i in range(0, len(log), ellipse_every):
         if log.lost[i]:  # the prior's or a lost track's ellipse would cover the map
             continue
@@ -86,6 +94,7 @@ def track_figure(
     lost = log.lost
     if lost.any():
         ax.scatter(xy[lost, 0], xy[lost, 1], marker="x", color="red", s=30, zorder=5, label="lost / acquiring")
+    if lost.any() or region is not None:
         ax.legend(loc="upper right", fontsize=8)
     ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
