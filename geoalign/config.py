@@ -46,6 +46,9 @@ class WorldConfig:
     # aerial-epoch changes against the drive epoch
     moved_car_fraction: float = 0.35
     changed_building_fraction: float = 0.04
+    # hills: a smooth random height field the ground, the roads and every object sit on (0: flat)
+    hill_sigma_m: float = 0.0  # std of the terrain height over the plane
+    hill_wavelength_m: float = 400.0  # typical distance between a hilltop and the next valley, x2
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,13 @@ class AerialConfig:
     sun_elevation_deg: float = 45.0
     shadow_darkening: float = 0.45  # fraction of direct light that remains in shadow
     margin_m: float = 60.0  # raster extent beyond the road network
+    # the DSM raster: False casts one ray per pixel; True grids the airborne points the way an
+    # import does (highest return per cell, then the import's small-gap filling)
+    dsm_from_points: bool = False
+    # no-return areas (dark roofs, water): no airborne points and NaN in the DSM
+    dark_roof_fraction: float = 0.0  # buildings whose roof returns nothing
+    no_return_patches_per_km2: float = 0.0  # round no-return patches anywhere
+    no_return_patch_radius_m: tuple[float, float] = (4.0, 12.0)
 
 
 @dataclass(frozen=True)
@@ -76,6 +86,17 @@ class MisregistrationConfig:
     rgb_extra_sigma_m: float = 0.35  # RGB's own extra field against the DSM
     rgb_extra_offset_m: tuple[float, float] = (-0.25, 0.2)
     grid_spacing_m: float = 8.0  # sampling of the stored field
+    # a datum shift: constant, on top of everything above (map realisations differ by ~1-2 m)
+    datum_shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fixed part, x, y, z
+    datum_shift_random_m: tuple[float, float] = (0.0, 0.0)  # plus this horizontal size, random direction
+    # seams: per-tile and per-flight-strip constant offsets (map-frame areas), size uniform in the
+    # range, random direction; tile_size_m / strip_width_m 0 turn them off
+    tile_size_m: float = 0.0  # square tiles on the map CRS's grid
+    tile_offset_m: tuple[float, float] = (0.0, 0.0)
+    strip_width_m: float = 0.0  # parallel flight strips
+    strip_azimuth_deg: float = 0.0  # flight direction, clockwise from north
+    strip_offset_m: tuple[float, float] = (0.0, 0.0)
+    seam_offset_sigma_z_m: float = 0.0  # vertical std of each tile's and strip's offset
 
 
 @dataclass(frozen=True)
@@ -91,6 +112,9 @@ class DriveConfig:
     lane_offset_m: float = 2.0  # right of the centre line on streets
     arterial_lane_offset_m: float = 2.0
     pose_rate_hz: float = 10.0
+    # moving traffic in the drive epoch (seen by the car's LiDAR, never in the aerial data)
+    traffic_per_km: float = 0.0  # other cars per km of road network
+    traffic_speed_factor: tuple[float, float] = (0.5, 1.0)  # of the road's speed limit
 
 
 @dataclass(frozen=True)
@@ -134,6 +158,10 @@ class LidarConfig:
     mount_xyz_m: tuple[float, float, float] = (1.2, 0.0, 1.9)  # T_vehicle_lidar translation
     mount_rpy_deg: tuple[float, float, float] = (0.4, -0.6, 1.0)  # small, known mounting rotation
     spin_every: int = 1  # keep every n-th spin of the 10 Hz stream (1: all)
+    # "exact": every spin cast from one pose (motion-compensated); "raw": each ray from the pose
+    # at its firing time, points in the sensor frame of that time (a raw log); "odometry": raw,
+    # then de-skewed with the simulated (noisy) odometry as an import does
+    motion_compensation: str = "exact"
 
 
 @dataclass(frozen=True)
@@ -191,15 +219,25 @@ def to_dict(obj: Any) -> dict[str, Any]:
 
 
 PRESETS = ("tiny", "demo", "city")
+VARIANTS = ("default", "hard")  # "hard": sim_hard.yaml over the preset (docs/simulator.md)
 
 
-def load_sim_preset(name: str, seed: int | None = None) -> SimConfig:
-    """The simulator preset ``name`` (tiny, demo, city), optionally with another seed."""
+def load_sim_preset(name: str, seed: int | None = None, variant: str = "default") -> SimConfig:
+    """The simulator preset ``name`` (tiny, demo, city), optionally with another seed; ``variant``
+    "hard" lays ``sim_hard.yaml`` over it (datum shift, seams, sparse airborne LiDAR with holes,
+    changed parked cars, traffic, hills, raw spins) and names the world ``<name>-hard``."""
     if name not in PRESETS:
         raise GeoalignError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    if variant not in VARIANTS:
+        raise GeoalignError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
     text = resources.files("geoalign.presets").joinpath(f"sim_{name}.yaml").read_text()
     data = yaml.safe_load(text) or {}
     data["name"] = name
     if seed is not None:
         data["seed"] = int(seed)
-    return from_dict(SimConfig, data, f"preset {name}")
+    cfg = from_dict(SimConfig, data, f"preset {name}")
+    if variant == "default":
+        return cfg
+    overlay = yaml.safe_load(resources.files("geoalign.presets").joinpath(f"sim_{variant}.yaml").read_text()) or {}
+    overlay["name"] = f"{name}-{variant}"
+    return from_dict(SimConfig, overlay, f"variant {variant}", base=cfg)

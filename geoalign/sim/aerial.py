@@ -1,5 +1,7 @@
 """Aerial products of the synthetic world: the airborne-LiDAR DSM (points and raster) and the
 RGB orthophoto, rendered from the aerial-epoch scene and misregistered by their fields.
+``NoReturn`` areas (dark roofs, water) give no airborne points and NaN DSM cells; with
+``dsm_from_points`` the DSM raster is gridded from the (sparse) points the way an import grids them.
 
 Every product is sampled on the *map* grid: the map position ``q`` shows the world point
 ``E^-1(q)``, so a field that moves the world by +d moves every feature in the product by +d.
@@ -13,6 +15,9 @@ import numpy as np
 
 from geoalign.config import AerialConfig
 from geoalign.displacement import DisplacementField
+from geoalign.ingest.aerial_points import rasterize_highest
+from geoalign.ingest.aerial_rasters import Grid, fill_small_gaps
+from geoalign.sim.mesh import SceneMesh
 from geoalign.sim.mesh import SurfaceClass as C
 from geoalign.sim.raycast import RayCaster
 
@@ -62,6 +67,39 @@ class MapGrid:
         return np.column_stack([x.ravel(), y.ravel()])
 
 
+@dataclass(frozen=True)
+class NoReturn:
+    """Where airborne LiDAR gets no return: the roofs of some buildings and round patches (world
+    frame; the aerial data shows them displaced like everything else)."""
+
+    roof_objects: np.ndarray  # (K,) sorted object ids whose ROOF triangles return nothing
+    centres: np.ndarray  # (P,2) patch centres
+    radii: np.ndarray  # (P,)
+
+    def mask(self, p_world: np.ndarray, tri: np.ndarray, mesh: SceneMesh) -> np.ndarray:
+        """(N,) true where the return from world xy ``p_world`` (hit triangle ``tri``) is lost."""
+        t = np.maximum(tri, 0)
+        out = (tri >= 0) & (mesh.tri_class[t] == C.ROOF) & np.isin(mesh.tri_object[t], self.roof_objects)
+        for c, r in zip(self.centres, self.radii):
+            out |= np.hypot(p_world[:, 0] - c[0], p_world[:, 1] - c[1]) < r
+        return out
+
+
+def make_no_return(
+    building_ids: np.ndarray, bounds: tuple[float, float, float, float], cfg: AerialConfig, rng: np.random.Generator
+) -> NoReturn | None:
+    """Dark roofs (``dark_roof_fraction`` of the buildings) and Poisson patches over ``bounds``;
+    None (and no draws) without either."""
+    if cfg.dark_roof_fraction <= 0 and cfg.no_return_patches_per_km2 <= 0:
+        return None
+    ids = np.asarray(building_ids, dtype=np.int64)
+    roofs = np.sort(ids[rng.random(len(ids)) < cfg.dark_roof_fraction])
+    xmin, ymin, xmax, ymax = bounds
+    n = int(rng.poisson(cfg.no_return_patches_per_km2 * (xmax - xmin) * (ymax - ymin) / 1e6))
+    centres = np.column_stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)])
+    return NoReturn(roofs, centres, rng.uniform(*cfg.no_return_patch_radius_m, n))
+
+
 def _row_chunks(grid: MapGrid, samples_per_pixel: int = 1):
     rows = max(1, _CHUNK // max(1, grid.width * samples_per_pixel))
     for r0 in range(0, grid.height, rows):
@@ -69,26 +107,50 @@ def _row_chunks(grid: MapGrid, samples_per_pixel: int = 1):
 
 
 def render_dsm(
-    caster: RayCaster, field: DisplacementField, grid: MapGrid, sigma_z: float, rng: np.random.Generator
+    caster: RayCaster,
+    field: DisplacementField,
+    grid: MapGrid,
+    sigma_z: float,
+    rng: np.random.Generator,
+    no_return: NoReturn | None = None,
 ) -> np.ndarray:
     """(H,W) float32 top-surface height at each pixel centre, as seen by airborne LiDAR."""
     out = np.full((grid.height, grid.width), np.nan, dtype=np.float32)
     for rows in _row_chunks(grid):
         q = grid.pixel_centres(rows)
-        z = surface_from_above(caster, field, q)[0]
+        z, tri, p = _surface_from_above(caster, field, q)
+        if no_return is not None:
+            z = np.where(no_return.mask(p, tri, caster.mesh), np.nan, z)
         out[rows] = (z + rng.normal(0.0, sigma_z, len(z))).reshape(-1, grid.width)
     return out
 
 
+def dsm_from_points(points: np.ndarray, grid: MapGrid) -> np.ndarray:
+    """(H,W) float32 DSM gridded from airborne points (local map frame) as the import grids a
+    point cloud: the highest return per cell, then its small-gap filling (``--fill-gaps``), so
+    cells empty for want of density close and no-return areas stay NaN."""
+    g = Grid(grid.xmin, grid.ymax, grid.width, grid.height, grid.resolution)
+    return fill_small_gaps(rasterize_highest(points, g))[0]
+
+
 def surface_from_above(caster: RayCaster, field: DisplacementField, q_map: np.ndarray):
     """Map-frame height (N,) and hit triangle (N,) of the first surface from above at map xy."""
+    return _surface_from_above(caster, field, q_map)[:2]
+
+
+def _surface_from_above(caster: RayCaster, field: DisplacementField, q_map: np.ndarray):
     p = field.invert(q_map)
     z, tri = caster.surface_height_from_above(p)
-    return z + field.displacement(p)[:, 2], tri
+    return z + field.displacement(p)[:, 2], tri, p
 
 
 def sample_dsm_points(
-    caster: RayCaster, field: DisplacementField, grid: MapGrid, cfg: AerialConfig, rng: np.random.Generator
+    caster: RayCaster,
+    field: DisplacementField,
+    grid: MapGrid,
+    cfg: AerialConfig,
+    rng: np.random.Generator,
+    no_return: NoReturn | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Airborne LiDAR points (N,3) in local map coordinates and their LAS classes (N,)."""
     area = grid.width * grid.height * grid.resolution**2
@@ -105,7 +167,9 @@ def sample_dsm_points(
     for k, v in LAS_CLASS.items():
         lut[int(k)] = v
     for i in range(0, n, _CHUNK):
-        zi, tri = surface_from_above(caster, field, xy[i : i + _CHUNK])
+        zi, tri, p = _surface_from_above(caster, field, xy[i : i + _CHUNK])
+        if no_return is not None:
+            zi = np.where(no_return.mask(p, tri, caster.mesh), np.nan, zi)
         z[i : i + _CHUNK] = zi
         cls[i : i + _CHUNK] = np.where(tri >= 0, lut[caster.mesh.tri_class[np.maximum(tri, 0)]], 0)
     keep = np.isfinite(z)

@@ -14,6 +14,7 @@ from scipy.ndimage import uniform_filter1d
 from geoalign.config import DriveConfig
 from geoalign.geometry import arc_length, pose_from_xyz_rpy
 from geoalign.sim.roads import RoadNetwork, resample_polyline
+from geoalign.sim.terrain import Terrain
 
 _JUNCTION_TRIM_M = 9.0
 _PATH_STEP_M = 0.25
@@ -122,9 +123,16 @@ def speed_profile(path: np.ndarray, limit: np.ndarray, stops: list[int], cfg: Dr
 
 
 def simulate_drive(
-    name: str, roads: RoadNetwork, route: list[tuple[int, int]], t0: float, cfg: DriveConfig, rng: np.random.Generator
+    name: str,
+    roads: RoadNetwork,
+    route: list[tuple[int, int]],
+    t0: float,
+    cfg: DriveConfig,
+    rng: np.random.Generator,
+    terrain: Terrain | None = None,
 ) -> Drive:
-    """True vehicle poses at ``cfg.pose_rate_hz``: on the road surface, small roll and pitch."""
+    """True vehicle poses at ``cfg.pose_rate_hz``: on the road surface, small roll and pitch; on
+    ``terrain`` (hills) at its height, tilted with its slope."""
     path, limit, junctions = route_path(roads, route, cfg)
     stops = [j for j in junctions if rng.random() < cfg.stop_probability]
     v = speed_profile(path, limit, stops, cfg)
@@ -152,6 +160,15 @@ def simulate_drive(
     roll = -0.006 * speed * yaw_rate + _smooth_noise(len(t), 0.002, 10, rng)
     pitch = 0.004 * accel + _smooth_noise(len(t), 0.002, 10, rng)
     xyz = np.column_stack([xy, np.zeros(len(t))])
+    if terrain is not None:
+        xyz[:, 2] = terrain.height(xy)
+        g = terrain.gradient(xy)
+        forward = np.column_stack([np.cos(yaw), np.sin(yaw)])
+        left = np.column_stack([-np.sin(yaw), np.cos(yaw)])
+        # nose up on an uphill (pitch about y: positive pitch lowers the nose); left side up
+        # where the road rises to the left (positive roll lifts +y)
+        pitch = pitch - np.arctan(np.einsum("ij,ij->i", g, forward))
+        roll = roll + np.arctan(np.einsum("ij,ij->i", g, left))
     T = pose_from_xyz_rpy(xyz, np.column_stack([roll, pitch, yaw]))
     return Drive(name, t0 + t, T, speed)
 

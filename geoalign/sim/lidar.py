@@ -7,7 +7,12 @@ seconds; ``t_offset`` is each ray's firing time within that sweep.
 All rays of a spin are cast from the single pose ``T_world_lidar`` given to ``scan``: the points
 come out *motion-compensated to the spin timestamp*, as most drive logs deliver them, so a
 consumer never has to de-skew. ``t_offset`` is still reported so a consumer can do its own
-per-point timing if it wants to.
+per-point timing if it wants to. ``scan_raw`` instead casts each azimuth step from its own pose
+(the sensor sweeping while the car moves) and gives the points in the sensor frame of their
+firing time, as a raw log does.
+
+Moving traffic (``TrafficBoxes``) is intersected beside the mesh; a return from a traffic car has
+``triangle`` -1.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from geoalign.config import LidarConfig
 from geoalign.errors import GeoalignError
 from geoalign.geometry import pose_from_xyz_rpy
 from geoalign.sim.raycast import RayCaster
+from geoalign.sim.traffic import CAR_REFLECTIVITY, TrafficBoxes
 
 
 def _pandar40p_elevations() -> np.ndarray:
@@ -50,7 +56,7 @@ class SimSpin:
     intensity: np.ndarray  # (N,) uint8
     ring: np.ndarray  # (N,) uint8 channel index, 0 = highest elevation
     t_offset: np.ndarray  # (N,) float32 seconds since the start of the sweep
-    triangle: np.ndarray  # (N,) int64 index of the mesh triangle hit (for tests and labels)
+    triangle: np.ndarray  # (N,) int64 index of the mesh triangle hit, -1 a traffic car (tests, labels)
 
     def __len__(self) -> int:
         return int(len(self.xyz))
@@ -119,7 +125,7 @@ class LidarSimulator:
     def rays_per_spin(self) -> int:
         return int(len(self._dirs))
 
-    def scan(self, T_world_lidar: np.ndarray, rng: np.random.Generator) -> SimSpin:
+    def scan(self, T_world_lidar: np.ndarray, rng: np.random.Generator, traffic: TrafficBoxes | None = None) -> SimSpin:
         """One spin from the pose ``T_world_lidar`` (4,4); points in the lidar frame.
 
         Deterministic for a given ``rng`` state: exactly two float32 normal draws (range noise, then
@@ -128,22 +134,57 @@ class LidarSimulator:
         T = np.asarray(T_world_lidar, dtype=np.float64)
         if T.shape != (4, 4):
             raise GeoalignError(f"T_world_lidar must be (4,4), got {T.shape}")
-        cfg = self.cfg
         dirs_world = self._dirs32 @ T[:3, :3].T.astype(np.float32)
         origins = np.broadcast_to(T[:3, 3].astype(np.float32), dirs_world.shape)
+        return self._returns(origins, dirs_world, rng, traffic)
+
+    def scan_raw(
+        self, T_world_lidar_steps: np.ndarray, rng: np.random.Generator, traffic: TrafficBoxes | None = None
+    ) -> SimSpin:
+        """One spin whose azimuth step k fires from ``T_world_lidar_steps[k]`` (n_steps,4,4), the
+        sensor's pose at that step's ``t_offset``; each point in the lidar frame of its firing time.
+        The same draws as ``scan``."""
+        T = np.asarray(T_world_lidar_steps, dtype=np.float64)
+        n_steps = len(self._dirs) // N_CHANNELS
+        if T.shape != (n_steps, 4, 4):
+            raise GeoalignError(f"T_world_lidar_steps must be ({n_steps},4,4), got {T.shape}")
+        step = np.arange(len(self._dirs)) // N_CHANNELS
+        R = T[:, :3, :3].astype(np.float32)[step]
+        dirs_world = np.einsum("nij,nj->ni", R, self._dirs32)
+        origins = T[:, :3, 3].astype(np.float32)[step]
+        return self._returns(origins, dirs_world, rng, traffic)
+
+    def _returns(
+        self, origins: np.ndarray, dirs_world: np.ndarray, rng: np.random.Generator, traffic: TrafficBoxes | None
+    ) -> SimSpin:
+        cfg = self.cfg
         # cast a little past max range so noise can carry a true return either way across the gate
-        hits = self.caster.cast(origins, dirs_world, max_distance=cfg.max_range_m + 5.0 * cfg.range_noise_m)
-        idx = np.flatnonzero(hits.hit)
+        max_distance = cfg.max_range_m + 5.0 * cfg.range_noise_m
+        hits = self.caster.cast(origins, dirs_world, max_distance=max_distance)
+        distance, triangle, hit = hits.distance, hits.triangle, hits.hit
+        car = np.zeros(len(distance), dtype=bool)
+        if traffic is not None and len(traffic):
+            d_car, n_car = traffic.intersect(origins.astype(np.float64), dirs_world.astype(np.float64))
+            car = (d_car < distance) & (d_car <= max_distance)
+            distance = np.where(car, d_car, distance)
+            triangle = np.where(car, -1, triangle)
+            hit = hit | car
+        idx = np.flatnonzero(hit)
         # float32 from here on: the output is float32 and Embree's distances are float32 anyway
-        r_true = hits.distance[idx].astype(np.float32)
+        r_true = distance[idx].astype(np.float32)
         # range noise along the ray; the sensor's range gate applies to the measured range
         r = r_true + np.float32(cfg.range_noise_m) * rng.standard_normal(len(idx), dtype=np.float32)
         keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
         idx, r, r_true = idx[keep], r[keep], r_true[keep]
-        tri = hits.triangle[idx].astype(np.int64, copy=False)
+        tri = triangle[idx].astype(np.int64, copy=False)
+        normals, reflectivity = self._normals[tri], self._reflectivity[tri]
+        if car.any():
+            on_car = car[idx]
+            normals[on_car] = n_car[idx[on_car]].astype(np.float32)
+            reflectivity[on_car] = np.float32(CAR_REFLECTIVITY)
         return SimSpin(
             xyz=self._dirs32[idx] * r[:, None],
-            intensity=self._intensity(dirs_world[idx], tri, r_true, rng),
+            intensity=self._intensity(dirs_world[idx], normals, reflectivity, r_true, rng),
             ring=self._ring[idx],
             t_offset=self._t_offset[idx],
             triangle=tri,
@@ -157,13 +198,18 @@ class LidarSimulator:
         return [self.scan(Tk, rng) for Tk in T]
 
     def _intensity(
-        self, dirs_world: np.ndarray, tri: np.ndarray, r: np.ndarray, rng: np.random.Generator
+        self,
+        dirs_world: np.ndarray,
+        normals: np.ndarray,
+        reflectivity: np.ndarray,
+        r: np.ndarray,
+        rng: np.random.Generator,
     ) -> np.ndarray:
         # |cos| because mesh normals follow vertex order, not which side the sensor is on;
         # the square root keeps grazing returns from vanishing (a soft Lambertian)
-        cos_inc = np.abs(np.einsum("ij,ij->i", dirs_world, self._normals[tri]))
+        cos_inc = np.abs(np.einsum("ij,ij->i", dirs_world, normals))
         scaled = r * np.float32(1.0 / INTENSITY_FALLOFF_RANGE_M)
         falloff = np.float32(1.0) / (np.float32(1.0) + scaled * scaled)
-        value = self._reflectivity[tri] * np.float32(255.0) * np.sqrt(cos_inc) * falloff
-        value += np.float32(INTENSITY_NOISE_DN) * rng.standard_normal(len(tri), dtype=np.float32)
+        value = reflectivity * np.float32(255.0) * np.sqrt(cos_inc) * falloff
+        value += np.float32(INTENSITY_NOISE_DN) * rng.standard_normal(len(r), dtype=np.float32)
         return np.clip(np.rint(value), 0, 255).astype(np.uint8)

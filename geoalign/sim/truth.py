@@ -15,6 +15,7 @@ from geoalign.io.store import DatasetStore
 from geoalign.io.tables import read_table
 from geoalign.sim.mesh import SceneMesh
 from geoalign.sim.scene import KINDS
+from geoalign.sim.seams import PiecewiseOffsets, SeamedField
 
 
 @dataclass(frozen=True)
@@ -27,9 +28,18 @@ class SimTruth:
             raise GeoalignError(f"{store.root} has no truth/ (only simulated stores do)")
         return SimTruth(store)
 
-    def _field(self, name: str) -> DisplacementField:
-        r = read_raster(self.store.truth_path(f"misregistration_{name}.tif"))
+    def _raster_field(self, stem: str) -> DisplacementField:
+        r = read_raster(self.store.truth_path(f"{stem}.tif"))
         return field_from_raster(r.data, r.transform, self.store.meta.origin[:2])
+
+    def _field(self, name: str) -> DisplacementField:
+        """The misregistration as the simulator applied it: the stored raster, or, for a world with
+        tile and strip seams, its smooth part and the seams exactly (``SeamedField``)."""
+        stem = f"misregistration_{name}"
+        seams = self.store.root / "truth" / f"{stem}_seams.json"
+        if not seams.is_file():
+            return self._raster_field(stem)
+        return SeamedField.of(self._raster_field(f"{stem}_smooth"), PiecewiseOffsets.from_json(seams.read_text()))
 
     @cached_property
     def field_dsm(self) -> DisplacementField:
@@ -73,3 +83,25 @@ class SimTruth:
         t, T = self.world_poses(run)
         field = self.field_dsm if modality == "dsm" else self.field_rgb
         return t, field.transform_poses(T)
+
+
+def no_alignment_label_error(truth: SimTruth, modality: str = "dsm") -> dict[str, float]:
+    """What a "no alignment" label (the true world pose used against the aerial map as delivered)
+    carries at every 10 Hz drive pose: the misregistration there, horizontally. ``rms_m`` splits
+    into the constant part (``mean_m``, the norm of the mean offset: what a matcher could learn
+    as a bias) and the varying rest (``varying_rms_m``): rms² = mean² + varying_rms²."""
+    field = truth.field_dsm if modality == "dsm" else truth.field_rgb
+    xy = np.vstack([truth.world_poses(run)[1][:, :2, 3] for run in truth.store.run_names])
+    d = field.displacement(xy)[:, :2]
+    mean = d.mean(axis=0)
+    yaw = np.degrees(field.local_yaw(xy))
+    return {
+        "poses": float(len(xy)),
+        "rms_m": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
+        "mean_m": float(np.hypot(*mean)),
+        "mean_dx_m": float(mean[0]),
+        "mean_dy_m": float(mean[1]),
+        "varying_rms_m": float(np.sqrt(np.mean(np.sum((d - mean) ** 2, axis=1)))),
+        "max_m": float(np.hypot(d[:, 0], d[:, 1]).max()),
+        "yaw_rms_deg": float(np.sqrt(np.mean(yaw**2))),
+    }
