@@ -241,9 +241,9 @@ def _dsm_channels(dsm: Raster, origin: np.ndarray, centre: np.ndarray, half: int
     v = valid[inner].astype(np.float64)
     channels = [np.where(v > 0, height[inner], 0.0), np.where(v > 0, wall[inner], 0.0)]
     shape = _fft_shape(n)
-    W = scipy.fft.rfft2(v, s=shape)
-    G = tuple(scipy.fft.rfft2(v * g, s=shape) for g in channels)
-    G2 = tuple(scipy.fft.rfft2(v * g * g, s=shape) for g in channels)
+    W = _rfft(v, shape)
+    G = tuple(_rfft(v * g, shape) for g in channels)
+    G2 = tuple(_rfft(v * g * g, shape) for g in channels)
     return _DsmGrid(shape=shape, size=n, W=W, G=G, G2=G2)
 
 
@@ -276,6 +276,12 @@ def _dsm_steps(h: np.ndarray, cfg: CoarseConfig) -> np.ndarray:
     return np.where(step >= cfg.min_step_m, step, 0.0)
 
 
+def _rfft(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Single-precision real FFT, zero-padded to ``shape``: twice as fast as double, and its
+    ~1e-7 relative error is far below the variance floors of the NCC."""
+    return scipy.fft.rfft2(a.astype(np.float32), s=shape)
+
+
 def _fft_shape(n: int) -> tuple[int, int]:
     p = scipy.fft.next_fast_len(n, real=True)
     return p, p
@@ -290,16 +296,16 @@ def _masked_ncc(template: tuple[np.ndarray, ...], dsm: _DsmGrid, k: int, cfg: Co
 
     def corr(a_hat: np.ndarray, b_hat: np.ndarray) -> np.ndarray:
         # Σ_x a(x) b(x + s) for s = 0..2k; s = k is no shift (the DSM grid is k cells wider per side)
-        return scipy.fft.irfft2(np.conj(a_hat) * b_hat, s=shape)[lags, lags]
+        return scipy.fft.irfft2(np.conj(a_hat) * b_hat, s=shape)[lags, lags].astype(np.float64)
 
-    M = scipy.fft.rfft2(mask, s=shape)
+    M = _rfft(mask, shape)
     overlap = corr(M, dsm.W)
     enough = overlap >= cfg.min_overlap * mask.sum()
     total = np.zeros((2 * k + 1, 2 * k + 1))
     o = np.maximum(overlap, 1.0)
     for i, (f, floor, weight) in enumerate(zip(channels, _VAR_FLOOR.values(), cfg.channel_weights)):
-        F = scipy.fft.rfft2(mask * f, s=shape)
-        F2 = scipy.fft.rfft2(mask * f * f, s=shape)
+        F = _rfft(mask * f, shape)
+        F2 = _rfft(mask * f * f, shape)
         sf, sg = corr(F, dsm.W), corr(M, dsm.G[i])
         sff, sgg, sfg = corr(F2, dsm.W), corr(M, dsm.G2[i]), corr(F, dsm.G[i])
         num = sfg - sf * sg / o
