@@ -116,6 +116,9 @@ def test_a_model_without_calibration_keeps_its_sigma(tmp_path) -> None:
 
     with pytest.raises(GeoalignError, match="positive"):
         read_sigma_scale(tmp_path)
+    (tmp_path / "model.pt").write_bytes(b"weights")  # a calibration of other weights is ignored
+    (tmp_path / "calibration.json").write_text(json.dumps({"sigma_scale": [0.5, 2.0, 1.0], "model_digest": "0" * 16}))
+    assert (read_sigma_scale(tmp_path) == 1.0).all()
 
 
 # --- the whole loop on the tiny store ------------------------------------------------------------
@@ -153,7 +156,7 @@ def test_tracking_a_tiny_run_from_a_3m_prior(tiny_store, tiny_model, tmp_path) -
     assert 0.3 < r["nees_raw"] < 10 and 0.3 < r["nees_filtered"] < 30  # finite, the right order
     cal = json.loads((tiny_model / "calibration.json").read_text())  # stored beside the model
     assert r["sigma_scale"] == pytest.approx(cal["sigma_scale"])
-    assert 2.0 < cal["nees_after"] < 4.0 and cal["samples"] >= 10
+    assert 2.0 < cal["nees_after"] < 4.0 and cal["samples"] >= 10 and len(cal["model_digest"]) == 16
     table = read_table(tmp_path / "trajectory.parquet", ["t", "x", "y", "yaw", "sigma_x", "sigma_y", "sigma_yaw"])
     assert len(table["t"]) == r["frames"] and (table["sigma_x"] > 0).all()
     assert len((tmp_path / "trajectory.tum").read_text().splitlines()) == r["frames"]

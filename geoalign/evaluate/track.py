@@ -32,7 +32,7 @@ from geoalign.track.calibration import calibrate_sigma, read_calibration, write_
 from geoalign.track.config import TrackerConfig
 from geoalign.track.figure import track_figure
 from geoalign.track.log import TrackLog
-from geoalign.track.tracker import Tracker
+from geoalign.track.tracker import Tracker, sigma_floor
 from geoalign.track.window import replay_windows
 
 if TYPE_CHECKING:
@@ -178,7 +178,12 @@ class TrackRunResult:
 
 
 def _sigma_scale(
-    store: DatasetStore, model: Localizer | NCCBaseline, model_dir: Path | None, labels: LabelSource, sigma: str
+    store: DatasetStore,
+    model: Localizer | NCCBaseline,
+    model_dir: Path | None,
+    labels: LabelSource,
+    sigma: str,
+    config: TrackerConfig,
 ) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The per-axis sigma scale and the calibration it comes from (computed and stored beside
     the model when it has none yet)."""
@@ -188,7 +193,7 @@ def _sigma_scale(
         return np.ones(3), None
     stored = read_calibration(model_dir) if model_dir is not None else None
     if stored is None:
-        cal = calibrate_sigma(store, model, labels)
+        cal = calibrate_sigma(store, model, labels, floor=sigma_floor(model.cfg, config))
         if model_dir is not None:
             write_calibration(model_dir, cal)
         stored = cal.to_dict()
@@ -225,7 +230,8 @@ def run_track(
     modality: str = model.modality
     if run not in store.run_names:
         raise GeoalignError(f"unknown run {run!r}; the store has {', '.join(store.run_names)}")
-    scale, calibration = _sigma_scale(store, model, model_dir, labels, sigma)
+    config = config or TrackerConfig()
+    scale, calibration = _sigma_scale(store, model, model_dir, labels, sigma, config)
     windows = list(replay_windows(store, run, cfg, first_spin=first_spin, last_spin=last_spin))
     if not windows:
         raise GeoalignError(f"run {run}: no complete window with odometry between the given spins")

@@ -6,7 +6,8 @@ normalised error ``z = (μ − μ̂) / σ`` per axis should have unit RMS. The s
 of z over the inliers (|z| ≤ 3 after scaling, iterated; a 3-sigma truncated normal's variance
 0.973 corrected): the tracker gates the outliers away, so the inliers are what its sigma must
 describe. It is written to ``calibration.json`` beside the model's ``model.pt``; a model folder
-without one is used with its raw sigma (scale 1), so older models load unchanged.
+without one is used with its raw sigma (scale 1), so older models load unchanged; a calibration
+made for other weights (the folder retrained since: ``model_digest``) is ignored.
 """
 
 from __future__ import annotations
@@ -87,8 +88,10 @@ def calibrate_sigma(
     max_samples: int = 300,
     seed: int = 0,
     batch: int = 16,
+    floor: np.ndarray | None = None,
 ) -> SigmaCalibration:
-    """Measure the model's error / sigma on its validation split and the per-axis scales."""
+    """Measure the model's error / sigma on its validation split and the per-axis scales
+    (``floor``: the sigma floor the tracker applies before the scale, ``tracker.sigma_floor``)."""
     cfg, modality = model.cfg, model.modality
     start = time.perf_counter()
     index = select_samples(store, labels, cfg, "train")
@@ -110,6 +113,8 @@ def calibrate_sigma(
             err.append((out["mu"] - target).double().numpy())
             sigma.append(out["sigma"].double().numpy())
     e, s = np.concatenate(err), np.concatenate(sigma)
+    if floor is not None:
+        s = np.maximum(s, floor)
     e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
     z = e / s
     scale, inliers = per_axis_scale(z)
@@ -140,14 +145,26 @@ def calibration_path(model_dir: str | os.PathLike) -> Path:
     return (path.parent if path.suffix == ".pt" else path) / CALIBRATION_FILE
 
 
+def model_digest(model_dir: str | os.PathLike) -> str:
+    """Digest of the folder's ``model.pt``: a calibration belongs to exactly these weights."""
+    import hashlib
+
+    path = calibration_path(model_dir).with_name("model.pt")
+    if not path.is_file():
+        raise GeoalignError(f"no trained model at {path} (train one first)")
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
 def write_calibration(model_dir: str | os.PathLike, calibration: SigmaCalibration) -> Path:
     path = calibration_path(model_dir)
-    atomic_write_text(path, json.dumps(calibration.to_dict(), indent=1, sort_keys=True) + "\n")
+    data = dict(calibration.to_dict(), model_digest=model_digest(model_dir))
+    atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
     return path
 
 
 def read_calibration(model_dir: str | os.PathLike) -> dict[str, Any] | None:
-    """The stored calibration of a model folder, or None (an uncalibrated model)."""
+    """The stored calibration of a model folder, or None: none stored, or one made for other
+    weights (the model was retrained in its folder since), which is then ignored."""
     path = calibration_path(model_dir)
     if not path.is_file():
         return None
@@ -158,6 +175,12 @@ def read_calibration(model_dir: str | os.PathLike) -> dict[str, Any] | None:
         raise GeoalignError(f"{path}: not a sigma calibration ({exc}); delete it to recalibrate") from exc
     if scale.shape != (3,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
         raise GeoalignError(f"{path}: sigma_scale must be three positive numbers, got {data['sigma_scale']}")
+    if (
+        "model_digest" in data
+        and path.with_name("model.pt").is_file()
+        and data["model_digest"] != model_digest(path.parent)
+    ):
+        return None
     return data
 
 

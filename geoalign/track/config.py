@@ -26,6 +26,9 @@ class TrackerConfig:
     # --- measurements -----------------------------------------------------------------------------
     gate_probability: float = 0.997  # chi-square(3) quantile of the Mahalanobis gate
     edge_cells: float = 1.0  # an estimate this close to the search window's edge is rejected
+    # a softmax collapsed onto one cell claims a precision the grid cannot give (the NCC baseline
+    # does): the matcher's sigma is floored at this many cells (x, y) and yaw steps
+    sigma_floor_cells: float = 0.1
     height_jump_m: float = 1.0  # a DSM ground reading this far from the carried height is ignored
     lost_after: int = 3  # consecutive rejections before the track is declared lost
     # --- cold start and re-acquisition ----------------------------------------------------------

@@ -39,6 +39,13 @@ if TYPE_CHECKING:
     from geoalign.localize.baseline import NCCBaseline
 
 
+def sigma_floor(mcfg: LocalizerConfig, cfg: TrackerConfig) -> np.ndarray:
+    """(3,) the lowest sigma the tracker believes of a matcher on this grid (x m, y m, yaw rad)."""
+    yaws = mcfg.yaws_rad()
+    step = float(np.diff(yaws).min()) if len(yaws) > 1 else math.radians(mcfg.yaw_range_deg)
+    return cfg.sigma_floor_cells * np.array([mcfg.grid_m, mcfg.grid_m, step])
+
+
 @dataclass(frozen=True)
 class TrackEstimate:
     """The tracker's answer for one window (SE(2) poses in the local map frame)."""
@@ -92,6 +99,7 @@ class Tracker:
         self._z: float | None = None  # the last height used, and the odometry's height then
         self._z_odometry: float | None = None
         self._edge_xy = (self.mcfg.search_px - self.cfg.edge_cells) * self.mcfg.grid_m
+        self.sigma_floor = sigma_floor(self.mcfg, self.cfg)
         yaws = self.mcfg.yaws_rad()
         self._edge_yaw = float(np.max(np.abs(yaws))) - 0.5 * float(np.diff(yaws).min() if len(yaws) > 1 else 0.0)
 
@@ -161,7 +169,7 @@ class Tracker:
             return None
         offset = np.array(est[:3])
         valid = bool(np.all(np.abs(offset[:2]) <= self._edge_xy) and abs(offset[2]) <= self._edge_yaw)
-        sigma = np.array(est[3:]) * self.sigma_scale
+        sigma = np.maximum(np.array(est[3:]), self.sigma_floor) * self.sigma_scale
         return Measurement(se2.compose(prior, offset), sigma, valid)
 
     @torch.no_grad()
