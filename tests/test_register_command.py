@@ -179,3 +179,53 @@ def test_json_has_exactly_the_keys_and_the_table_prints(ahn):
     assert np.hypot(out["dx_m"], out["dy_m"]) < 0.2 and abs(out["dyaw_deg"]) < 0.3  # the init's guess was undone
     table = runner.invoke(app, ["register", str(path), "--to", str(tmp / "dsm.tif")])
     assert table.exit_code == 0 and "correction" in table.output and "accepted" in table.output
+
+
+def _write_pcd(path: Path, xyz: np.ndarray) -> Path:
+    header = (
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH {len(xyz)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(xyz)}\nDATA binary\n"
+    )
+    path.write_bytes(header.encode("ascii") + xyz.astype("<f4").tobytes())
+    return path
+
+
+def test_ply_and_pcd_without_crs_take_source_crs_for_source_and_target(real_data, tmp_path):
+    """The unmodified PLY scans carry no CRS: --source-crs names it for both; the correction is the
+    pair's reference transform (0.49 m, 0.7°), at the source's centroid."""
+    source = read_ply_xyz(real_data / "small_gicp_source.ply")
+    T_ref = np.loadtxt(real_data / "small_gicp_T_target_source.txt")
+    target = str(real_data / "small_gicp_target.ply")
+    line = _one_error_line(runner.invoke(app, ["register", str(real_data / "small_gicp_source.ply"), "--to", target]))
+    assert "has no CRS record" in line
+    pcd = _write_pcd(tmp_path / "source.pcd", source)
+    for path in (real_data / "small_gicp_source.ply", pcd):
+        out = _json([str(path), "--to", target, "--source-crs", RD])
+        err_xy, _, err_yaw = _error(out, T_ref, source)
+        assert out["accepted"], out["reason"]
+        assert err_xy < 0.1 and err_yaw < 0.5, (path.suffix, err_xy, err_yaw)
+
+
+def test_us_survey_feet_points_are_registered_in_utm_metres(real_data, tmp_path):
+    """4_6_crop.las (New Mexico Central, x, y and z in US survey feet, hilly): one random half
+    moved by a known offset in its own feet against the other half. The working CRS is the UTM
+    zone; the truth there is the rigid fit from the moved points back to the originals."""
+    las = read_las_data(real_data / "aerial" / "pdal" / "4_6_crop.las")
+    xyz = np.column_stack([las.x, las.y, las.z]).astype(np.float64)
+    half = np.random.default_rng(0).random(len(xyz)) < 0.5
+    target = _write_las(tmp_path / "target.las", xyz[half], "EPSG:2903", (0.01, 0.01, 0.01))
+    moved, _ = _perturb(xyz[~half], 3.0, -2.0, 2.0)  # feet
+    source = _write_las(tmp_path / "source.las", moved, "EPSG:2903", (0.01, 0.01, 0.01))
+    res = register_cloud(source, target)
+    assert res.work_crs == "EPSG:32613" and res.target_form == "points"
+    to_utm = pyproj.Transformer.from_crs("EPSG:2903", "EPSG:32613", always_xy=True)
+    a = np.column_stack(to_utm.transform(moved[:, 0], moved[:, 1]))
+    b = np.column_stack(to_utm.transform(xyz[~half, 0], xyz[~half, 1]))
+    U, _, Vt = np.linalg.svd((a - a.mean(0)).T @ (b - b.mean(0)))
+    R = (U @ Vt).T
+    want = b.mean(0) - a.mean(0)  # the centroid's move (about 1.1 m), rotation about it
+    assert res.accepted, res.reason
+    # 0.04 m, 0.03° when written; heights in feet on both sides: no vertical offset invented
+    assert np.hypot(res.dx_m - want[0], res.dy_m - want[1]) < 0.15
+    assert abs(res.dyaw_deg - np.degrees(np.arctan2(R[1, 0], R[0, 0]))) < 0.2
+    assert abs(res.dz_m) < 0.1

@@ -55,12 +55,16 @@ CROSS_MODAL_COVARIANCE_SCALE = 80.0
 class CrossModalConfig:
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     covariance_scale: float = CROSS_MODAL_COVARIANCE_SCALE
-    dense_spacing_m: float = 0.35  # airborne points this dense are a target as they are
+    dense_spacing_m: float = 0.35  # airborne points this dense are a target as they are, even for a car
     min_voxel_m: float = 0.2  # voxels: twice each cloud's own spacing, within these bounds
     max_voxel_m: float = 0.5
     correspondence_m: tuple[float, ...] = (2.0, 1.0, 0.5)  # GICP stages on the whole cloud
-    ground_window_m: float = 20.0  # ground: within ground_tol_m of the lowest point in this window
-    ground_tol_m: float = 0.3
+    # ground: within ground_tol_m of the lowest point within ground_window_m. Small, so hills keep
+    # their ground (the 4_6_crop tile rises 19 m over 61 m: a 20 m window left 77 of 12k points);
+    # flat roofs wider than it count too, which the height offset and ground-first GICP tolerate:
+    # both views see them
+    ground_window_m: float = 6.0
+    ground_tol_m: float = 0.4
     max_plane_rmse_m: float = 0.5  # other epochs: parked cars, trees, new street furniture
     min_inlier_ratio: float = 0.3
     margin_m: float = 15.0  # target crop beyond the source's extent
@@ -177,8 +181,9 @@ def target_from_points(
     classes: np.ndarray | None = None,
     with_walls: bool = True,
 ) -> Target:
-    """Airborne points as a target: as they are when dense, else as a DSM (with walls for a
-    source that sees walls)."""
+    """Airborne points as a target: as they are, unless they are sparse and the source sees walls
+    (a car): then a DSM with walls, so that the car's walls have counterparts. (Against an
+    airborne-like source the points beat a DSM of them: 0.04 m against 0.19 m on 4_6_crop.)"""
     spacing = point_spacing(points_local)
     if classes is not None and (classes == 2).sum() > 100:
         ground = points_local[classes == 2]  # ASPRS ground, where the survey classified it
@@ -186,14 +191,18 @@ def target_from_points(
         ground = points_local[ground_mask(points_local, cfg.ground_window_m, cfg.ground_tol_m)]
     cell = max(0.5, 2 * spacing)
     dsm = rasterize_highest(points_local, origin, cfg.coarse.cell_m, crs)
-    if spacing <= cfg.dense_spacing_m:
+    if spacing <= cfg.dense_spacing_m or not with_walls:
         return Target("points", points_local, ground, dsm, spacing)
     sparse = rasterize_highest(points_local, origin, cell, crs)
     return Target("dsm", dsm_surface_points(sparse, origin, with_walls=with_walls), ground, dsm, spacing)
 
 
 def target_from_dsm(
-    raster: Raster, origin: np.ndarray, bounds_local: tuple[float, float, float, float], with_walls: bool = True
+    raster: Raster,
+    origin: np.ndarray,
+    bounds_local: tuple[float, float, float, float],
+    with_walls: bool = True,
+    cfg: CrossModalConfig | None = None,
 ) -> Target:
     """A DSM as a target, cropped to ``bounds_local``: its surface, with walls at height steps for
     a source that sees walls (an airborne source's roof edges would be pulled onto them)."""
@@ -203,7 +212,8 @@ def target_from_dsm(
         raise GeoalignError("the DSM holds no data under the source")
     points = dsm_surface_points(crop, origin, with_walls=with_walls)
     surface = dsm_surface_points(crop, origin, with_walls=False)
-    ground = surface[ground_mask(surface, 40.0, 0.3)]
+    cfg = cfg or CrossModalConfig()
+    ground = surface[ground_mask(surface, cfg.ground_window_m, cfg.ground_tol_m)]
     return Target("dsm", points, ground, crop, float(max(crop.resolution)))
 
 
@@ -359,7 +369,7 @@ def register_cloud(
     notes.append(f"source vertical share {share:.2f}: DSM target {'with' if walls else 'without'} walls")
     if is_raster:
         try:
-            target = target_from_dsm(raster, origin, bounds, with_walls=walls)
+            target = target_from_dsm(raster, origin, bounds, with_walls=walls, cfg=cfg)
         except GeoalignError as exc:
             raise GeoalignError(f"{target_path}: does not cover the source ({exc})") from exc
     else:
