@@ -35,7 +35,9 @@ from geoalign.sim.world import _SpinCapture, simulate
 
 # Every file of the small default world below, as the simulator at 72f5d6d (before these knobs
 # existed) wrote it; dataset.yaml is compared without its provenance config, which now lists the
-# new knobs at their defaults.
+# new knobs at their defaults. (Digests of the same code differ across library builds, e.g. another
+# Embree or numpy: regenerate them then with the code before the knobs, as tests/test_sim_world.py
+# checks determinism within one build.)
 REFERENCE_DIGESTS = {
     "aerial/dsm.laz": "fbde0d8e1af31112",
     "aerial/dsm.tif": "aee7a4160ff95474",
