@@ -194,3 +194,37 @@ def test_benchmark_tracked_rows(tiny_store, tiny_model, tmp_path) -> None:
     assert set(tracks[0].info["runs"]) == set(tiny_store.run_names)
     table = results_table(BenchmarkResult(tmp_path, plan, {}, tracks=tracks))
     assert "| vehicle-to-map (tracked) | dsm |" in table
+
+
+def test_a_kidnapped_tracker_is_lost_and_reacquires(tiny_store, tiny_model) -> None:
+    """The filter's pose moved 5 m across the road (beyond the model's ±2.4 m search) without
+    telling it: the track is declared lost, searched wide and re-acquired near the truth."""
+    from geoalign.evaluate.metrics import vehicle_frame_errors
+    from geoalign.evaluate.truth.labels import truth_labels, truth_se2
+    from geoalign.localize.infer import load_localizer
+    from geoalign.localize.raster import AerialMaps
+    from geoalign.track import Tracker, replay_windows
+    from geoalign.track.calibration import calibrate_sigma
+    from geoalign.track.tracker import sigma_floor
+
+    model = load_localizer(tiny_model)
+    labels = truth_labels(tiny_store, "dsm")
+    windows = list(replay_windows(tiny_store, "run_01", model.cfg, last_spin=400))
+    T, _, _ = labels.run("run_01").at(np.array([windows[0].t]))
+    maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
+    scale = calibrate_sigma(tiny_store, model, labels, floor=sigma_floor(model.cfg, TrackerConfig())).sigma_scale
+    tracker = Tracker(model, maps, tiny_store.meta.T_vehicle_lidar, prior=se2.from_se3(T[0]), sigma_scale=scale)
+    kidnap, out = 40, []
+    for i, w in enumerate(windows):
+        if i == kidnap:
+            tracker.filter.ekf.pose = se2.compose(tracker.filter.ekf.pose, np.array([0.0, 5.0, 0.0]))
+        out.append(tracker.step(w))
+    mode = [e.mode for e in out]
+    assert mode[kidnap - 1] == "tracking" and "lost" in mode[kidnap : kidnap + 4]
+    back = next(i for i in range(kidnap, len(out)) if out[i].reacquired)
+    assert back - kidnap <= 8 and all(m == "tracking" for m in mode[back:])
+    truth = truth_se2(tiny_store, labels, "dsm", np.full(len(out), "run_01"), np.array([e.t for e in out]))
+    err = vehicle_frame_errors(truth, np.array([e.pose for e in out]))
+    assert np.hypot(err[kidnap, 0], err[kidnap, 1]) > 4.0  # the kidnap took
+    # back near the truth: measured 0.35 m at re-acquisition, within 0.9 m after (the tiny model)
+    assert np.hypot(err[back, 0], err[back, 1]) < 1.0 and np.abs(err[back:, :2]).max() < 1.5
