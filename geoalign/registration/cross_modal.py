@@ -231,9 +231,10 @@ def register_points(
     voxel = _voxel(point_spacing(source_local), cfg)
     reg = RegistrationConfig(
         source_voxel_m=voxel,
-        # a DSM's points lie on its pixel grid: half a pixel keeps each one (a voxel of one pixel,
-        # out of phase with the grid, would average neighbours across roof edges)
-        target_voxel_m=_voxel(target.spacing_m, cfg) if target.form == "points" else target.spacing_m / 2,
+        # a DSM's: one pixel (its wall points thinned to one per pixel column and 0.5 m of height);
+        # half a pixel keeps every wall point: the scan pair against its DSM, 3 offsets, gave
+        # 0.18-0.25 m / 0.24-0.32° yaw, against 0.20-0.22 m / 0.20-0.27° with one pixel
+        target_voxel_m=_voxel(target.spacing_m, cfg) if target.form == "points" else target.spacing_m,
         covariance_scale=cfg.covariance_scale,
         max_plane_rmse_m=cfg.max_plane_rmse_m,
         min_inlier_ratio=cfg.min_inlier_ratio,
