@@ -42,6 +42,9 @@ COLUMNS = (
     ("v2m_m", "v2m m", "vehicle-to-map", "map_consistent_rms_m", "{:.3f}"),
     ("v2m_degenerate_m", "v2m degen m", "vehicle-to-map", "map_consistent_rms_m_at_degenerate", "{:.3f}"),
     ("v2m_err_over_sigma", "err/sigma", "vehicle-to-map", "map_consistent_error_over_sigma", "{:.2f}"),
+    ("v2m_eos_degenerate", "e/s degen", "vehicle-to-map", "map_consistent_error_over_sigma_at_degenerate", "{:.2f}"),
+    ("v2m_eos_near", "e/s near", "vehicle-to-map", "map_consistent_error_over_sigma_near_degenerate", "{:.2f}"),
+    ("v2m_eos_elsewhere", "e/s else", "vehicle-to-map", "map_consistent_error_over_sigma_elsewhere", "{:.2f}"),
     ("m2v_m", "m2v resid m", "map-to-vehicle", "residual_rms_m", "{:.3f}"),
     ("sim_s", "sim s", "sim", None, "{:.0f}"),
     ("graph_s", "graph s", "graph", None, "{:.0f}"),
@@ -50,6 +53,7 @@ COLUMNS = (
     ("total_s", "total s", None, None, "{:.0f}"),
 )
 WIDTH = 11
+SIGMA_KEYS = ("v2m_err_over_sigma", "v2m_eos_degenerate", "v2m_eos_near", "v2m_eos_elsewhere")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -155,7 +159,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
         if not len(v):
             out[key] = {"median": math.nan, "p90": math.nan, "worst": math.nan}
             continue
-        worst = v[np.argmax(np.abs(np.log(v)))] if key == "v2m_err_over_sigma" else v.max()
+        worst = v[np.argmax(np.abs(np.log(v)))] if key in SIGMA_KEYS else v.max()
         out[key] = {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "worst": float(worst)}
     return out
 
@@ -174,6 +178,12 @@ def judge_targets(
         good = math.isfinite(value) and value <= limit
         ok &= good
         parts.append(f"{name} {value:.3f} <= {limit:.3f} m {'ok' if good else 'FAIL'}")
+    lo, hi = args.sigma_band
+    for key in SIGMA_KEYS[1:]:
+        v = finite(rows, key)
+        good = bool(np.all((v >= lo) & (v <= hi)))
+        ok &= good
+        parts.append(f"{key} in [{lo}, {hi}] on {len(v)} seeds {'ok' if good else 'FAIL'}")
     parts.append(f"failed seeds {len(failed)}" + (f" ({', '.join(map(str, failed))})" if failed else ""))
     return ok, parts
 
@@ -198,6 +208,9 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--v2m-worst", type=float, default=0.06, help="target: vehicle-to-map worst RMS (m)")
     ap.add_argument("--v2m-median", type=float, default=0.04, help="target: vehicle-to-map median RMS (m)")
     ap.add_argument("--m2v-worst", type=float, default=0.08, help="target: map-to-vehicle worst residual (m)")
+    ap.add_argument(
+        "--sigma-band", type=float, nargs=2, default=(0.7, 1.5), help="target: error / sigma at every kind of node"
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp)

@@ -51,13 +51,19 @@ def v2m_truth_report(
         "map_consistent_rms_m_at_degenerate": rms(err[deg]),
         "map_consistent_rms_m_elsewhere": rms(err[~deg]),
         "map_consistent_rms_m_near_degenerate": rms(err[near]),
-        **sigma_honesty(T_map, poses, sigmas, deg),
+        **sigma_honesty(T_map, poses, sigmas, deg, near),
     }
 
 
 def sigma_honesty(
-    T_map: list[np.ndarray], poses: list[np.ndarray], sigmas: list[np.ndarray] | None, deg: np.ndarray
+    T_map: list[np.ndarray],
+    poses: list[np.ndarray],
+    sigmas: list[np.ndarray] | None,
+    deg: np.ndarray,
+    near: np.ndarray,
 ) -> dict[str, float]:
+    """RMS of error / marginal sigma (body x and y) everywhere and per kind of node: at degenerate
+    places, near them (``near``), elsewhere (1 for honest sigmas)."""
     if sigmas is None:
         return {}
     e = np.concatenate([vehicle_frame_errors(Tm, P)[:, :2] for Tm, P in zip(T_map, poses)])  # along, lateral
@@ -65,6 +71,8 @@ def sigma_honesty(
     return {
         "map_consistent_error_over_sigma": rms(ratio),
         "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg]),
+        "map_consistent_error_over_sigma_near_degenerate": rms(ratio[near]),
+        "map_consistent_error_over_sigma_elsewhere": rms(ratio[~deg & ~near]),
     }
 
 
