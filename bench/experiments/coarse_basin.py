@@ -5,8 +5,9 @@ config), against GICP alone from the offset start.
 Submaps: 60 m node submaps of the tiny world at the true poses, moved onto the (misregistered)
 DSM by GICP from the truth (the reference; only accepted, well-constrained ones). Each gets known
 offsets of 0, 1, 2, 3, 4, 5 m in random directions with a random yaw in ±3°. Success: within
-0.5 m and 0.5° of the reference (coarse alone: accepted and within 0.75 m / 0.75°, the GICP basin
-being far wider than that).
+0.5 m and 0.5° of the reference, accepted (and, for GICP alone, also whatever its verdict: the
+jump gate of vehicle-to-map's config rejects moves over 3 m); coarse alone: accepted and within
+0.75 m / 0.75°, the GICP basin being far wider than that.
 
     .venv/bin/python bench/experiments/coarse_basin.py [STORE]   # simulates tiny when no STORE
 """
@@ -51,7 +52,7 @@ def main() -> None:
     cc = CoarseConfig()
     dsm, origin = store.read_dsm(), store.origin
     rng = np.random.default_rng(5)
-    rows: dict[float, list[tuple[bool, bool, bool, bool]]] = {o: [] for o in OFFSETS_M}
+    rows: dict[float, list[tuple[bool, ...]]] = {o: [] for o in OFFSETS_M}
     times = []
     for run in store.run_names:
         t, T = store.read_truth_poses(run)
@@ -79,19 +80,23 @@ def main() -> None:
                     # GICP alone from the offset start (the source prepared once, moved by P)
                     g = register(prepared, target, P, reg)
                     g_m, g_deg = residual(g.T_target_source, centre)
-                    gicp_ok = g.accepted and g_m < 0.5 and g_deg < 0.5
+                    gicp_right = g_m < 0.5 and g_deg < 0.5  # whatever the verdict (the jump gate is 3 m)
+                    gicp_ok = g.accepted and gicp_right
                     start = cr.T_correction @ P if cr.accepted else P
                     b = register(prepared, target, start, reg)
                     b_m, b_deg = residual(b.T_target_source, centre)
                     both_ok = b.accepted and b_m < 0.5 and b_deg < 0.5
-                    rows[off].append((cr.accepted, coarse_ok, gicp_ok, both_ok))
-    print("| initial offset | trials | coarse accepted | coarse within 0.75 m / 0.75° | GICP alone | coarse + GICP |")
-    print("|---|---|---|---|---|---|")
+                    rows[off].append((cr.accepted, coarse_ok, gicp_ok, gicp_right, both_ok))
+    print(
+        "| initial offset | trials | coarse accepted | coarse within 0.75 m / 0.75° | GICP alone, accepted | "
+        "GICP alone, any verdict | coarse + GICP, accepted |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for off, r in rows.items():
         a = np.array(r, dtype=float)
         print(
             f"| {off:.0f} m | {len(a)} | {a[:, 0].mean():.0%} | {a[:, 1].mean():.0%} | {a[:, 2].mean():.0%} | "
-            f"{a[:, 3].mean():.0%} |"
+            f"{a[:, 3].mean():.0%} | {a[:, 4].mean():.0%} |"
         )
     print(f"coarse_search time: median {np.median(times) * 1000:.0f} ms, p90 {np.percentile(times, 90) * 1000:.0f} ms")
 

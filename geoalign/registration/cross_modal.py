@@ -42,11 +42,11 @@ from geoalign.registration.cross_modal_io import (
     working_crs,
 )
 from geoalign.registration.dsm_target import dsm_surface_points
-from geoalign.registration.gicp import RegistrationResult, prepare, register
+from geoalign.registration.gicp import PreparedCloud, RegistrationResult, prepare, register
 
 # s of Σ = s·H⁻¹ for this path: the median (x, y, yaw) NEES matched to χ²₃'s over 24 known
 # perturbations of real data (AHN4 tile vs its DSM and its points, the real scan pair vs points
-# and vs its DSM): s = 79, mean NEES 3.0 against χ²₃'s 3 (with the pipeline's 150: 1.6);
+# and vs its DSM): s = 79.6, mean NEES 3.27 against χ²₃'s 3 (with the pipeline's 150: 1.73);
 # bench/experiments/cross_modal_nees.py, docs/notes/registration.md
 CROSS_MODAL_COVARIANCE_SCALE = 80.0
 
@@ -276,13 +276,19 @@ def _voxel(spacing_m: float, cfg: CrossModalConfig) -> float:
     return float(np.clip(2 * spacing_m, cfg.min_voxel_m, cfg.max_voxel_m))
 
 
-def _refine(source, target, ground_pair, T_start: np.ndarray, reg: RegistrationConfig, cfg: CrossModalConfig):
+def _refine(
+    source: PreparedCloud,
+    target: PreparedCloud,
+    ground_pair: tuple[PreparedCloud, PreparedCloud],
+    T_start: np.ndarray,
+    reg: RegistrationConfig,
+    cfg: CrossModalConfig,
+) -> RegistrationResult:
     """Ground first (kept only if the whole cloud then fits better), then the whole cloud with
     shrinking correspondence distances."""
     first = replace(reg, max_correspondence_distance_m=cfg.correspondence_m[0])
-    T = T_start
-    plain = register(source, target, T, first)
-    g = register(ground_pair[0], ground_pair[1], T, first)
+    plain = register(source, target, T_start, first)
+    g = register(ground_pair[0], ground_pair[1], T_start, first)
     if g.accepted:
         via_ground = register(source, target, g.T_target_source, first)
         if _better(via_ground, plain):
@@ -311,7 +317,8 @@ def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _vertical_offset(ground_local: np.ndarray, dsm: Raster, origin: np.ndarray, T: np.ndarray) -> float | None:
-    """Median of DSM height minus source ground height, at the source's ground points."""
+    """The vertical offset: the median of the lower half of (DSM height − source ground height) at
+    the source's ground points placed at ``T``; None with fewer than 50 of them on DSM data."""
     if not len(ground_local):
         return None
     g = _moved(ground_local, T)
