@@ -1,8 +1,8 @@
 """Seed sweep: the graph and both alignments on one simulator preset, world by world, against truth.
 
-Run: ``python bench/bench_seeds.py [--preset tiny] [--seeds 0-9 | --seeds 0,1,2] [--out DIR]
+Run: ``python bench/bench_seeds.py [--preset tiny] [--variant hard] [--seeds 0-9 | --seeds 0,1,2] [--out DIR]
 [--force] [--v2m-worst 0.06] [--v2m-median 0.04] [--m2v-worst 0.08]``. Each seed's world is
-simulated into ``DIR/<preset>-seed<N>`` (default a temporary folder, removed at the end; a store
+simulated into ``DIR/<world>-seed<N>`` (world: the preset, or e.g. ``tiny-hard``; default a temporary folder, removed at the end; a store
 already there for the same preset and seed is reused, and so are its current stage outputs unless
 ``--force``), then run through the library API: ``build_graph``, ``align`` vehicle-to-map and
 ``align`` map-to-vehicle, each timed (tiny: about 2 min a seed on 2 cores). One row per seed as it
@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoalign.api import align, build_graph
-from geoalign.config import PRESETS, load_sim_preset
+from geoalign.config import PRESETS, VARIANTS, load_sim_preset
 from geoalign.io.store import DatasetStore
 from geoalign.sim.world import simulate
 
@@ -70,27 +70,32 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def world_store(preset: str, seed: int, path: Path) -> tuple[DatasetStore, bool]:
-    """The simulated store at ``path`` (reused when it holds this preset and seed); True if reused."""
+def world_name(preset: str, variant: str) -> str:
+    return preset if variant == "default" else f"{preset}-{variant}"
+
+
+def world_store(preset: str, variant: str, seed: int, path: Path) -> tuple[DatasetStore, bool]:
+    """The simulated store at ``path`` (reused when it holds this world and seed); True if reused."""
+    name = world_name(preset, variant)
     if path.exists():
         store = DatasetStore.open(path)
         prov = store.meta.provenance
-        if prov.get("preset") != preset or prov.get("seed") != seed:
+        if prov.get("preset") not in (preset, name) or prov.get("seed") != seed:
             raise RuntimeError(
                 f"{path} holds preset {prov.get('preset')!r} seed {prov.get('seed')!r}, not {preset!r} seed {seed}"
             )
         return store, True
-    simulate(load_sim_preset(preset, seed), path)
+    simulate(load_sim_preset(preset, seed, variant), path)
     return DatasetStore.open(path), False
 
 
-def run_seed(preset: str, seed: int, path: Path, force: bool) -> dict[str, Any]:
+def run_seed(preset: str, variant: str, seed: int, path: Path, force: bool) -> dict[str, Any]:
     """Simulate (or reuse) one world and run the three stages; a failed step is recorded, not raised."""
     row: dict[str, Any] = {"seed": seed, "store": str(path), "errors": {}, "reused": [], "reports": {}}
     t_all = time.perf_counter()
     t0 = time.perf_counter()
     try:
-        store, reused = world_store(preset, seed, path)
+        store, reused = world_store(preset, variant, seed, path)
         row["sim_s"] = time.perf_counter() - t0
         if reused:
             row["reused"].append("sim")
@@ -202,6 +207,7 @@ def plain(v: Any) -> Any:
 def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(description="graph and both alignments over the seeds of a simulator preset")
     ap.add_argument("--preset", default="tiny", choices=PRESETS)
+    ap.add_argument("--variant", default="default", choices=VARIANTS, help="default or hard (sim_hard.yaml)")
     ap.add_argument("--seeds", type=parse_seeds, default=list(range(10)), help="0-9 or 0,1,2 (default 0-9)")
     ap.add_argument("--out", type=Path, default=None, help="keep the stores here (default: a temporary folder)")
     ap.add_argument("--force", action="store_true", help="recompute stages whose output in a reused store is current")
@@ -215,11 +221,12 @@ def main(argv: list[str]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
-        print(f"preset {args.preset}, seeds {', '.join(map(str, args.seeds))}; stores in {out}", flush=True)
+        print(f"preset {args.preset} ({args.variant}), seeds {', '.join(map(str, args.seeds))}; stores in {out}", flush=True)
         print_row("seed", [header for _, header, *_ in COLUMNS])
         rows = []
         for seed in args.seeds:
-            rows.append(run_seed(args.preset, seed, out / f"{args.preset}-seed{seed}", args.force))
+            world = world_name(args.preset, args.variant)
+            rows.append(run_seed(args.preset, args.variant, seed, out / f"{world}-seed{seed}", args.force))
             print_seed(rows[-1])
     stats = summary(rows)
     for name in ("median", "p90", "worst"):
@@ -234,6 +241,7 @@ def main(argv: list[str]) -> None:
     result = {
         "bench": "seeds",
         "preset": args.preset,
+        "variant": args.variant,
         "seeds": args.seeds,
         "rows": [{k: v for k, v in r.items() if k != "reports"} for r in rows],
         "summary": stats,

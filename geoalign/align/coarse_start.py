@@ -201,10 +201,15 @@ def tile_starts(
         for k, rows in picked:
             searches.append(search_at(vehicle_points[rows], centers[k], dsm, origin, cfg.search))
             stage.advance()
-    offsets = vote(searches, centers, cfg)
+    return inverse_offsets(vote(searches, centers, cfg))
+
+
+def inverse_offsets(offsets: np.ndarray) -> np.ndarray:
+    """(n,4,4): for each vehicle-to-map offset (dx, dy, dyaw) at a place, x' = R x + d in the
+    frame centred there, its inverse x = Rᵀ x' - Rᵀ d (map to vehicle)."""
+    out = np.tile(np.eye(4), (len(offsets), 1, 1))
     c, s = np.cos(offsets[:, 2]), np.sin(offsets[:, 2])
-    # vehicle -> map at the centre: x' = R x + d (centred frame); its inverse: x = Rᵀ x' - Rᵀ d
-    starts[:, 0, 0], starts[:, 0, 1], starts[:, 1, 0], starts[:, 1, 1] = c, s, -s, c
-    starts[:, 0, 3] = -(c * offsets[:, 0] + s * offsets[:, 1])
-    starts[:, 1, 3] = -(-s * offsets[:, 0] + c * offsets[:, 1])
-    return starts
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, s, -s, c
+    out[:, 0, 3] = -(c * offsets[:, 0] + s * offsets[:, 1])
+    out[:, 1, 3] = -(-s * offsets[:, 0] + c * offsets[:, 1])
+    return out
