@@ -27,6 +27,8 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import invert, yaw_of
 from geoalign.graph.solve import optimize
 from geoalign.io.raster import Raster
+from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
+from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration import RegistrationConfig, RegistrationResult, prepare, register
 from geoalign.registration.dsm_target import dsm_surface_points
@@ -155,23 +157,52 @@ def register_tiles(
     grid: TileGrid,
     cfg: MapToVehicleConfig,
     progress: Progress | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> list[TileResult]:
-    """GICP (DSM tile -> vehicle tile) for every tile of ``grid``; never raises on a bad tile."""
+    """GICP (DSM tile -> vehicle tile) for every tile of ``grid``; never raises on a bad tile.
+    The tiles are tasks of ``executor`` (parallel/; default: a local process pool); the list is in
+    tile order."""
     progress = progress or NullProgress()
     dsm_points = dsm_surface_points(dsm, origin, with_walls=True)
     dsm_points = dsm_points[_occupied(dsm_points, vehicle_points, cfg.mask_voxel_m)]
     src_tile = grid.index_of(dsm_points[:, :2])
-    heights = _median_heights(dsm_points[:, 2], src_tile, len(grid))
-    by_tile = _group(src_tile, len(grid))
-    vehicle_by_tile = _group(grid.index_of(vehicle_points[:, :2]), len(grid))
-    centers = grid.centers()
+    tasks = TileTasks(
+        grid,
+        cfg,
+        dsm_points,
+        vehicle_points,
+        _median_heights(dsm_points[:, 2], src_tile, len(grid)),
+        _group(src_tile, len(grid)),
+        _group(grid.index_of(vehicle_points[:, :2]), len(grid)),
+    )
+    with progress.stage("map-to-vehicle GICP", len(grid)) as stage, using(executor) as ex:
+        work = chunks(range(len(grid)), ex.workers)  # contiguous: a chunk of empty tiles costs one task
+        done = run_ordered(ex, _tiles_task, ex.share(tasks), work, lambda i, part: stage.advance(len(part)))
+    return [t for part in done for t in part]
+
+
+@dataclass(frozen=True)
+class TileTasks:
+    """What every tile registration shares, sent once per worker: both point sets and which
+    points fall in which tile."""
+
+    grid: TileGrid
+    cfg: MapToVehicleConfig
+    dsm_points: np.ndarray
+    vehicle_points: np.ndarray
+    heights: np.ndarray  # median DSM height per tile
+    dsm_by_tile: list[np.ndarray]
+    vehicle_by_tile: list[np.ndarray]
+
+
+def _tiles_task(shared: Shared[TileTasks], tiles: list[int]) -> list[TileResult]:
+    t = shared.get()
+    centers = t.grid.centers()
     out = []
-    with progress.stage("map-to-vehicle GICP", len(grid)) as stage:
-        for k in range(len(grid)):
-            c = np.array([centers[k, 0], centers[k, 1], heights[k]])
-            nearby = vehicle_points[np.concatenate([vehicle_by_tile[n] for n in _neighbourhood(grid, k)])]
-            out.append(_register_tile(k, c, dsm_points[by_tile[k]], nearby, cfg))
-            stage.advance()
+    for k in tiles:
+        c = np.array([centers[k, 0], centers[k, 1], t.heights[k]])
+        nearby = t.vehicle_points[np.concatenate([t.vehicle_by_tile[n] for n in _neighbourhood(t.grid, k)])]
+        out.append(_register_tile(k, c, t.dsm_points[t.dsm_by_tile[k]], nearby, t.cfg))
     return out
 
 

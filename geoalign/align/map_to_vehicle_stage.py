@@ -41,6 +41,7 @@ from geoalign.io.raster import Raster, read_raster, write_raster
 from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import write_table
+from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import Progress
 from geoalign.types import TrajectorySet
 
@@ -62,8 +63,15 @@ class MapToVehicleResult:
 
 
 def run_map_to_vehicle_stage(
-    store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
+    store: DatasetStore,
+    cfg: MapToVehicleConfig,
+    progress: Progress,
+    *,
+    force: bool = False,
+    judge: Judge | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
+    """``executor``: where the tile registrations run (parallel/; default: a local process pool)."""
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("map-to-vehicle alignment")
     inputs = map_to_vehicle_inputs(store, cfg)
@@ -71,7 +79,7 @@ def run_map_to_vehicle_stage(
         out=store.root / SPEC.relative,
         inputs=inputs,
         config={"map_to_vehicle": to_dict(cfg)},
-        compute=lambda: align_map_to_vehicle(store, cfg, progress),
+        compute=lambda: align_map_to_vehicle(store, cfg, progress, executor),
         write=lambda result, tmp: write_map_to_vehicle(store, result, tmp, progress),
         store_root=store.root,
         name=SPEC.name,
@@ -94,14 +102,19 @@ def map_to_vehicle_inputs(store: DatasetStore, cfg: MapToVehicleConfig) -> dict[
     return inputs
 
 
-def align_map_to_vehicle(store: DatasetStore, cfg: MapToVehicleConfig, progress: Progress) -> MapToVehicleResult:
+def align_map_to_vehicle(
+    store: DatasetStore,
+    cfg: MapToVehicleConfig,
+    progress: Progress,
+    executor: Executor | ExecutorConfig | None = None,
+) -> MapToVehicleResult:
     """Vehicle map -> tiles -> GICP per tile -> tile graph -> warp field."""
     sc = read_trajectories(store)
     poses = {tr.run: (tr.t, tr.T) for tr in sc}
     vehicle = build_vehicle_map(store, poses, cfg.vehicle_map, progress)
     dsm, origin = store.read_dsm(), store.origin
     grid = tile_grid_over(dsm, origin, vehicle[:, :2], cfg.tile_m)
-    tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress)
+    tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress, executor)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)
     return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg)

@@ -30,9 +30,10 @@ from geoalign.graph.nodes import RunNodes
 from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
 from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
+from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
-from geoalign.registration.dsm_target import build_dsm_target
+from geoalign.registration.dsm_target import build_dsm_target, dsm_surface_points
 from geoalign.registration.submaps import accumulate_spins
 
 
@@ -160,26 +161,25 @@ def reregister_degenerate(
     poses: list[np.ndarray],
     cfg: VehicleToMapConfig,
     progress: Progress | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> tuple[list[NodeResult], list[int]]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
     map-consistent pose in ``poses`` (pruned ones too: the final solve prunes again), and the
     indices replaced. A rerun is kept only if accepted within ``cfg.rerun_max_jump_m`` of its start:
-    from a start a few cm off, a longer slide along a weak direction is not information."""
+    from a start a few cm off, a longer slide along a weak direction is not information. The
+    reruns are tasks of ``executor`` (parallel/)."""
     todo = [i for i, u in enumerate(results) if u.accepted and u.degenerate]
-    reg = dataclasses.replace(cfg.registration, max_jump_m=cfg.rerun_max_jump_m)
+    items = [(u.run, u.node, u.range_m, poses[u.run][u.node]) for u in (results[i] for i in todo)]
     out, replaced = list(results), []
     with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
-        target = dsm_target_for(store, sc.T, cfg) if todo else None
-        for i in todo:
-            assert target is not None  # built whenever todo is non-empty
-            u = results[i]
-            again = register_from(
-                store, sc, u.run, u.node, range_m=u.range_m, start=poses[u.run][u.node], target=target, cfg=cfg, reg=reg
-            )
-            if again.accepted:
-                out[i] = again
-                replaced.append(i)
-            stage.advance()
+        if todo:
+            with using(executor) as ex:
+                shared = ex.share(node_tasks(store, sc, cfg))
+                again = run_ordered(ex, _reregister_task, shared, items, lambda i, u: stage.advance())
+            for i, u in zip(todo, again):
+                if u.accepted:
+                    out[i] = u
+                    replaced.append(i)
     return out, replaced
 
 
@@ -190,6 +190,7 @@ def with_degenerate_reregistered(
     graph_cfg: GraphConfig,
     cfg: VehicleToMapConfig,
     progress: Progress | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> tuple[list[NodeResult], list[int]]:
     """``results`` as the final graph takes them, and the indices registered again: with
     ``cfg.reregister_degenerate``, the degenerate nodes registered again from a first
@@ -197,7 +198,7 @@ def with_degenerate_reregistered(
     if not cfg.reregister_degenerate:
         return results, []
     first, _, _ = map_consistent_graph(sc, results, graph_cfg, cfg, with_sigmas=False)
-    return reregister_degenerate(store, sc, results, first, cfg, progress)
+    return reregister_degenerate(store, sc, results, first, cfg, progress, executor)
 
 
 def map_consistent_base(
@@ -326,19 +327,67 @@ def register_all(
     done: dict[tuple[int, int], NodeResult] | None = None,
     progress: Progress | None = None,
     on_result: Callable[[NodeResult], None] | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> list[NodeResult]:
     """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
-    (an interrupted run resumes); small_gicp runs each alignment on all cores."""
+    (an interrupted run resumes). The registrations are tasks of ``executor`` (parallel/: a local
+    process pool by default, or Ray); ``on_result`` sees each new one as it finishes, and the
+    list comes back in node order whatever order they finish in."""
     progress = progress or NullProgress()
     done = dict(done or {})
     todo = [(r, k) for r, run in enumerate(sc.runs) for k in range(0, len(run), cfg.every)]
-    target = None
+    new = [rk for rk in todo if rk not in done]
     with progress.stage("vehicle-to-map GICP", len(todo)) as stage:
-        for r, k in todo:
-            if (r, k) not in done:
-                target = target or dsm_target_for(store, sc.T, cfg)
-                done[(r, k)] = register_node(store, sc, r, k, target, cfg)
-                if on_result is not None:
-                    on_result(done[(r, k)])
+        stage.advance(len(todo) - len(new))
+
+        def finished(i: int, u: NodeResult) -> None:
+            if on_result is not None:
+                on_result(u)
             stage.advance()
+
+        if new:
+            with using(executor) as ex:
+                shared = ex.share(node_tasks(store, sc, cfg))
+                done.update(zip(new, run_ordered(ex, _register_node_task, shared, new, finished)))
     return [done[rk] for rk in todo]
+
+
+@dataclass(frozen=True)
+class NodeTasks:
+    """What every node registration shares, sent once per worker: the store (its path and
+    metadata: the spins are read where the task runs), the self-consistent graph, the config and
+    the DSM target's points (prepared once per worker process)."""
+
+    store: DatasetStore
+    sc: SelfConsistentGraph
+    cfg: VehicleToMapConfig
+    target_points: np.ndarray
+
+
+def node_tasks(store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig) -> NodeTasks:
+    """The shared inputs of the node registrations; the target covers what ``dsm_target_for`` does."""
+    xy = np.vstack([T[:, :2, 3] for T in sc.T])
+    lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
+    points = dsm_surface_points(store.read_dsm(), store.origin, (lo[0], lo[1], hi[0], hi[1]), with_walls=cfg.with_walls)
+    return NodeTasks(store, sc, cfg, points)
+
+
+def _prepared_target(shared: Shared[NodeTasks]) -> PreparedCloud:
+    tasks = shared.get()
+    return shared.derived("target", lambda: prepare(tasks.target_points, tasks.cfg.registration, role="target"))
+
+
+def _register_node_task(shared: Shared[NodeTasks], rk: tuple[int, int]) -> NodeResult:
+    tasks = shared.get()
+    return register_node(tasks.store, tasks.sc, rk[0], rk[1], _prepared_target(shared), tasks.cfg)
+
+
+def _reregister_task(shared: Shared[NodeTasks], item: tuple[int, int, float, np.ndarray]) -> NodeResult:
+    """One degenerate node again, from ``start``, with the rerun's jump gate."""
+    r, k, range_m, start = item
+    tasks = shared.get()
+    reg = dataclasses.replace(tasks.cfg.registration, max_jump_m=tasks.cfg.rerun_max_jump_m)
+    target = _prepared_target(shared)
+    return register_from(
+        tasks.store, tasks.sc, r, k, range_m=range_m, start=start, target=target, cfg=tasks.cfg, reg=reg
+    )

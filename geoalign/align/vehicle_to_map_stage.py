@@ -33,6 +33,7 @@ from geoalign.io.meta import AERIAL_FILES
 from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
 from geoalign.io.tables import write_table
+from geoalign.parallel import Executor, ExecutorConfig, using
 from geoalign.progress import Progress
 from geoalign.types import TrajectorySet
 
@@ -68,7 +69,9 @@ def run_vehicle_to_map_stage(
     *,
     force: bool = False,
     judge: Judge | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
+    """``executor``: where the registrations run (parallel/; default: a local process pool)."""
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("vehicle-to-map alignment")
@@ -78,7 +81,9 @@ def run_vehicle_to_map_stage(
         out=out,
         inputs=inputs,
         config={"graph": to_dict(graph_cfg), "vehicle_to_map": to_dict(cfg)},
-        compute=lambda: align_vehicle_to_map(store, graph_cfg, cfg, progress, work=work, inputs=inputs),
+        compute=lambda: align_vehicle_to_map(
+            store, graph_cfg, cfg, progress, work=work, inputs=inputs, executor=executor
+        ),
         write=lambda result, tmp: write_vehicle_to_map(store, result, tmp),
         store_root=store.root,
         name=SPEC.name,
@@ -108,6 +113,7 @@ def align_vehicle_to_map(
     *,
     work: Path | None = None,
     inputs: dict[str, str] | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> VehicleToMapResult:
     """Register every ``cfg.every``-th node to the DSM and solve the map-consistent graph; with
     ``work``, finished registrations are flushed there and an interrupted run with the same
@@ -116,8 +122,9 @@ def align_vehicle_to_map(
     checkpoint = registrations_checkpoint(work, inputs or {}) if work is not None else None
     done = checkpoint.load() if checkpoint is not None else {}
     record = checkpoint.record if checkpoint is not None else None
-    first_pass = register_all(store, sc, cfg, done=done, progress=progress, on_result=record)  # type: ignore[arg-type]
-    results, again = with_degenerate_reregistered(store, sc, first_pass, graph_cfg, cfg, progress)
+    with using(executor) as ex:  # one pool (or Ray) for both passes
+        first_pass = register_all(store, sc, cfg, done=done, progress=progress, on_result=record, executor=ex)  # type: ignore[arg-type]
+        results, again = with_degenerate_reregistered(store, sc, first_pass, graph_cfg, cfg, progress, ex)
     poses, sigmas, pruned = map_consistent_graph(sc, results, graph_cfg, cfg)
     return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg)
 

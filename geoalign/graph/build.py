@@ -17,14 +17,17 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from geoalign.graph.config import GraphConfig
+from geoalign.graph.config import GraphConfig, LoopConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
 from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
 from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
 from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.store import DatasetStore
+from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
+from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
+from geoalign.registration import RegistrationConfig
 from geoalign.types import TrajectorySet
 
 
@@ -87,10 +90,16 @@ def _split(values: gtsam.Values, runs: list[RunNodes]) -> list[np.ndarray]:
 
 
 def build_self_consistent_graph(
-    store: DatasetStore, cfg: GraphConfig, progress: Progress | None = None, *, checkpoint: Checkpoint | None = None
+    store: DatasetStore,
+    cfg: GraphConfig,
+    progress: Progress | None = None,
+    *,
+    checkpoint: Checkpoint | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> GraphResult:
     """The self-consistent graph of every run (module docstring); ``checkpoint`` keeps the loop
-    closures' registrations for a resumed run."""
+    closures' registrations for a resumed run; ``executor`` runs them (parallel/; default: a local
+    process pool)."""
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -102,7 +111,7 @@ def build_self_consistent_graph(
     loops: list[LoopClosure] = []
     if cfg.loops.enabled:
         t1 = time.perf_counter()
-        loops = _verify_loops(store, runs, T_est, cfg, progress, checkpoint)
+        loops = _verify_loops(store, runs, T_est, cfg, progress, checkpoint, executor)
         timings["loop_closures_s"] = time.perf_counter() - t1
     accepted = [i for i, lc in enumerate(loops) if lc.accepted]
     if cfg.loops.inject_false_fraction > 0:
@@ -129,24 +138,46 @@ def build_self_consistent_graph(
     return GraphResult(runs, _split(estimate, runs), sigma, loops, pruned, timings)
 
 
-def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress, checkpoint=None) -> list[LoopClosure]:
-    """GICP of every loop candidate; with a ``checkpoint`` (io/checkpoint.py), candidates an
-    interrupted run verified are reused and new ones recorded."""
-    reg = cfg.loops.registration
+def _verify_loops(store, runs, T_est, cfg: GraphConfig, progress, checkpoint=None, executor=None) -> list[LoopClosure]:
+    """GICP of every loop candidate, as tasks of ``executor`` in contiguous chunks (neighbouring
+    candidates share submaps: each worker keeps its own submap cache); with a ``checkpoint``
+    (io/checkpoint.py), candidates an interrupted run verified are reused and new ones recorded as
+    they finish. The list is in candidate order whatever order the tasks finish in."""
     candidates = find_candidates(runs, T_est, cfg.loops)
-    cache = SubmapCache(store, runs, cfg.loops, reg)
     done = checkpoint.load() if checkpoint is not None else {}
-    out = []
+    new = [c for c in candidates if c not in done]
     with progress.stage("loop closures (GICP)", len(candidates)) as stage:
-        for cand in candidates:
-            lc = done.get(tuple(cand))
-            if lc is None:
-                lc = verify_candidate(cache, cand, T_est, cfg.loops, reg)
+        stage.advance(len(candidates) - len(new))
+
+        def finished(i: int, verified: list[LoopClosure]) -> None:
+            for lc in verified:
+                done[lc.key] = lc
                 if checkpoint is not None:
                     checkpoint.record(lc)
-            out.append(lc)
-            stage.advance()
-    return out
+            stage.advance(len(verified))
+
+        if new:
+            with using(executor) as ex:
+                shared = ex.share(LoopTasks(store, runs, T_est, cfg.loops, cfg.loops.registration))
+                run_ordered(ex, _verify_chunk, shared, chunks(new, ex.workers), finished)
+    return [done[c] for c in candidates]
+
+
+@dataclass(frozen=True)
+class LoopTasks:
+    """What every loop verification shares, sent once per worker."""
+
+    store: DatasetStore
+    runs: list[RunNodes]
+    T_est: list[np.ndarray]
+    loops: LoopConfig
+    reg: RegistrationConfig
+
+
+def _verify_chunk(shared: Shared[LoopTasks], candidates: list[tuple[int, int, int, int]]) -> list[LoopClosure]:
+    tasks = shared.get()
+    cache = shared.derived("submaps", lambda: SubmapCache(tasks.store, tasks.runs, tasks.loops, tasks.reg))
+    return [verify_candidate(cache, c, tasks.T_est, tasks.loops, tasks.reg) for c in candidates]
 
 
 def _loop_factor(lc: LoopClosure, kernel: str, cfg: GraphConfig):

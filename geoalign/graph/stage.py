@@ -35,6 +35,7 @@ from geoalign.io.tables import (
     read_table,
     write_table,
 )
+from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import Progress
 from geoalign.types import TrajectorySet
 
@@ -49,17 +50,24 @@ def graph_inputs(store: DatasetStore, cfg: GraphConfig) -> dict[str, str]:
 
 
 def run_graph_stage(
-    store: DatasetStore, cfg: GraphConfig, progress: Progress, *, force: bool = False, judge: Judge | None = None
+    store: DatasetStore,
+    cfg: GraphConfig,
+    progress: Progress,
+    *,
+    force: bool = False,
+    judge: Judge | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
     """Build (unless current) and save the self-consistent graph; the loop closures' registrations
-    are checkpointed, so an interrupted graph resumes (``force`` starts clean)."""
+    are checkpointed, so an interrupted graph resumes (``force`` starts clean); ``executor`` runs
+    them (parallel/; default: a local process pool)."""
     inputs = graph_inputs(store, cfg)
     checkpoint = loops_checkpoint(store.root / SPEC.kind / f".{SPEC.folder}.work", inputs)
     stage = Stage(
         out=store.root / SPEC.relative,
         inputs=inputs,
         config={"graph": to_dict(cfg)},
-        compute=lambda: build_self_consistent_graph(store, cfg, progress, checkpoint=checkpoint),
+        compute=lambda: build_self_consistent_graph(store, cfg, progress, checkpoint=checkpoint, executor=executor),
         write=lambda result, tmp: write_graph(store, result, tmp),
         store_root=store.root,
         name=SPEC.name,

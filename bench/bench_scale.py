@@ -1,0 +1,297 @@
+"""Benchmark: how the stages scale (not a test); docs/scale.md and docs/notes/scale.md quote it.
+
+    # throughput per stage against worker count, local pool against Ray, on a store with a graph
+    .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40]
+    # graph solve time and peak memory, monolithic against partitioned, on synthetic laps
+    .venv/bin/python bench/bench_scale.py solve --nodes 10000 [--mono] [--partitioned] [--part-size 10000]
+    # the partitioned solve against the monolithic one on a simulated store (truth loops, no GICP)
+    .venv/bin/python bench/bench_scale.py partition-check STORE [--cell 100]
+
+``throughput`` times the stages' own loops (``_verify_loops``, ``register_all``,
+``register_tiles``) on the first ``--loops`` loop candidates, every ``--every``-th node and every
+tile, with single-threaded registrations; a local Ray is started with as many CPUs as workers
+(its start is not timed, the workers' first imports are). ``solve`` runs one solve per process so
+that the peak RSS it prints is that solve's (driver and largest worker).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _one_thread(reg):
+    return dataclasses.replace(reg, num_threads=1)
+
+
+def throughput(args: argparse.Namespace) -> None:
+    import ray
+
+    import geoalign.graph.build as build
+    from geoalign.align.map_to_vehicle import MapToVehicleConfig, register_tiles, tile_grid_over
+    from geoalign.align.vehicle_map import build_vehicle_map
+    from geoalign.align.vehicle_to_map import VehicleToMapConfig, register_all
+    from geoalign.graph.config import GraphConfig
+    from geoalign.graph.loops import find_candidates
+    from geoalign.graph.nodes import run_nodes
+    from geoalign.graph.stage import load_self_consistent, read_trajectories
+    from geoalign.io.store import DatasetStore
+    from geoalign.parallel import ExecutorConfig, open_executor
+    from geoalign.parallel.ray_executor import RayExecutor
+    from geoalign.progress import NullProgress
+
+    store = DatasetStore.open(args.store)
+    gcfg = GraphConfig()
+    gcfg = dataclasses.replace(
+        gcfg, loops=dataclasses.replace(gcfg.loops, registration=_one_thread(gcfg.loops.registration))
+    )
+    v2m = VehicleToMapConfig(every=args.every, registration=_one_thread(VehicleToMapConfig().registration))
+    m2v = MapToVehicleConfig(registration=_one_thread(MapToVehicleConfig().registration))
+    sc = load_self_consistent(store, gcfg)
+    runs = [run_nodes(store, r, gcfg) for r in store.run_names]
+    T_est = sc.T
+    candidates = find_candidates(runs, T_est, gcfg.loops)[: args.loops]
+    traj = read_trajectories(store)
+    vehicle = build_vehicle_map(store, {tr.run: (tr.t, tr.T) for tr in traj}, m2v.vehicle_map, NullProgress())
+    dsm, origin = store.read_dsm(), store.origin
+    grid = tile_grid_over(dsm, origin, vehicle[:, :2], m2v.tile_m)
+    build.find_candidates = lambda *a, **k: candidates  # the first --loops candidates only
+
+    def stages(ex):
+        t0 = time.perf_counter()
+        loops = build._verify_loops(store, runs, T_est, gcfg, NullProgress(), None, ex)
+        t1 = time.perf_counter()
+        nodes = register_all(store, sc, v2m, executor=ex)
+        t2 = time.perf_counter()
+        tiles = register_tiles(dsm, origin, vehicle, grid, m2v, executor=ex)
+        t3 = time.perf_counter()
+        return {
+            "loops": len(loops),
+            "loops_per_s": len(loops) / (t1 - t0),
+            "nodes": len(nodes),
+            "nodes_per_s": len(nodes) / (t2 - t1),
+            "tiles": len(tiles),
+            "tiles_registered": sum(t.status != "no data" for t in tiles),
+            "tiles_per_s": len(tiles) / (t3 - t2),
+            "accepted": [sum(lc.accepted for lc in loops), sum(u.accepted for u in nodes)],
+            "T": np.array([u.T_map_vehicle for u in nodes]),
+        }
+
+    rows, reference = [], None
+    for w in [int(x) for x in args.workers.split(",")]:
+        for kind in ("local", "ray"):
+            if kind == "ray":
+                ray.init(num_cpus=w, include_dashboard=False, configure_logging=False, log_to_driver=False)
+                ex = RayExecutor(workers=w)
+                ex.share(None)  # Ray is up before the clock starts
+            else:
+                ex = open_executor(ExecutorConfig(workers=w))
+            try:
+                r = stages(ex)
+            finally:
+                ex.close()
+                if kind == "ray":
+                    ray.shutdown()
+            T = r.pop("T")
+            same = reference is None or np.array_equal(T, reference)
+            reference = T if reference is None else reference
+            rows.append({"workers": w, "executor": kind, **r, "poses_equal_first_row": same})
+            print(json.dumps(rows[-1]), flush=True)
+    print(json.dumps({"bench": "scale-throughput", "store": str(args.store), "rows": rows}))
+
+
+def laps(n: int, seed: int = 0):
+    """Laps of a 100 m circle (1 m spacing): odometry with a 1 % scale error and yaw drift, GNSS
+    every 10 nodes, a Huber loop every 20 nodes to the previous lap."""
+    import gtsam
+
+    from geoalign.geometry import pose_from_xyz_rpy
+    from geoalign.graph.config import GnssNoise, OdometryNoise
+    from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
+
+    rng = np.random.default_rng(seed)
+    ang = np.arange(n) / 100.0
+    T = pose_from_xyz_rpy(
+        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
+        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
+    )
+    step = np.linalg.inv(T[:-1]) @ T[1:]
+    step[:, :3, 3] *= 1.01
+    yaw = pose_from_xyz_rpy(np.zeros((n - 1, 3)), np.column_stack([np.zeros((n - 1, 2)), rng.normal(0, 2e-4, n - 1)]))
+    T_odom = np.empty_like(T)
+    T_odom[0] = T[0]
+    for k in range(1, n):
+        T_odom[k] = T_odom[k - 1] @ step[k - 1] @ yaw[k - 1]
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    lap = int(round(2 * np.pi * 100))
+    cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
+    for k in range(n):
+        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
+        if k:
+            graph.add(
+                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
+            )
+        if k % 10 == 0:
+            graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
+        if k % 20 == 0 and k >= lap:
+            graph.add(
+                loop_factor(node_key(0, k - lap), node_key(0, k), np.linalg.inv(T[k - lap]) @ T[k], cov, "huber", 1.5)
+            )
+    return graph, values
+
+
+def solve_case(args: argparse.Namespace) -> dict:
+    from geoalign.graph.factors import node_key
+    from geoalign.graph.partition import by_sequence, solve_partitioned
+    from geoalign.graph.solve import optimize, pose_matrices
+    from geoalign.parallel import ExecutorConfig
+
+    t0 = time.perf_counter()
+    graph, values = laps(args.nodes)
+    keys = [node_key(0, k) for k in range(args.nodes)]
+    out = {"nodes": args.nodes, "factors": graph.size(), "build_s": time.perf_counter() - t0}
+    t1 = time.perf_counter()
+    if args.case == "mono":
+        result = optimize(graph, values, 100, 4096)
+        out.update(solve_s=time.perf_counter() - t1, error=graph.error(result))
+    else:
+        where = ExecutorConfig(kind=args.executor, workers=args.solve_workers)
+        res = solve_partitioned(graph, values, by_sequence([keys], args.part_size), where)
+        result = res.values
+        out.update(
+            solve_s=time.perf_counter() - t1,
+            error=res.error,
+            partitions=res.partitions,
+            separators=res.separators,
+            iterations=res.iterations,
+            largest_partition=res.largest_partition,
+            timings=res.timings,
+        )
+    T = pose_matrices(result, keys)
+    np.save(args.save, T[:, :3, 3]) if args.save else None
+    out["peak_rss_mb_driver"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mb_largest_worker"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return out
+
+
+def solve(args: argparse.Namespace) -> None:
+    cases = [c for c, on in (("mono", args.mono), ("partitioned", args.partitioned)) if on] or ["mono", "partitioned"]
+    rows = []
+    for case in cases:
+        save = f"/tmp/bench_scale_{case}_{args.nodes}.npy"
+        cmd = [sys.executable, __file__, "solve-one", "--nodes", str(args.nodes), "--case", case, "--save", save]
+        cmd += [
+            "--part-size",
+            str(args.part_size),
+            "--executor",
+            args.executor,
+            "--solve-workers",
+            str(args.solve_workers),
+        ]
+        line = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+        rows.append({"case": case, **json.loads(line)})
+        print(json.dumps(rows[-1]), flush=True)
+    if len(rows) == 2:
+        a, b = (np.load(f"/tmp/bench_scale_{c}_{args.nodes}.npy") for c in ("mono", "partitioned"))
+        print(json.dumps({"nodes": args.nodes, "max_position_difference_m": float(np.abs(a - b).max())}))
+
+
+def partition_check(args: argparse.Namespace) -> None:
+    """Both solvers through the graph's two-stage robust solve, on the store's base graph plus
+    loop closures from the truth (2 cm / 0.05 deg), judged against the truth."""
+    from geoalign.evaluate.truth.graph import graph_truth_report
+    from geoalign.graph.build import base_graph
+    from geoalign.graph.config import GraphConfig
+    from geoalign.graph.factors import loop_factor, node_key
+    from geoalign.graph.nodes import run_nodes
+    from geoalign.graph.partition import by_region, region_solver
+    from geoalign.graph.solve import optimize, pose_matrices, robust_two_stage
+    from geoalign.io.store import DatasetStore
+    from geoalign.parallel import ExecutorConfig
+    from geoalign.sim.truth import SimTruth
+
+    store = DatasetStore.open(args.store)
+    cfg = GraphConfig()
+    runs = [run_nodes(store, r, cfg) for r in store.run_names]
+    base, initial = base_graph(runs, cfg)
+    truth = SimTruth.of(store)
+    T_true = [truth.world_poses_at(r.run, r.t) for r in runs]
+    loops = []  # every 20th node of each run against the nearest node of every other run within 5 m
+    for ra in range(len(runs)):
+        for a in range(0, len(runs[ra]), 20):
+            for rb in range(ra + 1, len(runs)):
+                d = np.linalg.norm(T_true[rb][:, :2, 3] - T_true[ra][a, :2, 3], axis=1)
+                b = int(np.argmin(d))
+                if d[b] < 5.0:
+                    loops.append((ra, a, rb, b, np.linalg.inv(T_true[ra][a]) @ T_true[rb][b]))
+    cov = np.diag([np.deg2rad(0.05)] * 3 + [0.02] * 3) ** 2
+
+    def factor(i: int, kernel: str):
+        ra, a, rb, b, T_ab = loops[i]
+        return loop_factor(node_key(ra, a), node_key(rb, b), T_ab, cov, kernel, 1.5 if kernel == "huber" else 2.0)
+
+    keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
+    out = {"store": str(args.store), "nodes": sum(len(r) for r in runs), "loops": len(loops), "cell_m": args.cell}
+    out["regions"] = len(set(by_region(initial, args.cell).values()))
+    poses = {}
+    for name, solver in (("mono", optimize), ("partitioned", region_solver(args.cell, ExecutorConfig(workers=2)))):
+        t0 = time.perf_counter()
+        values, _, _ = robust_two_stage(
+            base, initial, len(loops), factor, lambda i, v: 0.0, 30.0, 100, 1024, solver=solver
+        )
+        out[f"{name}_s"] = time.perf_counter() - t0
+        poses[name] = [pose_matrices(values, k) for k in keys]
+        rep = graph_truth_report(store, [r.t for r in runs], poses[name])
+        out[name] = {
+            k: rep[k] for k in ("consistency_rms_m", "consistency_rms_deg", "abs_error_rms_m", "abs_error_map_rms_m")
+        }
+    out["max_position_difference_m"] = float(
+        max(np.abs(a[:, :3, 3] - b[:, :3, 3]).max() for a, b in zip(poses["mono"], poses["partitioned"]))
+    )
+    print(json.dumps(out))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="what", required=True)
+    t = sub.add_parser("throughput")
+    t.add_argument("store")
+    t.add_argument("--workers", default="1,2")
+    t.add_argument("--loops", type=int, default=40)
+    t.add_argument("--every", type=int, default=40)
+    for name in ("solve", "solve-one"):
+        s = sub.add_parser(name)
+        s.add_argument("--nodes", type=int, default=10_000)
+        s.add_argument("--part-size", type=int, default=10_000)
+        s.add_argument("--executor", default="local")
+        s.add_argument("--solve-workers", type=int, default=2)
+        s.add_argument("--mono", action="store_true")
+        s.add_argument("--partitioned", action="store_true")
+        s.add_argument("--case", default="mono")
+        s.add_argument("--save", default="")
+    p = sub.add_parser("partition-check")
+    p.add_argument("store")
+    p.add_argument("--cell", type=float, default=100.0)
+    args = ap.parse_args()
+    if args.what == "throughput":
+        throughput(args)
+    elif args.what == "solve":
+        solve(args)
+    elif args.what == "solve-one":
+        print(json.dumps(solve_case(args)))
+    else:
+        partition_check(args)
+
+
+if __name__ == "__main__":
+    main()

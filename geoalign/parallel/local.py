@@ -1,0 +1,91 @@
+"""The local executor: a pool of worker processes over this machine's cores.
+
+Processes, not threads: small_gicp's Python binding keeps the GIL during a registration
+(docs/scale.md measures it), so threads would run one registration at a time. Workers are started
+with ``spawn`` (a fork of a process that already runs gtsam's or torch's threads can deadlock).
+A worker that dies (killed, out of memory) breaks the pool: a new pool takes the tasks that had
+not finished, up to ``restarts`` times.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import pickle
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import TypeVar
+
+from geoalign.errors import GeoalignError
+from geoalign.parallel.base import Executor, new_token
+from geoalign.parallel.shared import FileShared, Shared
+
+S = TypeVar("S")
+I = TypeVar("I")  # noqa: E741
+R = TypeVar("R")
+
+
+class ProcessPoolTaskExecutor(Executor):
+    def __init__(self, workers: int, restarts: int = 3) -> None:
+        self.workers, self.restarts = workers, restarts
+        self._pool: ProcessPoolExecutor | None = None
+        self._folder: Path | None = None
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    def share(self, value: S) -> Shared[S]:
+        if self._folder is None:
+            self._folder = Path(tempfile.mkdtemp(prefix="geoalign-shared-"))
+        token = new_token()
+        path = self._folder / f"{token}.pickle"
+        with open(path, "wb") as f:
+            pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+        return FileShared(token, path)
+
+    def imap(self, fn: Callable[[Shared[S], I], R], shared: Shared[S], items: Sequence[I]) -> Iterator[tuple[int, R]]:
+        todo = list(range(len(items)))[::-1]  # popped from the end: submitted in item order
+        running: dict[Future, int] = {}
+        deaths = 0
+        try:
+            while todo or running:
+                pool = self._get_pool()
+                try:
+                    while todo and len(running) < 2 * self.workers:  # a bounded window: results stream
+                        i = todo.pop()
+                        running[pool.submit(fn, shared, items[i])] = i
+                    finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        result = fut.result()  # a dead worker raises here: fut stays to be resubmitted
+                        yield running.pop(fut), result
+                except BrokenProcessPool:
+                    deaths += 1
+                    if deaths > self.restarts:
+                        raise GeoalignError(
+                            f"a worker process died {deaths} times (killed or out of memory); "
+                            "rerun to resume from the finished tasks"
+                        ) from None
+                    todo.extend(sorted(running.values(), reverse=True))  # resubmitted, item order kept
+                    running.clear()
+                    self._drop_pool()
+        finally:
+            for fut in running:
+                fut.cancel()
+
+    def _drop_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._folder = None

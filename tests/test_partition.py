@@ -1,0 +1,140 @@
+"""The partitioned graph solve (graph/partition.py) against gtsam's monolithic one: a synthetic
+loop graph, and the tiny world's GNSS + odometry graph with loop closures between its passes,
+both judged against the truth."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from geoalign.evaluate.truth.graph import graph_truth_report
+from geoalign.geometry import pose_from_xyz_rpy
+from geoalign.graph.build import base_graph
+from geoalign.graph.config import GnssNoise, GraphConfig, OdometryNoise
+from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.nodes import run_nodes
+from geoalign.graph.partition import by_region, by_sequence, region_solver, solve_partitioned, split
+from geoalign.graph.solve import optimize, pose_matrices, robust_two_stage
+from geoalign.parallel import ExecutorConfig
+from geoalign.sim.truth import SimTruth
+
+
+def laps(n: int, seed: int = 0):
+    """Laps of a 100 m circle at 1 m spacing: drifting odometry, GNSS every 10 nodes, a loop
+    every 20 nodes to the previous lap (Huber); returns (graph, initial, true poses)."""
+    rng = np.random.default_rng(seed)
+    ang = np.arange(n) / 100.0
+    T = pose_from_xyz_rpy(
+        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
+        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
+    )
+    # odometry: the true increments with a 1 % scale error and a yaw random walk, integrated
+    T_odom = np.empty_like(T)
+    T_odom[0] = T[0]
+    for k in range(1, n):
+        step = np.linalg.inv(T[k - 1]) @ T[k]
+        step[:3, 3] *= 1.01
+        T_odom[k] = T_odom[k - 1] @ step @ pose_from_xyz_rpy(np.zeros((1, 3)), [[0.0, 0.0, rng.normal(0, 2e-4)]])[0]
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    lap = int(round(2 * np.pi * 100))
+    for k in range(n):
+        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
+        if k:
+            graph.add(
+                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
+            )
+        if k % 10 == 0:
+            graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
+        if k % 20 == 0 and k >= lap:
+            cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
+            graph.add(
+                loop_factor(node_key(0, k - lap), node_key(0, k), np.linalg.inv(T[k - lap]) @ T[k], cov, "huber", 1.5)
+            )
+    return graph, values, T
+
+
+def test_split_gives_every_factor_one_home_and_cuts_only_at_separators():
+    graph, values, _ = laps(1500)
+    part_of = by_sequence([[node_key(0, k) for k in range(1500)]], 300)
+    partitions, coordinator, separators = split(graph, part_of)
+    assert len(partitions) == 5
+    assert sum(p.graph.size() for p in partitions) + coordinator.size() == graph.size()
+    seps = set(separators)
+    for p in partitions:
+        assert not (set(p.interior) & seps) and set(p.separators) <= seps
+        assert len({part_of[k] for k in p.interior}) == 1  # one partition's interior only
+    assert 4 <= len(separators) < 100  # one per chunk boundary, plus the loops that cross one
+
+
+def test_partitioned_solve_equals_the_monolithic_one_on_laps():
+    graph, values, T_true = laps(2000)
+    keys = [node_key(0, k) for k in range(2000)]
+    mono_values = optimize(graph, values, 100, 256)
+    mono = pose_matrices(mono_values, keys)
+    part = solve_partitioned(graph, values, by_sequence([keys], 400), ExecutorConfig(workers=1))
+    T_part = pose_matrices(part.values, keys)
+    assert part.partitions == 5 and part.separators > 0
+    # the same minimum: poses within 1 mm (gtsam stops at a 1e-7 relative error change), error as low
+    assert np.abs(T_part[:, :3, 3] - mono[:, :3, 3]).max() < 1e-3
+    assert part.error <= graph.error(mono_values) * (1 + 1e-6)
+
+    # and it is a solution: far nearer the truth than the drifted odometry it started from
+    def rms_xy(P: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((P[:, :2, 3] - T_true[:, :2, 3]) ** 2, axis=1))))
+
+    assert rms_xy(T_part) < 0.5 * rms_xy(pose_matrices(values, keys))
+
+
+def test_partitions_in_a_process_pool_give_the_same_poses():
+    graph, values, _ = laps(1200)
+    keys = [node_key(0, k) for k in range(1200)]
+    part_of = by_sequence([keys], 300)
+    here = pose_matrices(solve_partitioned(graph, values, part_of, ExecutorConfig(workers=1)).values, keys)
+    pool = pose_matrices(solve_partitioned(graph, values, part_of, ExecutorConfig(workers=2)).values, keys)
+    assert np.abs(here - pool).max() < 1e-9
+
+
+@pytest.fixture(scope="module")
+def tiny_graph(tiny_store):
+    """The tiny world's base graph (odometry, GNSS, tilt prior) and loop closures between its
+    passes measured from the truth (2 cm, 0.05 deg), every 8th node of run 0 against the nearest
+    node of run 1 within 5 m."""
+    cfg = GraphConfig(node_every=2)
+    runs = [run_nodes(tiny_store, r, cfg) for r in tiny_store.run_names]
+    base, initial = base_graph(runs, cfg)
+    truth = SimTruth.of(tiny_store)
+    T_true = [truth.world_poses_at(r.run, r.t) for r in runs]
+    loops = []
+    for a in range(0, len(runs[0]), 8):
+        d = np.linalg.norm(T_true[1][:, :2, 3] - T_true[0][a, :2, 3], axis=1)
+        b = int(np.argmin(d))
+        if d[b] < 5.0:
+            loops.append((a, b, np.linalg.inv(T_true[0][a]) @ T_true[1][b]))
+    assert len(loops) >= 10
+    cov = np.diag([np.deg2rad(0.05)] * 3 + [0.02] * 3) ** 2
+
+    def factor(i: int, kernel: str):
+        a, b, T_ab = loops[i]
+        return loop_factor(node_key(0, a), node_key(1, b), T_ab, cov, kernel, 1.5 if kernel == "huber" else 2.0)
+
+    return runs, base, initial, loops, factor
+
+
+def test_partitioned_solve_equals_the_monolithic_one_on_tiny(tiny_store, tiny_graph):
+    runs, base, initial, loops, factor = tiny_graph
+    keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
+    solvers = {"mono": optimize, "partitioned": region_solver(100.0, ExecutorConfig(workers=1))}
+    poses, reports = {}, {}
+    for name, solver in solvers.items():
+        values, pruned, _ = robust_two_stage(
+            base, initial, len(loops), factor, lambda i, v: 0.0, 30.0, 100, 512, solver=solver
+        )
+        poses[name] = [pose_matrices(values, k) for k in keys]
+        reports[name] = graph_truth_report(tiny_store, [r.t for r in runs], poses[name])
+    assert len(set(by_region(initial, 100.0).values())) >= 4  # the world is cut into several regions
+    diff = max(np.abs(a[:, :3, 3] - b[:, :3, 3]).max() for a, b in zip(poses["mono"], poses["partitioned"]))
+    assert diff < 1e-3
+    for key in ("consistency_rms_m", "abs_error_rms_m", "abs_error_map_rms_m"):
+        assert abs(reports["mono"][key] - reports["partitioned"][key]) < 1e-3, key
+    assert reports["partitioned"]["consistency_rms_m"] < 0.05  # the truth loops make the passes agree
