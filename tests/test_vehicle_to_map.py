@@ -206,3 +206,33 @@ def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_le
     assert after["map_consistent_rms_m"] == pytest.approx(report["map_consistent_rms_m"], rel=0.05)
     before = v2m_truth_report(store, runs, sc.T, poses, results, CFG.tau_s)
     assert after["map_consistent_rms_m_at_degenerate"] < before["map_consistent_rms_m_at_degenerate"]
+
+
+def test_a_graph_three_metres_off_the_map_still_aligns_from_the_coarse_start(aligned, tmp_path, copy_store):
+    """The saved self-consistent graph moved 3 m and 1° off (past GICP's 1.5 m basin and its 3 m
+    jump gate with the misregistration added): the coarse search finds the offset, and the
+    alignment ends as close to the map as from the true graph."""
+    from geoalign.align.coarse_start import apply_offsets
+    from geoalign.types import TrajectorySet
+
+    store, report = aligned
+    moved = copy_store(store, tmp_path / "moved")
+    sc = read_trajectories(store)
+    shift = np.array([2.4, -1.8, np.radians(1.0)])
+    poses = [apply_offsets(tr.T, np.tile(shift, (len(tr), 1))) for tr in sc]
+    out = moved.root / "graphs" / "self_consistent"
+    out.mkdir(parents=True, exist_ok=True)
+    for f in (store.root / "graphs" / "self_consistent").iterdir():
+        if f.is_file() and f.name != "poses.parquet":
+            (out / f.name).write_bytes(f.read_bytes())
+    TrajectorySet.of(sc.runs, [tr.t for tr in sc], poses, [tr.sigma for tr in sc], [tr.spin for tr in sc]).write(
+        out / "poses.parquet"
+    )
+    cfg = dataclasses.replace(CFG, every=20)  # fewer registrations: this test is about the start
+    shifted = run_vehicle_to_map_stage(
+        moved, GRAPH, cfg, NullProgress(), judge=truth_judge("vehicle-to-map", moved)
+    ).report
+    assert shifted["self_consistent_rms_m"] > 2.0
+    assert shifted["coarse_accepted"] > shifted["coarse_searched"] / 2
+    assert abs(shifted["coarse_offset_median_m"] - 3.0) < 1.0  # the shift plus the map's own offset
+    assert shifted["map_consistent_rms_m"] < 0.08 and shifted["accepted"] > 0.8 * shifted["registered"]

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from geoalign.align.coarse_start import CoarseStartConfig
 from geoalign.align.vehicle_map import VehicleMapConfig
 from geoalign.displacement import DisplacementField
 from geoalign.errors import GeoalignError
@@ -46,6 +47,9 @@ class MapToVehicleConfig:
     registration: RegistrationConfig = field(
         default_factory=lambda: RegistrationConfig(max_jump_m=3.0, max_plane_rmse_m=0.6, weak_inflation=100.0)
     )
+    # a wide coarse search first (align/coarse_start.py): tiles start from the voted offset, so
+    # a vehicle map 2-5 m off the DSM is still inside GICP's basin
+    coarse: CoarseStartConfig = field(default_factory=lambda: CoarseStartConfig(every=1))
     target_margin_m: float = 4.0  # vehicle points this far beyond the tile: room to slide
     mask_voxel_m: float = 2.0  # DSM points only in (dilated) voxels the vehicle map occupies
     min_source_points: int = 300  # fewer DSM points under the vehicle's view: "too little data"
@@ -158,8 +162,10 @@ def register_tiles(
     cfg: MapToVehicleConfig,
     progress: Progress | None = None,
     executor: Executor | ExecutorConfig | None = None,
+    starts: np.ndarray | None = None,
 ) -> list[TileResult]:
-    """GICP (DSM tile -> vehicle tile) for every tile of ``grid``; never raises on a bad tile.
+    """GICP (DSM tile -> vehicle tile) for every tile of ``grid``, from ``starts`` (n,4,4,
+    tile-centred; default identity); never raises on a bad tile.
     The tiles are tasks of ``executor`` (parallel/; default: a local process pool); the list is in
     tile order."""
     progress = progress or NullProgress()
@@ -174,6 +180,7 @@ def register_tiles(
         _median_heights(dsm_points[:, 2], src_tile, len(grid)),
         _group(src_tile, len(grid)),
         _group(grid.index_of(vehicle_points[:, :2]), len(grid)),
+        np.tile(np.eye(4), (len(grid), 1, 1)) if starts is None else starts,
     )
     with progress.stage("map-to-vehicle GICP", len(grid)) as stage, using(executor) as ex:
         work = chunks(range(len(grid)), ex.workers)  # contiguous: a chunk of empty tiles costs one task
@@ -193,6 +200,7 @@ class TileTasks:
     heights: np.ndarray  # median DSM height per tile
     dsm_by_tile: list[np.ndarray]
     vehicle_by_tile: list[np.ndarray]
+    starts: np.ndarray  # (n,4,4) each tile's GICP start, tile-centred frame (align/coarse_start.py)
 
 
 def _tiles_task(shared: Shared[TileTasks], tiles: list[int]) -> list[TileResult]:
@@ -202,7 +210,7 @@ def _tiles_task(shared: Shared[TileTasks], tiles: list[int]) -> list[TileResult]
     for k in tiles:
         c = np.array([centers[k, 0], centers[k, 1], t.heights[k]])
         nearby = t.vehicle_points[np.concatenate([t.vehicle_by_tile[n] for n in _neighbourhood(t.grid, k)])]
-        out.append(_register_tile(k, c, t.dsm_points[t.dsm_by_tile[k]], nearby, t.cfg))
+        out.append(_register_tile(k, c, t.dsm_points[t.dsm_by_tile[k]], nearby, t.starts[k], t.cfg))
     return out
 
 
@@ -217,7 +225,7 @@ def _neighbourhood(grid: TileGrid, k: int) -> list[int]:
 
 
 def _register_tile(
-    k: int, c: np.ndarray, source: np.ndarray, vehicle: np.ndarray, cfg: MapToVehicleConfig
+    k: int, c: np.ndarray, source: np.ndarray, vehicle: np.ndarray, start: np.ndarray, cfg: MapToVehicleConfig
 ) -> TileResult:
     half = cfg.tile_m / 2 + cfg.target_margin_m
     near = np.all(np.abs(vehicle[:, :2] - c[:2]) <= half, axis=1)
@@ -240,7 +248,7 @@ def _register_tile(
     r = register(
         prepare(source - c, cfg.registration),
         prepare(target - c, cfg.registration, "target"),
-        np.eye(4),
+        start,
         cfg.registration,
     )
     return _tile_result(k, c, len(source), len(target), r)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from rasterio.transform import Affine
 
+from geoalign.align.coarse_start import tile_starts
 from geoalign.align.map_to_vehicle import (
     MapToVehicleConfig,
     TileGrid,
@@ -114,7 +115,8 @@ def align_map_to_vehicle(
     vehicle = build_vehicle_map(store, poses, cfg.vehicle_map, progress)
     dsm, origin = store.read_dsm(), store.origin
     grid = tile_grid_over(dsm, origin, vehicle[:, :2], cfg.tile_m)
-    tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress, executor)
+    starts = tile_starts(dsm, origin, vehicle, grid.centers(), cfg.coarse, progress)
+    tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress, executor, starts)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)
     return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from geoalign.align.coarse_start import CoarseStartConfig
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
 from geoalign.align.node_result import NodeResult
 from geoalign.errors import GeoalignError
@@ -50,6 +51,9 @@ class VehicleToMapConfig:
     # the jump gate must pass misregistration (up to ~1.5 m) plus the GNSS bias left in the
     # self-consistent poses (~0.5 m), seen at the submap centroid: 2 m rejected whole streets on demo
     registration: RegistrationConfig = field(default_factory=lambda: RegistrationConfig(max_jump_m=3.0))
+    # a wide coarse search first, so that a graph 2-5 m off the map still starts GICP inside its
+    # basin (align/coarse_start.py)
+    coarse: CoarseStartConfig = field(default_factory=CoarseStartConfig)
     huber_k: float = 3.0
     cauchy_k: float = 2.0
     prune_chi2: float = 30.0
@@ -69,6 +73,8 @@ class VehicleToMapConfig:
     # registrations are run again from the map-consistent poses and the graph solved again
     # (tiny 0.0305 -> 0.028 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
     reregister_degenerate: bool = True
+    # consecutive degenerate registrations share one stretch's information (shared_stretches)
+    degenerate_stretches_shared: bool = True
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
 
     def __post_init__(self) -> None:
@@ -263,10 +269,11 @@ def field_solution(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg
     """The base graph plus the accepted registrations as field measurements, solved: (final graph,
     values, field grid, pruned indices into the accepted)."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg)
+    use = [u for u in unaries if u.accepted]
     return solve_with_field(
         graph,
         initial,
-        [u for u in unaries if u.accepted],
+        shared_stretches(use) if cfg.degenerate_stretches_shared else use,
         sc.T,
         cfg.correction,
         (cfg.huber_k, cfg.cauchy_k),
@@ -275,6 +282,26 @@ def field_solution(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg
         graph_cfg.stack_mb,
         max(cfg.submap_ranges_m),
     )
+
+
+def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
+    """``results`` with the covariance of every degenerate registration multiplied by the length
+    of its stretch (consecutive degenerate registrations of one run): along a feature-poor road
+    they err alike, so N of them carry the information of about one, not N (tiny seed 3: 17 on
+    the arterial, error 0.4 m against a marginal sigma of 0.06 m when taken as independent)."""
+    out = list(results)
+    order = sorted(range(len(results)), key=lambda i: (results[i].run, results[i].node))
+    stretch: list[int] = []
+    for pos, i in enumerate(order + [-1]):
+        u = results[i] if i >= 0 else None
+        prev = results[order[pos - 1]] if pos > 0 else None
+        if u is not None and u.degenerate and (not stretch or (prev is not None and prev.run == u.run)):
+            stretch.append(i)
+            continue
+        for j in stretch:
+            out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * len(stretch))
+        stretch = [i] if u is not None and u.degenerate else []
+    return out
 
 
 def _solve_with_pose_priors(
@@ -319,6 +346,11 @@ def correction(T_sc: np.ndarray, T_mc: np.ndarray) -> np.ndarray:
     )
 
 
+def registration_nodes(sc: SelfConsistentGraph, cfg: VehicleToMapConfig) -> list[tuple[int, int]]:
+    """(run index, node index) of the nodes that get a DSM registration: every ``cfg.every``-th."""
+    return [(r, k) for r, run in enumerate(sc.runs) for k in range(0, len(run), cfg.every)]
+
+
 def register_all(
     store: DatasetStore,
     sc: SelfConsistentGraph,
@@ -335,7 +367,7 @@ def register_all(
     list comes back in node order whatever order they finish in."""
     progress = progress or NullProgress()
     done = dict(done or {})
-    todo = [(r, k) for r, run in enumerate(sc.runs) for k in range(0, len(run), cfg.every)]
+    todo = registration_nodes(sc, cfg)
     new = [rk for rk in todo if rk not in done]
     with progress.stage("vehicle-to-map GICP", len(todo)) as stage:
         stage.advance(len(todo) - len(new))

@@ -15,12 +15,15 @@ from typing import Any
 
 import numpy as np
 
+from geoalign.align.coarse_start import CoarseStart, coarse_start
 from geoalign.align.node_result import NodeResult
 from geoalign.align.vehicle_to_map import (
     VehicleToMapConfig,
     correction,
     map_consistent_graph,
+    node_submap,
     register_all,
+    registration_nodes,
     with_degenerate_reregistered,
 )
 from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
@@ -53,6 +56,7 @@ class VehicleToMapResult:
     pruned: list[tuple[int, int]]  # (run, node) of registrations the robust solve dropped
     again: list[int]  # indices into ``results`` registered a second time
     cfg: VehicleToMapConfig
+    coarse: CoarseStart | None = None  # where the registrations started (align/coarse_start.py)
 
     def trajectories(self) -> TrajectorySet:
         runs = self.sc.runs
@@ -119,14 +123,22 @@ def align_vehicle_to_map(
     ``work``, finished registrations are flushed there and an interrupted run with the same
     ``inputs`` resumes from them."""
     sc = load_self_consistent(store, graph_cfg)
+    start = coarse_start(
+        store,
+        sc,
+        registration_nodes(sc, cfg),
+        lambda r, k, range_m: node_submap(store, sc.runs[r].run, sc.runs[r].t, sc.T[r], k, cfg, range_m),
+        cfg.coarse,
+        progress,
+    )
     checkpoint = registrations_checkpoint(work, inputs or {}) if work is not None else None
     done = checkpoint.load() if checkpoint is not None else {}
     record = checkpoint.record if checkpoint is not None else None
     with using(executor) as ex:  # one pool (or Ray) for both passes
-        first_pass = register_all(store, sc, cfg, done=done, progress=progress, on_result=record, executor=ex)  # type: ignore[arg-type]
-        results, again = with_degenerate_reregistered(store, sc, first_pass, graph_cfg, cfg, progress, ex)
-    poses, sigmas, pruned = map_consistent_graph(sc, results, graph_cfg, cfg)
-    return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg)
+        first_pass = register_all(store, start.sc, cfg, done=done, progress=progress, on_result=record, executor=ex)  # type: ignore[arg-type]
+        results, again = with_degenerate_reregistered(store, start.sc, first_pass, graph_cfg, cfg, progress, ex)
+    poses, sigmas, pruned = map_consistent_graph(start.sc, results, graph_cfg, cfg)
+    return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start)
 
 
 def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
@@ -188,4 +200,5 @@ def v2m_report(result: VehicleToMapResult) -> dict[str, Any]:
         "rejected": len(first) - accepted,
         "pruned": len(result.pruned),
         "degenerate": sum(1 for u in first if u.degenerate),
+        **(result.coarse.report() if result.coarse is not None else {}),
     }
