@@ -166,7 +166,7 @@ def register_tiles(
 ) -> list[TileResult]:
     """GICP (DSM tile -> vehicle tile) for every tile of ``grid``, from ``starts`` (n,4,4,
     tile-centred; default identity); never raises on a bad tile.
-    The tiles are tasks of ``executor`` (parallel/; default: a local process pool); the list is in
+    The tiles are tasks of ``executor`` (parallel/; default: in this process); the list is in
     tile order."""
     progress = progress or NullProgress()
     dsm_points = dsm_surface_points(dsm, origin, with_walls=True)

@@ -72,7 +72,7 @@ def run_map_to_vehicle_stage(
     judge: Judge | None = None,
     executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
-    """``executor``: where the tile registrations run (parallel/; default: a local process pool)."""
+    """``executor``: where the tile registrations run (parallel/; default: in this process)."""
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("map-to-vehicle alignment")
     inputs = map_to_vehicle_inputs(store, cfg)

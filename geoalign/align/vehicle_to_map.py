@@ -362,9 +362,9 @@ def register_all(
     executor: Executor | ExecutorConfig | None = None,
 ) -> list[NodeResult]:
     """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
-    (an interrupted run resumes). The registrations are tasks of ``executor`` (parallel/: a local
-    process pool by default, or Ray); ``on_result`` sees each new one as it finishes, and the
-    list comes back in node order whatever order they finish in."""
+    (an interrupted run resumes). The registrations are tasks of ``executor`` (parallel/: in this
+    process by default, a local process pool or Ray); ``on_result`` sees each new one as it
+    finishes, and the list comes back in node order whatever order they finish in."""
     progress = progress or NullProgress()
     done = dict(done or {})
     todo = registration_nodes(sc, cfg)

@@ -75,7 +75,7 @@ def run_vehicle_to_map_stage(
     judge: Judge | None = None,
     executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
-    """``executor``: where the registrations run (parallel/; default: a local process pool)."""
+    """``executor``: where the registrations run (parallel/; default: in this process)."""
     out = store.root / SPEC.relative
     read_trajectories(store)  # first: a missing graph is a clear error, not a missing file
     store.require_aerial("vehicle-to-map alignment")

@@ -98,8 +98,8 @@ def build_self_consistent_graph(
     executor: Executor | ExecutorConfig | None = None,
 ) -> GraphResult:
     """The self-consistent graph of every run (module docstring); ``checkpoint`` keeps the loop
-    closures' registrations for a resumed run; ``executor`` runs them (parallel/; default: a local
-    process pool)."""
+    closures' registrations for a resumed run; ``executor`` runs them (parallel/; default: in this
+    process)."""
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

@@ -60,7 +60,7 @@ def run_graph_stage(
 ) -> StageOutcome:
     """Build (unless current) and save the self-consistent graph; the loop closures' registrations
     are checkpointed, so an interrupted graph resumes (``force`` starts clean); ``executor`` runs
-    them (parallel/; default: a local process pool)."""
+    them (parallel/; default: in this process)."""
     inputs = graph_inputs(store, cfg)
     checkpoint = loops_checkpoint(store.root / SPEC.kind / f".{SPEC.folder}.work", inputs)
     stage = Stage(

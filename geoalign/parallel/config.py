@@ -21,7 +21,8 @@ def machine_cores() -> int:
 @dataclass(frozen=True)
 class ExecutorConfig:
     """``kind``: ``local`` runs tasks in a process pool of ``workers`` (default: the machine's
-    cores; 1 runs them in this process); ``ray`` runs them as Ray tasks, on a local Ray started on
+    cores; 1 runs them in this process; a stage given no executor at all runs them in this
+    process too); ``ray`` runs them as Ray tasks, on a local Ray started on
     ``workers`` cores or, with ``ray_address``, on that cluster (``workers`` default: its CPUs).
 
     Not part of any stage's config: where the tasks run does not change their results."""

@@ -30,12 +30,13 @@ def open_executor(cfg: ExecutorConfig | None = None) -> Executor:
 
 @contextmanager
 def using(executor: Executor | ExecutorConfig | None) -> Iterator[Executor]:
-    """An executor for one stage: a given ``Executor`` is used as it is (its owner closes it);
-    a config (or None: the default) opens one that is closed afterwards."""
+    """An executor for one stage: a given ``Executor`` is used as it is (its owner closes it); a
+    config opens one that is closed afterwards; None runs the tasks in this process, as a library
+    call always did (the command line passes a config: ``--executor local`` is the pool)."""
     if isinstance(executor, Executor):
         yield executor
         return
-    ex = open_executor(executor)
+    ex = open_executor(executor) if executor is not None else InProcessExecutor()
     try:
         yield ex
     finally:
@@ -65,8 +66,10 @@ def run_ordered(
 
 def chunks(items: Sequence[I], workers: int, most: int = 16, per_worker: int = 4) -> list[list[I]]:
     """``items`` cut into contiguous chunks: about ``per_worker`` chunks per worker (so a slow one
-    does not hold the stage up) and at most ``most`` items each (so a kill loses little)."""
+    does not hold the stage up) and at most ``most`` items each (so a kill loses little); one item
+    each for one worker (in this process a chunk saves nothing, and each result is recorded as it
+    finishes)."""
     if not items:
         return []
-    size = max(1, min(most, -(-len(items) // (per_worker * workers))))
+    size = 1 if workers == 1 else max(1, min(most, -(-len(items) // (per_worker * workers))))
     return [list(items[i : i + size]) for i in range(0, len(items), size)]
