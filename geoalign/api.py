@@ -37,6 +37,7 @@ from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig, check_modality, localizer_preset
 from geoalign.localize.labels import LabelSource, labels_from_poses_parquet, labels_from_trajectories
+from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 
 # the label-source names -> the stage that holds their poses
@@ -52,12 +53,23 @@ def open_store(store: StoreLike) -> DatasetStore:
 
 
 def build_graph(
-    *, store: StoreLike, config: GraphConfig | None = None, progress: Progress | None = None, force: bool = False
+    *,
+    store: StoreLike,
+    config: GraphConfig | None = None,
+    progress: Progress | None = None,
+    force: bool = False,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
-    """The self-consistent graph into ``graphs/self_consistent/`` (skipped when current)."""
+    """The self-consistent graph into ``graphs/self_consistent/`` (skipped when current);
+    ``executor``: where the loop-closure registrations run (default: in this process)."""
     s = open_store(store)
     return run_graph_stage(
-        s, config or GraphConfig(), progress or NullProgress(), force=force, judge=truth_judge("graph", s)
+        s,
+        config or GraphConfig(),
+        progress or NullProgress(),
+        force=force,
+        judge=truth_judge("graph", s),
+        executor=executor,
     )
 
 
@@ -69,9 +81,11 @@ def align(
     config=None,
     progress: Progress | None = None,
     force: bool = False,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> StageOutcome:
     """One alignment (``vehicle-to-map`` or ``map-to-vehicle``) into ``aligned/<method>/``;
-    ``config`` is that method's config (default: its defaults)."""
+    ``config`` is that method's config (default: its defaults); ``executor``: where its
+    registrations run (default: in this process)."""
     s, progress = open_store(store), progress or NullProgress()
     if method == "vehicle-to-map":
         return run_vehicle_to_map_stage(
@@ -81,10 +95,11 @@ def align(
             progress,
             force=force,
             judge=truth_judge(method, s),
+            executor=executor,
         )
     if method == "map-to-vehicle":
         return run_map_to_vehicle_stage(
-            s, config or MapToVehicleConfig(), progress, force=force, judge=truth_judge(method, s)
+            s, config or MapToVehicleConfig(), progress, force=force, judge=truth_judge(method, s), executor=executor
         )
     raise GeoalignError(f"unknown method {method!r}; use vehicle-to-map or map-to-vehicle")
 
@@ -285,4 +300,52 @@ def localize_spin(
         prior=prior,
         z=float(T[0][2, 3]),
         figure=figure,
+    )
+
+
+def track_run(
+    *,
+    store: StoreLike,
+    model: str | os.PathLike,
+    run: str,
+    labels: str = "vehicle-to-map",
+    start_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    out: str | os.PathLike | None = None,
+    sigma: str = "calibrated",
+    config=None,
+    modality: str | None = None,
+    preset: str = "demo",
+    first_spin: int | None = None,
+    last_spin: int | None = None,
+    figure: bool = True,
+    progress: Progress | None = None,
+):
+    """Track ``run`` window by window (geoalign.track) from the label pose at its first window
+    moved by ``start_offset`` (m, m, deg); ``sigma="calibrated"`` scales the model's sigma by its
+    ``calibration.json`` (computed on its validation split and stored when missing). Writes
+    ``trajectory.tum``, ``trajectory.parquet``, ``report.json`` and ``track.png`` into ``out``
+    (default: the store's ``reports/track-<run>-<model>``); returns the ``TrackRunResult``."""
+    from geoalign.evaluate.track import run_track
+
+    s = open_store(store)
+    if run not in s.run_names:
+        raise GeoalignError(f"unknown run {run!r}; the store has {', '.join(s.run_names)}")
+    net, _, modality = load_model(model, modality=modality, preset=preset)
+    source = resolve_labels(s, labels, modality)
+    model_dir = None if str(model) == "baseline" else Path(model)
+    name = safe_name(f"track-{run}-{Path(model).name}")
+    return run_track(
+        s,
+        net,
+        source,
+        run,
+        Path(out) if out is not None else s.stage_dir("reports", name),
+        model_dir=model_dir,
+        start_offset=start_offset,
+        sigma=sigma,
+        config=config,
+        first_spin=first_spin,
+        last_spin=last_spin,
+        figure=figure,
+        progress=progress or NullProgress(),
     )

@@ -54,6 +54,9 @@ def simulate(
     out: Path = typer.Option(..., "--out", help="Dataset store to create."),
     preset: str = typer.Option("demo", "--preset", help="tiny, demo or city."),
     seed: int = typer.Option(None, "--seed", help="Override the preset's seed."),
+    variant: str = typer.Option(
+        "default", "--variant", help="default, or hard: datum shift, seams, sparse DSM, traffic, hills, raw spins."
+    ),
     force: bool = typer.Option(False, "--force", help="Replace an existing store."),
 ) -> None:
     """Simulate a synthetic world with exact ground truth into a dataset store."""
@@ -63,7 +66,7 @@ def simulate(
     from geoalign.progress import RichProgress
     from geoalign.sim.world import simulate as run_simulation
 
-    cfg = load_sim_preset(preset, seed)
+    cfg = load_sim_preset(preset, seed, variant)
     progress = RichProgress()
     with progress.running():
         summary = run_simulation(cfg, out, progress, overwrite=force)
@@ -197,6 +200,8 @@ def import_drive(
     )
 
 
+EXECUTOR_HELP = "Where the registrations run: local (a process pool over this machine's cores) | ray (docs/scale.md)."
+RAY_ADDRESS_HELP = "With --executor ray: join this Ray cluster (e.g. ray://head:10001); default: start a local Ray."
 CONFIG_HELP = "A stage config file (YAML, sections graph / vehicle_to_map / map_to_vehicle / localizer; geoalign/presets/stages.yaml)."
 
 
@@ -210,19 +215,27 @@ def graph(
     ),
     no_loops: bool = typer.Option(False, "--no-loops", help="GNSS + odometry only."),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
+    executor: str = typer.Option("local", "--executor", help=EXECUTOR_HELP),
+    ray_address: str = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Build the self-consistent factor graph of every drive (GNSS + odometry + loop closures)."""
     import dataclasses
 
     from geoalign import api
     from geoalign.configs import read_config_file
+    from geoalign.parallel import ExecutorConfig
+
+    where = ExecutorConfig(kind=executor, ray_address=ray_address)
 
     cfg = read_config_file(config).graph
     if node_every is not None:
         cfg = dataclasses.replace(cfg, node_every=node_every)
     if no_loops:
         cfg = dataclasses.replace(cfg, loops=dataclasses.replace(cfg.loops, enabled=False))
-    _run_stage("self-consistent graph", lambda p: api.build_graph(store=dataset, config=cfg, progress=p, force=force))
+    _run_stage(
+        "self-consistent graph",
+        lambda p: api.build_graph(store=dataset, config=cfg, progress=p, force=force, executor=where),
+    )
 
 
 @app.command()
@@ -242,12 +255,17 @@ def align(
     ),
     tile: float = typer.Option(None, "--tile", help="map-to-vehicle: tile size in metres (default 32)."),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
+    executor: str = typer.Option("local", "--executor", help=EXECUTOR_HELP),
+    ray_address: str = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Align the vehicle data and the aerial map."""
     import dataclasses
 
     from geoalign import api
     from geoalign.configs import read_config_file
+    from geoalign.parallel import ExecutorConfig
+
+    where = ExecutorConfig(kind=executor, ray_address=ray_address)
 
     configs = read_config_file(config)
     stage_cfg = configs.for_method(method)
@@ -264,7 +282,13 @@ def align(
     _run_stage(
         f"{method} alignment",
         lambda p: api.align(
-            store=dataset, method=method, graph_config=configs.graph, config=stage_cfg, progress=p, force=force
+            store=dataset,
+            method=method,
+            graph_config=configs.graph,
+            config=stage_cfg,
+            progress=p,
+            force=force,
+            executor=where,
         ),
     )
 
@@ -379,6 +403,89 @@ def localize(
         typer.echo(f"wrote {figure}")
 
 
+@app.command()
+@friendly_errors
+def track(
+    dataset: Path = typer.Argument(..., help="Dataset store."),
+    model: str = typer.Option(..., "--model", help="A model folder, or 'baseline' (with --modality)."),
+    run: str = typer.Option(..., "--run", help="The run to track."),
+    labels: str = typer.Option(
+        "vehicle-to-map", "--labels", help="Label source: the start pose, the aerial map and the truth frame."
+    ),
+    start_offset: tuple[float, float, float] = typer.Option(
+        (0.0, 0.0, 0.0), "--start-offset", help="Cold-start prior: the first label pose moved by m, m, deg."
+    ),
+    out: Path = typer.Option(None, "--out", help="Output folder (default reports/track-<run>-<model>)."),
+    sigma: str = typer.Option(
+        "calibrated", "--sigma", help="'calibrated' (the model's calibration.json, made if missing) or 'raw'."
+    ),
+    modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
+    preset: str = typer.Option("demo", "--preset", help="The baseline's geometry: localizer preset."),
+) -> None:
+    """Track a run window by window: the localizer fused with the odometry (docs/tracking.md)."""
+    from geoalign import api
+    from geoalign.progress import RichProgress
+
+    progress = RichProgress()
+    with progress.running():
+        result = api.track_run(
+            store=dataset,
+            model=model,
+            run=run,
+            labels=labels,
+            start_offset=start_offset,
+            out=out,
+            sigma=sigma,
+            modality=modality,
+            preset=preset,
+            progress=progress,
+        )
+    r = result.report
+    if "rms_lateral_m" in r and r["rms_lateral_m"] is not None:
+        typer.echo(
+            f"RMS lat {r['rms_lateral_m']:.3f} m, lon {r['rms_longitudinal_m']:.3f} m, yaw {r['rms_yaw_deg']:.3f} deg; "
+            f"P99 lat {r['p99_lateral_m']:.3f} m, lon {r['p99_longitudinal_m']:.3f} m, yaw {r['p99_yaw_deg']:.3f} deg"
+        )
+        typer.echo(f"NEES filtered {r['nees_filtered']:.2f}, raw {r['nees_raw']:.2f} (dof 3)")
+    typer.echo(f"{r['frames']} frames, lost {100 * r['lost_fraction']:.1f}%, {r['losses']} losses, {r['hz']:.1f} Hz")
+    typer.echo(f"wrote {result.out_dir}")
+
+
+@app.command()
+@friendly_errors
+def register(
+    source: Path = typer.Argument(..., help="Point cloud to correct: LAS/LAZ/PLY/PCD, georeferenced."),
+    to: Path = typer.Option(..., "--to", help="Aerial data: a DSM GeoTIFF or airborne points (LAS/LAZ/PLY/PCD)."),
+    source_crs: str = typer.Option(None, "--source-crs", help="CRS of every input that carries none."),
+    init: tuple[float, float, float] = typer.Option(
+        (0.0, 0.0, 0.0), "--init", help="Starting guess of the correction: DX DY (m) DYAW (deg), about the centroid."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of the table."),
+) -> None:
+    """Register a point cloud to aerial data: the correction to apply to SOURCE, its sigmas and the
+    verdict (docs/register.md)."""
+    import json
+
+    from rich.console import Console
+
+    from geoalign.registration.cross_modal import register_cloud
+
+    res = register_cloud(source, to, source_crs=source_crs, init=init)
+    if as_json:
+        print(json.dumps(res.as_json()))
+        return
+    console = Console()
+    for note in res.notes:
+        console.print(f"[yellow]note:[/] {note}", highlight=False)
+    verdict = "[green]accepted[/]" if res.accepted else f"[red]rejected[/]: {res.reason}"
+    console.print(
+        f"correction dx {res.dx_m:+.3f} m  dy {res.dy_m:+.3f} m  dz {res.dz_m:+.3f} m  dyaw {res.dyaw_deg:+.3f}°\n"
+        f"sigma      x {res.sigma_x_m:.3f} m  y {res.sigma_y_m:.3f} m  yaw {res.sigma_yaw_deg:.3f}°\n"
+        f"target {res.target_form} in {res.work_crs}, voxel {res.voxel_m:.2f} m, start {res.start}: {verdict}",
+        highlight=False,
+    )
+
+
 def _run_stage(title: str, run: Callable) -> None:
     """Run ``run(progress)`` (a stage: returns its ``StageOutcome``) under a progress bar, then print
     its report and where it went."""
@@ -448,6 +555,7 @@ def benchmark(
         None, "--jobs", help="Models trained side by side (default: 2 on >= 2 CPUs without a GPU)."
     ),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
+    track: bool = typer.Option(False, "--track", help="Also track every run with each model (tracked rows)."),
 ) -> None:
     """The ablation: {none, map-to-vehicle, vehicle-to-map} x {rgb, dsm, rgb+dsm}, resumable."""
     from geoalign.configs import read_config_file
@@ -463,6 +571,7 @@ def benchmark(
         max_samples,
         jobs=jobs or default_jobs(),
         localizer_overrides=configs.localizer,
+        track=track,
     )
     _print_benchmark(_run_benchmark(out, plan, configs))
 

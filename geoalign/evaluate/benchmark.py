@@ -232,6 +232,40 @@ def _save_errors(path: Path, result) -> None:
         )
 
 
+TRACK_START_OFFSET = (2.0, -2.0, 2.5)  # m, m, deg: the tracked rows' cold-start prior error
+
+
+def track_all(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Progress) -> list[ModelOutcome]:
+    """Each learned model tracks every run from a prior off the truth by ``TRACK_START_OFFSET``
+    (``OUT/tracks/<model>-<run>/``); a row's metrics are over its held-out frames, all runs."""
+    from geoalign.evaluate.metrics import localization_metrics
+
+    outcomes = []
+    for method, modality in plan.models():
+        name = model_name(method, modality)
+        parts, reports = [], {}
+        for run in store.run_names:
+            res = api.track_run(
+                store=store,
+                model=out / "models" / name,
+                run=run,
+                labels="truth",
+                start_offset=TRACK_START_OFFSET,
+                out=out / "tracks" / f"{name}-{run}",
+                progress=progress,
+            )
+            parts.append(res.held_out_errors())
+            keys = ("lost_fraction", "losses", "nees_filtered", "nees_raw", "hz")
+            reports[run] = {k: res.report.get(k) for k in keys}
+        errors = np.concatenate(parts)
+        path = out / "tracks" / f"{name}.npz"
+        with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, errors=errors)
+        info = {"tracked": True, "start_offset": list(TRACK_START_OFFSET), "runs": reports}
+        outcomes.append(ModelOutcome(method, modality, localization_metrics(errors), info, None, path))
+    return outcomes
+
+
 def run_benchmark(
     out: str | Path,
     plan: BenchmarkPlan,
@@ -258,6 +292,10 @@ def run_benchmark(
         seconds[f"model {model_name(m.method, m.modality)}"] = m.seconds
     if plan.baseline:
         result.models.append(evaluate_baseline(store, out, plan, progress))
+    if plan.track:
+        t2 = time.perf_counter()
+        result.tracks = track_all(store, out, plan, progress)
+        seconds["tracks"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t0
     write_report(store, result, progress)
     return result

@@ -26,6 +26,7 @@ class BenchmarkPlan:
     device: str | None = None
     jobs: int = 1  # models trained side by side, one process each (one torch thread each on CPU)
     localizer_overrides: dict[str, Any] = field(default_factory=dict)  # over the localizer preset (--config)
+    track: bool = False  # also track every run with each learned model (geoalign.track; tracked rows)
 
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in METHODS] + [m for m in self.modalities if m not in MODALITIES]
@@ -85,3 +86,4 @@ class BenchmarkResult:
     alignment: dict[str, dict[str, float]]  # label source -> its error against truth
     models: list[ModelOutcome] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    tracks: list[ModelOutcome] = field(default_factory=list)  # tracked rows (plan.track), held-out frames

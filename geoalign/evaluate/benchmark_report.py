@@ -61,6 +61,10 @@ def results_table(result: BenchmarkResult) -> str:
         ref = REFERENCE.get((m.method, m.modality), {}).get("rms")
         cells.append(" / ".join("—" if v is None else str(v) for v in ref) if ref else "—")
         lines.append("| " + " | ".join(cells) + " |")
+    for m in result.tracks:  # geoalign benchmark --track: the same model, tracked along each run
+        cells = [f"{_row_label(m)} (tracked)", m.modality]
+        cells += [f"{m.metrics[a][f'{s}_{u}']:.3f}" for s in STATS for a, u in AXES]
+        lines.append("| " + " | ".join(cells + ["—"]) + " |")
     return "\n".join(lines) + "\n"
 
 
