@@ -111,42 +111,9 @@ def throughput(args: argparse.Namespace) -> None:
 
 
 def laps(n: int, seed: int = 0):
-    """Laps of a 100 m circle (1 m spacing): odometry with a 1 % scale error and yaw drift, GNSS
-    every 10 nodes, a Huber loop every 20 nodes to the previous lap."""
-    import gtsam
+    from geoalign.graph.synthetic import circle_laps
 
-    from geoalign.geometry import pose_from_xyz_rpy
-    from geoalign.graph.config import GnssNoise, OdometryNoise
-    from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
-
-    rng = np.random.default_rng(seed)
-    ang = np.arange(n) / 100.0
-    T = pose_from_xyz_rpy(
-        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
-        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
-    )
-    step = np.linalg.inv(T[:-1]) @ T[1:]
-    step[:, :3, 3] *= 1.01
-    yaw = pose_from_xyz_rpy(np.zeros((n - 1, 3)), np.column_stack([np.zeros((n - 1, 2)), rng.normal(0, 2e-4, n - 1)]))
-    T_odom = np.empty_like(T)
-    T_odom[0] = T[0]
-    for k in range(1, n):
-        T_odom[k] = T_odom[k - 1] @ step[k - 1] @ yaw[k - 1]
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    lap = int(round(2 * np.pi * 100))
-    cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
-    for k in range(n):
-        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
-        if k:
-            graph.add(
-                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
-            )
-        if k % 10 == 0:
-            graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
-        if k % 20 == 0 and k >= lap:
-            graph.add(
-                loop_factor(node_key(0, k - lap), node_key(0, k), np.linalg.inv(T[k - lap]) @ T[k], cov, "huber", 1.5)
-            )
+    graph, values, _ = circle_laps(n, seed)
     return graph, values
 
 

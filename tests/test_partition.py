@@ -4,54 +4,24 @@ both judged against the truth."""
 
 from __future__ import annotations
 
-import gtsam
 import numpy as np
 import pytest
 
 from geoalign.evaluate.truth.graph import graph_truth_report
-from geoalign.geometry import pose_from_xyz_rpy
 from geoalign.graph.build import base_graph
-from geoalign.graph.config import GnssNoise, GraphConfig, OdometryNoise
-from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.factors import loop_factor, node_key
 from geoalign.graph.nodes import run_nodes
 from geoalign.graph.partition import by_region, by_sequence, region_solver, solve_partitioned, split
 from geoalign.graph.solve import optimize, pose_matrices, robust_two_stage
+from geoalign.graph.synthetic import circle_laps
 from geoalign.parallel import ExecutorConfig
 from geoalign.sim.truth import SimTruth
 
 
 def laps(n: int, seed: int = 0):
-    """Laps of a 100 m circle at 1 m spacing: drifting odometry, GNSS every 10 nodes, a loop
-    every 20 nodes to the previous lap (Huber); returns (graph, initial, true poses)."""
-    rng = np.random.default_rng(seed)
-    ang = np.arange(n) / 100.0
-    T = pose_from_xyz_rpy(
-        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
-        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
-    )
-    # odometry: the true increments with a 1 % scale error and a yaw random walk, integrated
-    T_odom = np.empty_like(T)
-    T_odom[0] = T[0]
-    for k in range(1, n):
-        step = np.linalg.inv(T[k - 1]) @ T[k]
-        step[:3, 3] *= 1.01
-        T_odom[k] = T_odom[k - 1] @ step @ pose_from_xyz_rpy(np.zeros((1, 3)), [[0.0, 0.0, rng.normal(0, 2e-4)]])[0]
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    lap = int(round(2 * np.pi * 100))
-    for k in range(n):
-        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
-        if k:
-            graph.add(
-                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
-            )
-        if k % 10 == 0:
-            graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
-        if k % 20 == 0 and k >= lap:
-            cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
-            graph.add(
-                loop_factor(node_key(0, k - lap), node_key(0, k), np.linalg.inv(T[k - lap]) @ T[k], cov, "huber", 1.5)
-            )
-    return graph, values, T
+    """Laps of a 100 m circle (graph/synthetic.py): (graph, initial, true poses)."""
+    return circle_laps(n, seed)
 
 
 def test_split_gives_every_factor_one_home_and_cuts_only_at_separators():
