@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from geoalign.api import align, build_graph
 from geoalign.config import PRESETS, VARIANTS, load_sim_preset
 from geoalign.io.store import DatasetStore
+from geoalign.parallel import ExecutorConfig
 from geoalign.sim.world import simulate
 
 # (column key, header, stage, report key or None for a time, format)
@@ -53,6 +54,7 @@ COLUMNS = (
     ("total_s", "total s", None, None, "{:.0f}"),
 )
 WIDTH = 11
+POOL = ExecutorConfig()  # registrations side by side on every core, as the command line runs them
 SIGMA_KEYS = ("v2m_err_over_sigma", "v2m_eos_degenerate", "v2m_eos_near", "v2m_eos_elsewhere")
 
 
@@ -105,9 +107,9 @@ def run_seed(preset: str, variant: str, seed: int, path: Path, force: bool) -> d
         row["total_s"] = time.perf_counter() - t_all
         return row
     steps = (
-        ("graph", "graph_s", lambda: build_graph(store=store, force=force)),
-        ("vehicle-to-map", "v2m_s", lambda: align(store=store, method="vehicle-to-map", force=force)),
-        ("map-to-vehicle", "m2v_s", lambda: align(store=store, method="map-to-vehicle", force=force)),
+        ("graph", "graph_s", lambda: build_graph(store=store, force=force, executor=POOL)),
+        ("vehicle-to-map", "v2m_s", lambda: align(store=store, method="vehicle-to-map", force=force, executor=POOL)),
+        ("map-to-vehicle", "m2v_s", lambda: align(store=store, method="map-to-vehicle", force=force, executor=POOL)),
     )
     for stage, time_key, fn in steps:
         t0 = time.perf_counter()
@@ -221,7 +223,10 @@ def main(argv: list[str]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
-        print(f"preset {args.preset} ({args.variant}), seeds {', '.join(map(str, args.seeds))}; stores in {out}", flush=True)
+        print(
+            f"preset {args.preset} ({args.variant}), seeds {', '.join(map(str, args.seeds))}; stores in {out}",
+            flush=True,
+        )
         print_row("seed", [header for _, header, *_ in COLUMNS])
         rows = []
         for seed in args.seeds:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geoalign.errors import GeoalignError
 from geoalign.io.atomic import atomic_dir
 from geoalign.io.store import DatasetStore
 
@@ -63,26 +64,49 @@ def test_vehicle_to_map_killed_at_a_random_point_resumes_to_the_same_answer(tiny
 
 
 def test_an_aerial_import_killed_at_a_random_point_leaves_nothing_half_done(real_data, tmp_path):
+    """An uninterrupted import first (its duration sets where the kill may fall), then one killed
+    at a random point of that time: whatever it left is no store or the whole store, and the
+    same command again gives the uninterrupted import's DSM."""
     src = real_data / "aerial/ahn4_amsterdam/ahn_2496_9727.laz"
-    root = tmp_path / "s"
-    args = [*CLI, "import", "aerial", str(root), "--dsm", str(src), "--crs", "EPSG:28992", "--source-crs", "EPSG:28992"]
-    extra = float(np.random.default_rng().uniform(0.0, 0.5))
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    kill_when(proc, lambda: bool(list(root.glob(".aerial-import-*"))), extra)
-    with pytest.raises(Exception):  # noqa: B017 - whatever the kill left is not a store
-        DatasetStore.open(root)
-    run_ok(args)
-    after_kill = DatasetStore.open(root).read_dsm().data
+    root, fresh = tmp_path / "s", tmp_path / "fresh"
+
+    def args(folder: Path) -> list[str]:
+        return [
+            *CLI,
+            "import",
+            "aerial",
+            str(folder),
+            "--dsm",
+            str(src),
+            "--crs",
+            "EPSG:28992",
+            "--source-crs",
+            "EPSG:28992",
+        ]
+
+    t0 = time.perf_counter()
+    run_ok(args(fresh))
+    took = time.perf_counter() - t0
+    proc = subprocess.Popen(args(root), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(float(np.random.default_rng().uniform(0.2, 0.9)) * took)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    if (root / "dataset.yaml").is_file():  # killed after the store appeared: it is whole
+        DatasetStore.open(root).read_dsm()
+    else:  # before: there is no store to open
+        with pytest.raises(GeoalignError):
+            DatasetStore.open(root)
+    run_ok(args(root) + (["--force"] if (root / "dataset.yaml").is_file() else []))
     assert not list(root.glob(".aerial-import-*")) and not list(root.glob("aerial.*-*"))
-    fresh = tmp_path / "fresh"
-    run_ok([*args[:5], str(fresh), *args[6:]])
-    np.testing.assert_array_equal(after_kill, DatasetStore.open(fresh).read_dsm().data)
+    np.testing.assert_array_equal(DatasetStore.open(root).read_dsm().data, DatasetStore.open(fresh).read_dsm().data)
 
 
 HOLD = textwrap.dedent(
     """
     import sys, time
-    from geoalign.io.atomic import atomic_dir
+    from geoalign.errors import GeoalignError
+from geoalign.io.atomic import atomic_dir
     with atomic_dir(sys.argv[1]) as tmp:
         (tmp / "half.bin").write_bytes(b"x" * 1000)
         print(tmp, flush=True)

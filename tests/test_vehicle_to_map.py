@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import geoalign.align.vehicle_to_map as v2m
+from geoalign.align.coarse_start import coarse_start
 from geoalign.align.vehicle_to_map import VehicleToMapConfig
 from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
@@ -155,7 +156,15 @@ def first_pass(aligned):
     """The stage's inputs and its registrations before the degenerate nodes are run again."""
     store, report = aligned
     sc = load_self_consistent(store, GRAPH)
-    return store, report, sc, v2m.register_all(store, sc, CFG)
+    nodes = v2m.registration_nodes(sc, CFG)
+    start = coarse_start(
+        store,
+        sc,
+        nodes,
+        lambda r, k, m: v2m.node_submap(store, sc.runs[r].run, sc.runs[r].t, sc.T[r], k, CFG, m),
+        CFG.coarse,
+    )
+    return store, report, start.sc, v2m.register_all(store, start.sc, CFG)  # as the stage starts them
 
 
 def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_pass):

@@ -35,8 +35,10 @@ class CoarseStartConfig:
     every: int = 2  # a coarse search at every n-th registration node (each costs ~0.2-0.4 s)
     range_m: float = 60.0  # submap range of the search: wide, so that cross streets give a peak
     # each node's start: the median of the accepted searches within this distance (any pass), the
-    # radius doubled until min_votes are found (up to max_radius_m; none: the node starts unmoved)
-    radius_m: float = 60.0
+    # radius doubled until min_votes are found (up to max_radius_m; none: the node starts unmoved).
+    # Wide, so the start removes the bulk offset smoothly: GICP keeps part of where it starts, and
+    # a local median's decimetre noise cost tiny 0.029 -> 0.036 m at 60 m (docs/notes/vehicle-to-map.md)
+    radius_m: float = 200.0
     min_votes: int = 3
     max_radius_m: float = 500.0
     search: CoarseConfig = field(default_factory=CoarseConfig)

@@ -44,7 +44,9 @@ def holds_only_bookkeeping(root: Path) -> bool:
     """Whether ``root`` holds nothing but geoalign's own lock/cache folder, an empty runs/ and
     staging folders of killed imports (swept under the lock): a folder a failed, killed or
     concurrent first import left, still free to become a store."""
-    rest = [p for p in Path(root).iterdir() if p.name != LOCK_FILE.parts[0] and not p.name.startswith(".aerial-import-")]
+    rest = [
+        p for p in Path(root).iterdir() if p.name != LOCK_FILE.parts[0] and not p.name.startswith(".aerial-import-")
+    ]
     return all(p.name == "runs" and p.is_dir() and not any(p.iterdir()) for p in rest)
 
 

@@ -26,7 +26,10 @@ class RegistrationConfig:
     max_iterations: int = 50
     rotation_epsilon_rad: float = 1e-3  # convergence: last update below both (tighter: oscillation, no gain)
     translation_epsilon_m: float = 1e-3
-    num_threads: int = 2
+    # one thread: small_gicp's threaded reductions sum in finishing order, so with more, reruns
+    # differ (5 cm on degenerate registrations) and decisions can flip under load; the stages get
+    # their parallelism from running registrations side by side (geoalign/parallel/)
+    num_threads: int = 1
     covariance_scale: float = 150.0  # s in Σ = s·H⁻¹: NEES-calibrated, 1 s submaps vs DSM (docs)
     sigma_floor_rot_rad: float = np.deg2rad(0.05)  # H⁻¹ ignores correlated errors: never trust less
     sigma_floor_trans_m: float = 0.03
