@@ -105,8 +105,7 @@ def test_an_aerial_import_killed_at_a_random_point_leaves_nothing_half_done(real
 HOLD = textwrap.dedent(
     """
     import sys, time
-    from geoalign.errors import GeoalignError
-from geoalign.io.atomic import atomic_dir
+    from geoalign.io.atomic import atomic_dir
     with atomic_dir(sys.argv[1]) as tmp:
         (tmp / "half.bin").write_bytes(b"x" * 1000)
         print(tmp, flush=True)
@@ -152,3 +151,52 @@ def test_two_graph_runs_at_once_one_computes_the_other_is_told(tiny_store, tmp_p
         assert "is being written by geoalign graph" in err and len(err.strip().splitlines()) == 1
     assert (store.root / "graphs" / "self_consistent" / "poses.parquet").is_file()
     assert not list((store.root / "graphs").glob("*.partial-*")) and not list((store.root / "graphs").glob("*.old-*"))
+
+
+def kill_at_random_point(args: list[str], took_s: float) -> None:
+    """Start ``args`` and SIGKILL it at a random point of ``took_s`` (an uninterrupted run's time)."""
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(float(np.random.default_rng().uniform(0.2, 0.9)) * took_s)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def timed_run(args: list[str]) -> float:
+    t0 = time.perf_counter()
+    run_ok(args)
+    return time.perf_counter() - t0
+
+
+def test_a_drive_import_killed_at_a_random_point_then_repeated_gives_the_uninterrupted_run(real_data, tmp_path):
+    drive = real_data / "kitti_raw_2011_09_26_drive_0009" / "2011_09_26"
+
+    def args(folder: Path) -> list[str]:
+        return [*CLI, "import", "drive", str(folder), "--format", "kitti", str(drive), "--run", "drive_0009"]
+
+    took = timed_run(args(tmp_path / "fresh"))
+    root = tmp_path / "s"
+    kill_at_random_point(args(root), took)
+    if not (root / "dataset.yaml").is_file():
+        run_ok(args(root))  # a killed first import leaves no store; the same command again makes it
+    store, fresh = DatasetStore.open(root), DatasetStore.open(tmp_path / "fresh")
+    assert store.run_names == fresh.run_names == ["drive_0009"]
+    assert not list((root / "runs").glob("*.partial-*"))
+    np.testing.assert_array_equal(store.read_gnss("drive_0009").xyz_local, fresh.read_gnss("drive_0009").xyz_local)
+    assert len(store.spins("drive_0009").timestamps) == len(fresh.spins("drive_0009").timestamps) == 20
+
+
+def test_map_to_vehicle_killed_at_a_random_point_then_repeated_gives_the_uninterrupted_answer(
+    tiny_store, tmp_path, copy_store
+):
+    store = copy_store(tiny_store, tmp_path / "s")
+    run_ok([*CLI, "graph", str(store.root), *QUICK_GRAPH])
+    align = [*CLI, "align", str(store.root), "--method", "map-to-vehicle"]
+    took = timed_run(align)
+    field = (store.root / "aligned" / "map_to_vehicle" / "warp_field.tif").read_bytes()
+    kill_at_random_point([*align, "--force"], took)
+    out = store.root / "aligned" / "map_to_vehicle"
+    assert (out / "report.json").is_file()  # the old output stays whole until the new one replaces it
+    run_ok([*align, "--force"])
+    assert not list((store.root / "aligned").glob("*.partial-*")) and not list((store.root / "aligned").glob("*.old-*"))
+    assert (out / "warp_field.tif").read_bytes() == field  # single-threaded registrations: bit-identical

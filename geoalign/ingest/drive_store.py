@@ -23,7 +23,7 @@ from geoalign.geometry import arc_length
 from geoalign.ingest.crs import check_store_crs
 from geoalign.ingest.drive import DriveLog, Odometry
 from geoalign.io.atomic import atomic_dir, atomic_write_text
-from geoalign.io.lock import holds_only_bookkeeping, store_lock
+from geoalign.io.lock import clear_orphan_runs, holds_only_bookkeeping, store_lock
 from geoalign.io.meta import DATASET_YAML, DatasetMeta, RunInfo, check_run_name
 from geoalign.io.spins import MAX_ABS_XYZ_M, SpinWriter
 from geoalign.io.store import DatasetStore
@@ -110,6 +110,8 @@ def write_drive(
         # again under the lock: another import may have changed the store since
         created = not (root / DATASET_YAML).is_file()
         meta = target_meta(root, log, crs=crs, name=name, force=force)
+        if created:
+            clear_orphan_runs(root)  # run folders of a first import killed before its dataset.yaml
         try:
             return _write_run(root, meta, log, name=name, odometry=odometry, created=created, progress=progress)
         except BaseException:

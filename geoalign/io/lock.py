@@ -41,13 +41,26 @@ def leftovers(root: Path) -> list[Path]:
 
 
 def holds_only_bookkeeping(root: Path) -> bool:
-    """Whether ``root`` holds nothing but geoalign's own lock/cache folder, an empty runs/ and
-    staging folders of killed imports (swept under the lock): a folder a failed, killed or
-    concurrent first import left, still free to become a store."""
-    rest = [
-        p for p in Path(root).iterdir() if p.name != LOCK_FILE.parts[0] and not p.name.startswith(".aerial-import-")
-    ]
-    return all(p.name == "runs" and p.is_dir() and not any(p.iterdir()) for p in rest)
+    """Whether ``root`` holds nothing but geoalign's own lock/cache folder, staging folders of
+    killed imports and a runs/ folder that is empty or holds what a killed first import left
+    (temporary folders, or run folders geoalign wrote before its ``dataset.yaml``): a folder a
+    failed, killed or concurrent first import left, still free to become a store."""
+    root = Path(root)
+    made_by_geoalign = (root / LOCK_FILE.parts[0]).is_dir()
+    for p in root.iterdir():
+        if p.name == LOCK_FILE.parts[0] or p.name.startswith(".aerial-import-"):
+            continue
+        if p.name != "runs" or not p.is_dir():
+            return False
+        if not made_by_geoalign and any(not LEFTOVER.match(q.name) for q in p.iterdir()):
+            return False
+    return True
+
+
+def clear_orphan_runs(root: Path) -> None:
+    """Remove runs/ of a folder that ``holds_only_bookkeeping``: what is there belongs to no store
+    (call only while holding the lock, before a first import writes its run)."""
+    shutil.rmtree(Path(root) / "runs", ignore_errors=True)
 
 
 def sweep_leftovers(root: Path) -> list[Path]:
