@@ -30,6 +30,7 @@ from geoalign.evaluate.benchmark_plan import BASELINE, BenchmarkPlan, BenchmarkR
 from geoalign.evaluate.benchmark_report import write_report
 from geoalign.io.atomic import atomic_write, atomic_write_text
 from geoalign.io.store import DatasetStore
+from geoalign.parallel import ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 from geoalign.sim.world import simulate
 
@@ -45,8 +46,9 @@ def align_all(
     store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress, seconds: dict[str, float]
 ) -> dict[str, dict]:
     """The graph and the alignments the methods need (each skipped when current); their reports."""
+    pool = ExecutorConfig()  # registrations side by side on every core (each one single-threaded)
     stages: list[tuple[str, Callable[..., Any]]] = [
-        ("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress))
+        ("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress, executor=pool))
     ]
     for method in ("vehicle-to-map", "map-to-vehicle"):
         if method in methods:
@@ -59,6 +61,7 @@ def align_all(
                         graph_config=configs.graph,
                         config=configs.for_method(m),
                         progress=progress,
+                        executor=pool,
                     ),
                 )
             )
