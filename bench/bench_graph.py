@@ -13,42 +13,14 @@ import argparse
 import json
 import time
 
-import gtsam
-import numpy as np
-
-from geoalign.geometry import pose_from_xyz_rpy
-from geoalign.graph.config import GnssNoise, OdometryNoise
-from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.factors import node_key
 from geoalign.graph.solve import marginal_sigmas, optimize
+from geoalign.graph.synthetic import circle_laps
 
 
 def synthetic_graph(n: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    lap = 2 * np.pi * 100.0
-    s = np.arange(n, dtype=float)
-    ang = s / 100.0
-    T = pose_from_xyz_rpy(
-        np.column_stack([100 * np.cos(ang), 100 * np.sin(ang), np.zeros(n)]),
-        np.column_stack([np.zeros(n), np.zeros(n), ang + np.pi / 2]),
-    )
-    drift = pose_from_xyz_rpy(
-        np.column_stack([np.zeros(n), np.zeros(n), np.zeros(n)]),
-        np.column_stack([np.zeros(n), np.zeros(n), np.cumsum(rng.normal(0, 2e-4, n))]),
-    )
-    T_odom = T @ drift
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k in range(n):
-        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
-        if k:
-            graph.add(
-                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
-            )
-        if k % 10 == 0:
-            graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
-        j = k - int(round(lap))
-        if k % 20 == 0 and j >= 0:
-            cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
-            graph.add(loop_factor(node_key(0, j), node_key(0, k), np.linalg.inv(T[j]) @ T[k], cov, "cauchy", 2.0))
+    """Laps of a 100 m circle (graph/synthetic.py: odometry, GNSS, loops to the previous lap)."""
+    graph, values, _ = circle_laps(n, seed)
     return graph, values
 
 
