@@ -15,6 +15,7 @@ initialised with; their relative poses (what the submaps are built from) hardly 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,7 +91,7 @@ def coarse_start(
     store: DatasetStore,
     sc: SelfConsistentGraph,
     nodes: list[tuple[int, int]],
-    submap,
+    submap: Callable[[int, int, float], np.ndarray],
     cfg: CoarseStartConfig,
     progress: Progress | None = None,
 ) -> CoarseStart:

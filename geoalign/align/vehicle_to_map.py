@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from itertools import groupby
 
 import gtsam
 import numpy as np
@@ -291,16 +292,12 @@ def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
     the arterial, error 0.4 m against a marginal sigma of 0.06 m when taken as independent)."""
     out = list(results)
     order = sorted(range(len(results)), key=lambda i: (results[i].run, results[i].node))
-    stretch: list[int] = []
-    for pos, i in enumerate(order + [-1]):
-        u = results[i] if i >= 0 else None
-        prev = results[order[pos - 1]] if pos > 0 else None
-        if u is not None and u.degenerate and (not stretch or (prev is not None and prev.run == u.run)):
-            stretch.append(i)
-            continue
-        for j in stretch:
-            out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * len(stretch))
-        stretch = [i] if u is not None and u.degenerate else []
+    # maximal blocks of one run with the same flag, in driving order
+    for (_, degenerate), block in groupby(order, key=lambda i: (results[i].run, results[i].degenerate)):
+        stretch = list(block)
+        if degenerate:
+            for j in stretch:
+                out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * len(stretch))
     return out
 
 
