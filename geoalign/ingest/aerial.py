@@ -47,7 +47,7 @@ from geoalign.ingest.aerial_rasters import (
 from geoalign.ingest.crs import check_store_crs, same_crs
 from geoalign.io.aerial_checks import laz_problems, raster_problems
 from geoalign.io.atomic import atomic_write_text
-from geoalign.io.lock import holds_only_bookkeeping, store_lock
+from geoalign.io.lock import clear_orphan_runs, holds_only_bookkeeping, store_lock
 from geoalign.io.meta import AERIAL_FILES, DATASET_YAML, DatasetMeta
 from geoalign.io.raster import Raster, crs_string
 from geoalign.io.store import DatasetStore, StoreWriter
@@ -357,7 +357,9 @@ def import_aerial(
     root.mkdir(parents=True, exist_ok=True)
     with store_lock(root, "geoalign import aerial"):
         fresh = _existing_meta(root, store_text, force)  # another import may have changed the store since
-        if fresh is not None:
+        if fresh is None:
+            clear_orphan_runs(root)  # run folders of a drive import killed before its dataset.yaml
+        else:
             meta = dataclasses.replace(fresh, provenance={**fresh.provenance, "aerial_sources": names})
             created = False
         _write_store(root, meta, product, rgb=ortho, progress=progress, created_root=made_root and created)
