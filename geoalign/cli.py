@@ -556,11 +556,20 @@ def benchmark(
     ),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP),
     track: bool = typer.Option(False, "--track", help="Also track every run with each model (tracked rows)."),
+    seed: int = typer.Option(
+        None,
+        "--seed",
+        help="The world's simulator seed (default: the preset's); the benchmark then goes into OUT/<preset>-seed<N>/.",
+    ),
+    executor: str = typer.Option("local", "--executor", help=EXECUTOR_HELP),
+    ray_address: str = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
-    """The ablation: {none, map-to-vehicle, vehicle-to-map} x {rgb, dsm, rgb+dsm}, resumable."""
+    """The ablation: {none, map-to-vehicle, vehicle-to-map} x {rgb, dsm, rgb+dsm}, resumable (docs/benchmark.md)."""
     from geoalign.configs import read_config_file
     from geoalign.evaluate.benchmark_plan import BenchmarkPlan, default_jobs, default_localizer
+    from geoalign.parallel import ExecutorConfig
 
+    where = ExecutorConfig(kind=executor, ray_address=ray_address)
     configs = read_config_file(config)
     plan = BenchmarkPlan(
         preset,
@@ -569,9 +578,11 @@ def benchmark(
         _names(modalities),
         steps,
         max_samples,
+        world_seed=seed,
         jobs=jobs or default_jobs(),
         localizer_overrides=configs.localizer,
         track=track,
+        executor=where,
     )
     _print_benchmark(_run_benchmark(out, plan, configs))
 

@@ -26,7 +26,15 @@ import numpy as np
 from geoalign import api
 from geoalign.config import load_sim_preset
 from geoalign.configs import StageConfigs
-from geoalign.evaluate.benchmark_plan import BASELINE, BenchmarkPlan, BenchmarkResult, ModelOutcome, model_name
+from geoalign.errors import GeoalignError
+from geoalign.evaluate.benchmark_plan import (
+    BASELINE,
+    BenchmarkPlan,
+    BenchmarkResult,
+    ModelOutcome,
+    model_name,
+    seed_folder,
+)
 from geoalign.evaluate.benchmark_report import write_report
 from geoalign.io.atomic import atomic_write, atomic_write_text
 from geoalign.io.store import DatasetStore
@@ -35,18 +43,39 @@ from geoalign.progress import NullProgress, Progress
 from geoalign.sim.world import simulate
 
 
-def open_or_simulate(path: Path, world: str, progress: Progress) -> DatasetStore:
-    """The store at ``path``, simulated from preset ``world`` first if it does not exist."""
+def world_seed(store: DatasetStore) -> int | None:
+    """The simulator seed a store was made with (None: not simulated, or made before it was recorded)."""
+    seed = store.meta.provenance.get("seed")
+    return None if seed is None else int(seed)
+
+
+def open_or_simulate(path: Path, world: str, progress: Progress, seed: int | None = None) -> DatasetStore:
+    """The store at ``path``, simulated from preset ``world`` (with ``seed``, default the
+    preset's) first if it does not exist. An existing store made with another seed than the one
+    asked for is an error: its results would be filed under the wrong seed."""
     if not (path / "dataset.yaml").is_file():
-        simulate(load_sim_preset(world), path, progress)
-    return DatasetStore.open(path)
+        simulate(load_sim_preset(world, seed), path, progress)
+    store = DatasetStore.open(path)
+    if seed is not None and world_seed(store) != seed:
+        raise GeoalignError(
+            f"{path} holds a world made with seed {world_seed(store)}, not {seed}: "
+            f"give another --out, or remove it to simulate seed {seed}"
+        )
+    return store
 
 
 def align_all(
-    store: DatasetStore, methods: tuple[str, ...], configs: StageConfigs, progress: Progress, seconds: dict[str, float]
+    store: DatasetStore,
+    methods: tuple[str, ...],
+    configs: StageConfigs,
+    progress: Progress,
+    seconds: dict[str, float],
+    pool: ExecutorConfig | None = None,
 ) -> dict[str, dict]:
-    """The graph and the alignments the methods need (each skipped when current); their reports."""
-    pool = ExecutorConfig()  # registrations side by side on every core (each one single-threaded)
+    """The graph and the alignments the methods need (each skipped when current); their reports.
+    ``pool``: where their registrations run (default the local pool over every core, each
+    registration single-threaded)."""
+    pool = pool or ExecutorConfig()
     stages: list[tuple[str, Callable[..., Any]]] = [
         ("none", lambda: api.build_graph(store=store, config=configs.graph, progress=progress, executor=pool))
     ]
@@ -277,17 +306,19 @@ def run_benchmark(
     progress: Progress | None = None,
     also_align: tuple[str, ...] = (),
 ) -> BenchmarkResult:
-    """The whole ablation into ``out`` (world/, models/, results/, benchmark.md|csv|json, figures/).
+    """The whole ablation into ``out`` (world/, models/, results/, benchmark.md|csv|json, figures/);
+    with ``plan.world_seed`` into ``out/<world>-seed<N>/`` (``seed_folder``; ``result.out``).
 
     ``configs``: the graph and alignment settings (default: their defaults); ``also_align``:
     alignments to run (and tabulate) without training models on them."""
-    out, progress = Path(out), progress or NullProgress()
+    out, progress = seed_folder(out, plan), progress or NullProgress()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    store = open_or_simulate(out / "world", plan.world, progress)
+    store = open_or_simulate(out / "world", plan.world, progress, plan.world_seed)
     seconds["simulate"] = time.perf_counter() - t0
-    reports = align_all(store, tuple(plan.methods) + tuple(also_align), configs or StageConfigs(), progress, seconds)
-    result = BenchmarkResult(out, plan, alignment_errors(reports), seconds=seconds)
+    methods = tuple(plan.methods) + tuple(also_align)
+    reports = align_all(store, methods, configs or StageConfigs(), progress, seconds, plan.executor)
+    result = BenchmarkResult(out, plan, alignment_errors(reports), seconds=seconds, world_seed=world_seed(store))
     t1 = time.perf_counter()
     result.models = train_all(store, out, plan, progress)
     seconds["models"] = time.perf_counter() - t1

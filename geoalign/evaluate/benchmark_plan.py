@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from geoalign.errors import GeoalignError
+from geoalign.parallel import ExecutorConfig
 
 METHODS = ("none", "map-to-vehicle", "vehicle-to-map")
 MODALITIES = ("rgb", "dsm", "rgb+dsm")
@@ -27,6 +28,9 @@ class BenchmarkPlan:
     jobs: int = 1  # models trained side by side, one process each (one torch thread each on CPU)
     localizer_overrides: dict[str, Any] = field(default_factory=dict)  # over the localizer preset (--config)
     track: bool = False  # also track every run with each learned model (geoalign.track; tracked rows)
+    world_seed: int | None = None  # the simulator's seed (None: the preset's); see seed_folder
+    # where the graph's and the alignments' registrations run (not the models: plan.jobs)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
 
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in METHODS] + [m for m in self.modalities if m not in MODALITIES]
@@ -64,6 +68,14 @@ def default_jobs() -> int:
     return 1 if torch.cuda.is_available() else max(1, min(2, os.cpu_count() or 1))
 
 
+def seed_folder(out: str | Path, plan: BenchmarkPlan) -> Path:
+    """The benchmark folder of a plan: ``out`` itself for the preset's own seed, else
+    ``out/<world>-seed<N>`` (the world, its models and tables together, as bench_seeds names
+    its stores), so that benchmarks of two seeds never share a folder."""
+    out = Path(out)
+    return out if plan.world_seed is None else out / f"{plan.world}-seed{plan.world_seed}"
+
+
 def model_name(method: str, modality: str) -> str:
     return f"{method}-{modality.replace('+', '_')}"
 
@@ -87,3 +99,4 @@ class BenchmarkResult:
     models: list[ModelOutcome] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     tracks: list[ModelOutcome] = field(default_factory=list)  # tracked rows (plan.track), held-out frames
+    world_seed: int | None = None  # the seed the world was simulated with (None: unknown)

@@ -122,6 +122,8 @@ def _provenance(result: BenchmarkResult) -> dict[str, Any]:
 
     return {
         "world": result.plan.world,
+        "world_seed": result.world_seed,
+        "executor": result.plan.executor.kind,
         "localizer": result.plan.localizer,
         "commit": _commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
@@ -143,7 +145,7 @@ def markdown(result: BenchmarkResult) -> str:
     )
     return (
         f"# Benchmark: alignment method × aerial modality\n\n"
-        f"World `{p['world']}`, localizer preset `{p['localizer']}`, commit `{p['commit']}`, {p['machine']}.\n"
+        f"World `{p['world']}` (seed {p['world_seed'] if p['world_seed'] is not None else 'unknown'}), localizer preset `{p['localizer']}`, commit `{p['commit']}`, {p['machine']}.\n"
         f"Held-out region, {p['samples']} samples, priors perturbed uniformly within ±1 m / ±3° around the truth\n"
         f"in the map frame, on the aerial map as delivered; errors in m and degrees.\n\n"
         f"## Localization\n\n{results_table(result)}\n"
