@@ -228,3 +228,55 @@ def test_a_kidnapped_tracker_is_lost_and_reacquires(tiny_store, tiny_model) -> N
     assert np.hypot(err[kidnap, 0], err[kidnap, 1]) > 4.0  # the kidnap took
     # back near the truth: measured 0.35 m at re-acquisition, within 0.9 m after (the tiny model)
     assert np.hypot(err[back, 0], err[back, 1]) < 1.0 and np.abs(err[back:, :2]).max() < 1.5
+
+
+def test_a_batch_of_tracks_equals_the_tracks_stepped_alone(tiny_store, tiny_model) -> None:
+    """BatchTracker: three tracks (two runs, one from a cold start 2.8 m off, one with a gap) in
+    one model call per step give what three single Trackers give."""
+    from geoalign.evaluate.truth.labels import truth_labels
+    from geoalign.localize.infer import load_localizer
+    from geoalign.localize.raster import AerialMaps
+    from geoalign.track import BatchTracker, Tracker, replay_windows
+    from geoalign.track.calibration import read_sigma_scale
+
+    model = load_localizer(tiny_model)
+    labels = truth_labels(tiny_store, "dsm")
+    maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
+    n = 25
+    streams = [
+        list(replay_windows(tiny_store, "run_00", model.cfg))[:n],
+        list(replay_windows(tiny_store, "run_01", model.cfg))[:n],
+        list(replay_windows(tiny_store, "run_01", model.cfg, first_spin=300))[:n],
+    ]
+    offsets = [np.zeros(3), np.array([2.0, -2.0, math.radians(2.5)]), np.array([0.3, 0.2, 0.01])]
+    priors = []
+    for (run, ws), off in zip((("run_00", streams[0]), ("run_01", streams[1]), ("run_01", streams[2])), offsets):
+        T, _, _ = labels.run(run).at(np.array([ws[0].t]))
+        priors.append(se2.compose(se2.from_se3(T[0]), off))
+    gap = {(2, 7), (2, 8)}  # track 2 gets no window at steps 7 and 8
+    scale = read_sigma_scale(tiny_model)
+    single = [Tracker(model, maps, tiny_store.meta.T_vehicle_lidar, prior=p, sigma_scale=scale) for p in priors]
+    alone = [
+        [t.step(w) for k, w in enumerate(ws) if (b, k) not in gap] for b, (t, ws) in enumerate(zip(single, streams))
+    ]
+    batch = BatchTracker(
+        model, maps, tiny_store.meta.T_vehicle_lidar, priors=np.array(priors), sigma_scale=scale, device="cpu"
+    )
+    together: list[list] = [[], [], []]
+    for k in range(n):
+        out = batch.step([None if (b, k) in gap else streams[b][k] for b in range(3)])
+        for b, e in enumerate(out):
+            assert (e is None) == ((b, k) in gap)
+            if e is not None:
+                together[b].append(e)
+    assert any(e.wide for e in alone[1]) and any(e.reacquired for e in alone[1])  # the cold start was searched
+    for a_track, b_track in zip(alone, together, strict=True):
+        assert len(a_track) == len(b_track)
+        for a, b in zip(a_track, b_track, strict=True):
+            assert (a.mode, a.accepted, a.wide, a.spin) == (b.mode, b.accepted, b.wide, b.spin)
+            # float32 sums in another order (one grouped conv over the batch): 5e-5 m seen
+            np.testing.assert_allclose(b.pose, a.pose, atol=1e-3)
+            np.testing.assert_allclose(b.cov, a.cov, rtol=1e-3, atol=1e-9)
+            if a.measurement is not None:
+                np.testing.assert_allclose(b.measurement, a.measurement, atol=1e-3)
+                np.testing.assert_allclose(b.measurement_sigma, a.measurement_sigma, rtol=1e-3)

@@ -86,6 +86,29 @@ def localize(model: Localizer | NCCBaseline, online_raster, aerial_patch) -> Est
     return Estimate(*(float(v) for v in mu), *(float(v) for v in sigma))
 
 
+@torch.no_grad()
+def localize_batch(model: Localizer | NCCBaseline, online_rasters, aerial_patches) -> list[Estimate]:
+    """``localize`` of B frames in one model call: (B, 4, n, n) online rasters and (B, C, m, m)
+    patches (arrays, tensors, or sequences of per-frame ones) -> B estimates, each in its own
+    prior frame. Every module acts per sample (GroupNorm, one correlation group per item), so each
+    equals its single-frame ``localize`` to float rounding."""
+    stack = [
+        np.stack([getattr(a, "data", a) for a in x]) if isinstance(x, (list, tuple)) else x
+        for x in (online_rasters, aerial_patches)
+    ]
+    on, ae = prepare_inputs(model, *stack)
+    empty = torch.nonzero(~(on[:, 3] > 0).flatten(1).any(dim=1)).flatten().tolist()
+    if empty:
+        raise GeoalignError(f"online rasters {empty} of the batch are empty: no LiDAR points in their spins")
+    if on.shape[0] != ae.shape[0]:
+        raise GeoalignError(f"{on.shape[0]} online rasters but {ae.shape[0]} aerial patches")
+    model.eval()
+    dev = next(iter(model.buffers())).device
+    out = model(on.to(dev), ae.to(dev))
+    mu, sigma = out["mu"].double().cpu().numpy(), out["sigma"].double().cpu().numpy()
+    return [Estimate(*(float(v) for v in m), *(float(v) for v in s)) for m, s in zip(mu, sigma)]
+
+
 @dataclass(frozen=True)
 class WindowLocalization:
     """One window localized: the estimate in the prior frame, the prior and the pose (SE(2), local

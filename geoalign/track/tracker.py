@@ -28,7 +28,7 @@ import torch
 from geoalign.errors import GeoalignError
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
-from geoalign.localize.infer import localize
+from geoalign.localize.infer import Estimate, localize
 from geoalign.localize.model import Localizer
 from geoalign.localize.raster import AerialMaps, accumulate_points, aerial_patch, rasterize
 from geoalign.track.config import TrackerConfig
@@ -44,6 +44,19 @@ def sigma_floor(mcfg: LocalizerConfig, cfg: TrackerConfig) -> np.ndarray:
     yaws = mcfg.yaws_rad()
     step = float(np.diff(yaws).min()) if len(yaws) > 1 else math.radians(mcfg.yaw_range_deg)
     return cfg.sigma_floor_cells * np.array([mcfg.grid_m, mcfg.grid_m, step])
+
+
+@dataclass(frozen=True)
+class PendingWindow:
+    """A step between ``Tracker.begin`` and ``Tracker.finish``: the inputs of its narrow inference."""
+
+    window: TrackWindow
+    start: float  # perf_counter at the step's start
+    online: np.ndarray  # (4, n, n) online raster
+    z: float | None  # the vehicle height used (None: none known yet)
+    wide: bool  # searched wide first (acquiring or lost)
+    prior: np.ndarray | None  # (3,) the pose searched around (the wide peak, else the prediction)
+    patch: np.ndarray | None  # (C, m, m) the aerial patch there; None: no inference this window
 
 
 @dataclass(frozen=True)
@@ -70,7 +83,7 @@ class TrackEstimate:
 class Tracker:
     """See the module docstring. ``sigma_scale``: per-axis factors on the model's sigma
     (``calibration.read_sigma_scale``); ``prior_sigma``: the cold-start 1-sigma (x m, y m,
-    yaw rad), default the config's."""
+    yaw rad), default the config's; ``device``: moves the model there first."""
 
     def __init__(
         self,
@@ -82,8 +95,10 @@ class Tracker:
         cfg: TrackerConfig | None = None,
         sigma_scale: np.ndarray | None = None,
         prior_sigma: np.ndarray | None = None,
+        device: str | torch.device | None = None,
     ) -> None:
-        self.model, self.maps = model.eval(), maps
+        # device: where the model runs ("cpu", "cuda"); None leaves it where it is
+        self.model, self.maps = (model if device is None else model.to(device)).eval(), maps
         self.cfg = cfg or TrackerConfig()
         self.mcfg: LocalizerConfig = model.cfg
         self.modality: str = model.modality
@@ -106,6 +121,20 @@ class Tracker:
     # --- one window --------------------------------------------------------------------------------
 
     def step(self, window: TrackWindow) -> TrackEstimate:
+        pending = self.begin(window)
+        est = None
+        if pending.patch is not None:
+            try:
+                est = localize(self.model, pending.online, pending.patch)
+            except GeoalignError:
+                est = None
+        return self.finish(pending, est)
+
+    def begin(self, window: TrackWindow) -> PendingWindow:
+        """Everything of a step before the narrow inference: the odometry prediction, the online
+        raster, the height, the wide search while not tracking, and the aerial patch around the
+        pose to search from (None where there is none to search: off the map, no points, no
+        height). ``BatchTracker`` runs the inference of many of these in one model call."""
         start = time.perf_counter()
         now = window.odometry[-1]
         if self._last_odometry is not None:
@@ -116,8 +145,22 @@ class Tracker:
         wide = self.filter.searching
         online = self.online_raster(window)
         z = self._height(window, online, predicted)
-        measured = None if z is None else self._measure(online, predicted, z, wide)
+        prior, patch = None, None
+        if z is not None and bool((online[3] > 0).any()):
+            try:
+                prior = self._wide_peak(online, predicted, z, self.filter.search_radius_m()) if wide else predicted
+                patch = aerial_patch(self.maps, prior, z, self.modality, self.mcfg).data
+            except GeoalignError:
+                prior, patch = None, None
+        return PendingWindow(window, start, online, z, wide, prior, patch)
+
+    def finish(self, pending: PendingWindow, est: Estimate | None, seconds: float | None = None) -> TrackEstimate:
+        """The step after the inference: the model's estimate (prior frame; None: it gave none)
+        to a measurement, the filter's gate and update. ``seconds``: the step's compute time when
+        the caller measured it (a batch), else from ``begin`` on."""
+        measured = None if est is None or pending.prior is None else self._measurement(pending.prior, est)
         result: FilterStep = self.filter.correct(measured)
+        window, z = pending.window, pending.z
         return TrackEstimate(
             t=window.t,
             pose=result.pose,
@@ -130,8 +173,8 @@ class Tracker:
             mahalanobis2=result.mahalanobis2,
             measurement=None if measured is None else measured.pose,
             measurement_sigma=None if measured is None else measured.sigma,
-            wide=wide,
-            seconds=time.perf_counter() - start,
+            wide=pending.wide,
+            seconds=time.perf_counter() - pending.start if seconds is None else seconds,
             z=float("nan") if z is None else z,
             spin=window.spin,
         )
@@ -159,14 +202,9 @@ class Tracker:
         xyz, intensity = accumulate_points(window.spins, window.odometry, window.odometry[-1], self.T_vehicle_lidar)
         return rasterize(xyz, intensity, self.mcfg)
 
-    def _measure(self, online: np.ndarray, prior: np.ndarray, z: float, wide: bool) -> Measurement | None:
-        """The model's pose for this window (None where it cannot give one: off the map, no points)."""
-        try:
-            if wide:
-                prior = self._wide_peak(online, prior, z, self.filter.search_radius_m())
-            est = localize(self.model, online, aerial_patch(self.maps, prior, z, self.modality, self.mcfg))
-        except GeoalignError:
-            return None
+    def _measurement(self, prior: np.ndarray, est: Estimate) -> Measurement:
+        """The model's estimate around ``prior`` as a map-frame measurement, its sigma floored and
+        calibrated; invalid with its peak at the search window's edge (the true one may lie outside)."""
         offset = np.array(est[:3])
         valid = bool(np.all(np.abs(offset[:2]) <= self._edge_xy) and abs(offset[2]) <= self._edge_yaw)
         sigma = np.maximum(np.array(est[3:]), self.sigma_floor) * self.sigma_scale
