@@ -3,7 +3,8 @@
     # throughput per stage against worker count, local pool against Ray, on a store with a graph
     .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40]
     # graph solve time and peak memory, monolithic against partitioned, on synthetic laps
-    .venv/bin/python bench/bench_scale.py solve --nodes 10000 [--mono] [--partitioned] [--part-size 10000]
+    .venv/bin/python bench/bench_scale.py solve --nodes 10000 [--mono] [--partitioned] [--part-size 10000] \
+        [--solve-workers 2] [--cache-nodes 250000] [--marginal-every 0]
     # the partitioned solve against the monolithic one on a simulated store (truth loops, no GICP)
     .venv/bin/python bench/bench_scale.py partition-check STORE [--cell 100]
 
@@ -119,8 +120,9 @@ def laps(n: int, seed: int = 0):
 
 def solve_case(args: argparse.Namespace) -> dict:
     from geoalign.graph.factors import node_key
-    from geoalign.graph.partition import by_sequence, solve_partitioned
-    from geoalign.graph.solve import optimize, pose_matrices
+    from geoalign.graph.partition import PartitionSolveConfig, by_sequence, solve_partitioned
+    from geoalign.graph.partition_marginals import partitioned_marginals
+    from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices
     from geoalign.parallel import ExecutorConfig
 
     t0 = time.perf_counter()
@@ -131,9 +133,15 @@ def solve_case(args: argparse.Namespace) -> dict:
     if args.case == "mono":
         result = optimize(graph, values, 100, 4096)
         out.update(solve_s=time.perf_counter() - t1, error=graph.error(result))
+        if args.marginal_every:
+            t2 = time.perf_counter()
+            sigmas = marginal_sigmas(graph, result, keys, args.marginal_every, 4096)
+            out.update(marginals_s=time.perf_counter() - t2, marginals=len(sigmas))
     else:
         where = ExecutorConfig(kind=args.executor, workers=args.solve_workers)
-        res = solve_partitioned(graph, values, by_sequence([keys], args.part_size), where)
+        cfg = PartitionSolveConfig(worker_cache_nodes=args.cache_nodes)
+        part_of = by_sequence([keys], args.part_size)
+        res = solve_partitioned(graph, values, part_of, where, cfg)
         result = res.values
         out.update(
             solve_s=time.perf_counter() - t1,
@@ -143,7 +151,12 @@ def solve_case(args: argparse.Namespace) -> dict:
             iterations=res.iterations,
             largest_partition=res.largest_partition,
             timings=res.timings,
+            history=res.history,
         )
+        if args.marginal_every:
+            t2 = time.perf_counter()
+            cov = partitioned_marginals(graph, result, part_of, keys[:: args.marginal_every], where, cfg)
+            out.update(marginals_s=time.perf_counter() - t2, marginals=len(cov))
     T = pose_matrices(result, keys)
     np.save(args.save, T[:, :3, 3]) if args.save else None
     out["peak_rss_mb_driver"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -157,14 +170,9 @@ def solve(args: argparse.Namespace) -> None:
     for case in cases:
         save = f"/tmp/bench_scale_{case}_{args.nodes}.npy"
         cmd = [sys.executable, __file__, "solve-one", "--nodes", str(args.nodes), "--case", case, "--save", save]
-        cmd += [
-            "--part-size",
-            str(args.part_size),
-            "--executor",
-            args.executor,
-            "--solve-workers",
-            str(args.solve_workers),
-        ]
+        cmd += ["--part-size", str(args.part_size), "--executor", args.executor]
+        cmd += ["--solve-workers", str(args.solve_workers), "--cache-nodes", str(args.cache_nodes)]
+        cmd += ["--marginal-every", str(args.marginal_every)]
         line = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
         rows.append({"case": case, **json.loads(line)})
         print(json.dumps(rows[-1]), flush=True)
@@ -245,6 +253,8 @@ def main() -> None:
         s.add_argument("--mono", action="store_true")
         s.add_argument("--partitioned", action="store_true")
         s.add_argument("--case", default="mono")
+        s.add_argument("--cache-nodes", type=int, default=250_000)  # PartitionSolveConfig.worker_cache_nodes
+        s.add_argument("--marginal-every", type=int, default=0)  # also time the marginals at every n-th node
         s.add_argument("--save", default="")
     p = sub.add_parser("partition-check")
     p.add_argument("store")

@@ -108,3 +108,63 @@ def test_partitioned_solve_equals_the_monolithic_one_on_tiny(tiny_store, tiny_gr
     for key in ("consistency_rms_m", "abs_error_rms_m", "abs_error_map_rms_m"):
         assert abs(reports["mono"][key] - reports["partitioned"][key]) < 1e-3, key
     assert reports["partitioned"]["consistency_rms_m"] < 0.05  # the truth loops make the passes agree
+
+
+def test_partitioned_marginals_equal_gtsam_marginals():
+    import gtsam
+
+    from geoalign.graph.partition_marginals import partitioned_marginals
+
+    graph, values, _ = laps(1500)
+    keys = [node_key(0, k) for k in range(1500)]
+    solution = optimize(graph, values, 100, 256)
+    reference = gtsam.Marginals(graph, solution)
+    query = keys[::7] + [keys[-1]]
+    part_of = by_sequence([keys], 300)
+    _, _, separators = split(graph, part_of)
+    assert set(separators) & set(query) and set(query) - set(separators)  # both kinds are asked for
+    for workers in (1, 2):  # in this process, and through a pool (the separators' factors pickled back)
+        got = partitioned_marginals(graph, solution, part_of, query, ExecutorConfig(workers=workers))
+        assert sorted(got) == sorted(query)
+        for k in query:
+            C = reference.marginalCovariance(k)
+            assert np.abs(got[k] - C).max() <= 1e-8 * np.abs(C).max(), k
+
+
+def test_graph_stage_solves_by_partitions_above_the_threshold(tiny_store, monkeypatch):
+    import dataclasses
+
+    import geoalign.graph.partition as partition
+    from geoalign.graph.build import build_self_consistent_graph
+
+    calls = []
+    solve = partition.solve_partitioned
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(partition, "solve_partitioned", counting)
+    cfg = GraphConfig(node_every=2, loops=dataclasses.replace(GraphConfig().loops, enabled=False), scale_refinements=1)
+    mono = build_self_consistent_graph(tiny_store, cfg)
+    assert not calls  # tiny is far below the default threshold: gtsam's one-piece solve
+    part = build_self_consistent_graph(
+        tiny_store, dataclasses.replace(cfg, partition_above_nodes=100, partition_cell_m=100.0)
+    )
+    assert len(calls) == 1  # the GNSS + odometry solve (no loops: nothing more to solve)
+    for a, b in zip(mono.T, part.T):
+        assert np.abs(a[:, :3, 3] - b[:, :3, 3]).max() < 1e-3
+    for a, b in zip(mono.sigma, part.sigma):  # the marginals too, at two solutions within 1 mm
+        assert np.allclose(a, b, rtol=1e-3, atol=0)
+
+
+def test_solver_settings_at_their_defaults_leave_the_config_digest_as_it_was():
+    import dataclasses
+
+    from geoalign.graph.config import digest_fields
+
+    cfg = GraphConfig()
+    fields = digest_fields(cfg)
+    assert "partition_above_nodes" not in fields and "partition_cell_m" not in fields
+    assert fields == {k: v for k, v in dataclasses.asdict(cfg).items() if k in fields}
+    assert digest_fields(dataclasses.replace(cfg, partition_cell_m=250.0))["partition_cell_m"] == 250.0

@@ -6,6 +6,8 @@
 4. robust loop factors; solve; prune loops that disagree with the rest; solve again;
 5. fit each run's odometry scale to that solution, rescale, solve again with tighter odometry;
 6. marginal sigmas per node.
+
+A graph of more than ``cfg.partition_above_nodes`` nodes is solved by partitions (solver.py).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from geoalign.graph.config import GraphConfig, LoopConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
 from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
-from geoalign.graph.solve import marginal_sigmas, optimize, pose_matrices, robust_two_stage
+from geoalign.graph.solve import pose_matrices, robust_two_stage
+from geoalign.graph.solver import GraphSolver, graph_solver
 from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.store import DatasetStore
 from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
@@ -100,18 +103,23 @@ def build_self_consistent_graph(
     """The self-consistent graph of every run (module docstring); ``checkpoint`` keeps the loop
     closures' registrations for a resumed run; ``executor`` runs them (parallel/; default: in this
     process)."""
-    progress = progress or NullProgress()
+    with using(executor) as ex:  # one executor (a pool, a Ray) for the registrations and the solves
+        return _build(store, cfg, progress or NullProgress(), checkpoint, ex)
+
+
+def _build(store: DatasetStore, cfg: GraphConfig, progress: Progress, checkpoint, ex: Executor) -> GraphResult:
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     runs = [run_nodes(store, run, cfg) for run in store.run_names]
+    solver = graph_solver(cfg, sum(len(r) for r in runs), ex)
     graph, values = base_graph(runs, cfg)
-    estimate = optimize(graph, values, cfg.max_iterations, cfg.stack_mb)
+    estimate = solver.solve(graph, values, cfg.max_iterations, cfg.stack_mb)
     T_est = _split(estimate, runs)
     timings["gnss_odometry_solve_s"] = time.perf_counter() - t0
     loops: list[LoopClosure] = []
     if cfg.loops.enabled:
         t1 = time.perf_counter()
-        loops = _verify_loops(store, runs, T_est, cfg, progress, checkpoint, executor)
+        loops = _verify_loops(store, runs, T_est, cfg, progress, checkpoint, ex)
         timings["loop_closures_s"] = time.perf_counter() - t1
     accepted = [i for i, lc in enumerate(loops) if lc.accepted]
     if cfg.loops.inject_false_fraction > 0:
@@ -120,7 +128,7 @@ def build_self_consistent_graph(
         loops += fake
         accepted += list(range(len(loops) - len(fake), len(loops)))
     t2 = time.perf_counter()
-    estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+    estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     for _ in range(cfg.scale_refinements):
         # the odometry's scale error is one constant per run, which a chain of
         # independent increments can only absorb as loose along-track noise: fit it, then trust
@@ -128,11 +136,11 @@ def build_self_consistent_graph(
         T_now = _split(estimate, runs)
         runs = [rescaled(run, fitted_scale(run.T_odom, T)) for run, T in zip(runs, T_now)]
         graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
-        estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg)
+        estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     timings["final_solve_s"] = time.perf_counter() - t2
     keys = [[node_key(r, k) for k in range(len(run))] for r, run in enumerate(runs)]
     t3 = time.perf_counter()
-    sigma = [marginal_sigmas(full, estimate, k, cfg.marginal_every, cfg.stack_mb) for k in keys]
+    sigma = solver.sigmas(full, estimate, keys, cfg.marginal_every, cfg.stack_mb)
     timings["marginals_s"] = time.perf_counter() - t3
     timings["total_s"] = time.perf_counter() - t0
     return GraphResult(runs, _split(estimate, runs), sigma, loops, pruned, timings)
@@ -186,7 +194,7 @@ def _loop_factor(lc: LoopClosure, kernel: str, cfg: GraphConfig):
 
 
 def _solve_with_loops(
-    base, estimate, runs, loops, accepted, cfg: GraphConfig
+    base, estimate, runs, loops, accepted, cfg: GraphConfig, solver: GraphSolver
 ) -> tuple[gtsam.Values, list[int], gtsam.NonlinearFactorGraph]:
     def residual2(i: int, values: gtsam.Values) -> float:
         lc = loops[accepted[i]]
@@ -203,5 +211,6 @@ def _solve_with_loops(
         cfg.loops.prune_chi2,
         cfg.max_iterations,
         cfg.stack_mb,
+        solver=solver.solve,
     )
     return values, [accepted[i] for i in pruned], final

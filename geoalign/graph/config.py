@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -99,6 +100,11 @@ class GraphConfig:
     marginal_every: int = 10  # marginals at every n-th node, interpolated between
     gnss_outage: tuple[str, float, float] | None = None  # (run, start offset s, duration s): tests
     stack_mb: int = 512  # gtsam recursion on large graphs overflows the default 8 MB stack
+    # A graph of more nodes is solved by partitions (graph/partition.py, docs/scale.md): squares of
+    # partition_cell_m, as tasks of the stage's executor. Up to 10^6 nodes gtsam's one-piece solve
+    # is faster on one machine and fits in its memory (5.6 GB at 10^6): tiny, demo, city stay there.
+    partition_above_nodes: int = 1_000_000
+    partition_cell_m: float = 500.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -111,5 +117,26 @@ class GraphConfig:
         bad = [f"{k} = {v}" for k, v in counts.items() if not (isinstance(v, int) and v >= 1)]
         if self.scale_refinements < 0 or not self.tilt_prior_deg > 0:
             bad.append(f"scale_refinements = {self.scale_refinements}, tilt_prior_deg = {self.tilt_prior_deg}")
+        if not (isinstance(self.partition_above_nodes, int) and self.partition_above_nodes >= 1):
+            bad.append(f"partition_above_nodes = {self.partition_above_nodes}")
+        if not self.partition_cell_m > 0:
+            bad.append(f"partition_cell_m = {self.partition_cell_m} (must be > 0)")
         if bad:
             raise GeoalignError(f"invalid graph config: {', '.join(bad)} (counts must be >= 1, the tilt prior > 0)")
+
+
+# Settings that choose where and how a graph is solved, not what it is: left out of a config's
+# digest while at their defaults, so that stores built before they existed stay current (the
+# default solve is the one those stores were built with, bit for bit).
+SOLVER_FIELDS = ("partition_above_nodes", "partition_cell_m")
+
+
+def digest_fields(cfg: GraphConfig) -> dict:
+    """``dataclasses.asdict(cfg)`` without the solver settings that are at their defaults: what a
+    stage that depends on a graph config digests."""
+    defaults = {f.name: f.default for f in dataclasses.fields(GraphConfig) if f.name in SOLVER_FIELDS}
+    out = dataclasses.asdict(cfg)
+    for name, default in defaults.items():
+        if out[name] == default:
+            del out[name]
+    return out

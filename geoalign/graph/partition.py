@@ -12,19 +12,22 @@ the coordinator. Each Levenberg-Marquardt step is then exact Gauss-Newton algebr
    system on its separators (the Schur complement) and its error;
 2. the driver adds them up with the coordinator's factors and solves for the separators' step;
 3. every partition back-substitutes its interior step given the separators' and returns its new
-   poses and error. The step is kept if the total error fell (λ falls), else λ rises and the
-   partitions reduce again.
+   poses and error, and in the same task reduces again where the step lands (betting that the
+   step is kept, as it nearly always is). The step is kept if the total error fell (λ falls),
+   else λ rises and the partitions reduce again at the old poses.
 
-Only the separators' system (a few nodes per boundary crossing) and the poses live in the driver;
-a partition's factors are sent to the workers once (``Executor.share``). The result equals
-gtsam's monolithic solve to the convergence tolerance (tests/test_partition.py; docs/scale.md).
-Marginal sigmas are not computed here.
+So an iteration is one task per partition (one load of the partition, two eliminations). Only the
+separators' system (a few nodes per boundary crossing) and the poses live in the driver; a
+partition's factors are sent to the workers once (``Executor.share``) and kept by each worker up
+to ``worker_cache_nodes``. The result equals gtsam's monolithic solve to the convergence
+tolerance (tests/test_partition.py; docs/scale.md). Marginal sigmas: partition_marginals.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -40,11 +43,14 @@ from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, usi
 @dataclass(frozen=True)
 class PartitionSolveConfig:
     max_iterations: int = 100
-    relative_error_tol: float = 1e-10  # stop when a step lowers the error by less than this fraction
-    step_tol: float = 1e-9  # ... or moves no pose by more than this (m, rad)
+    # stop when a step lowers the error by less than this fraction (gtsam's LM stops at 1e-7: at
+    # 1e-8 the partitioned solve reaches gtsam's iterate, 10^4 laps: the same 7 iterations)
+    relative_error_tol: float = 1e-8
+    step_tol: float = 1e-5  # ... or moves no pose by more than this (m, rad)
     lambda_initial: float = 1e-5  # LM damping λ·I, as gtsam's default
     lambda_factor: float = 10.0
     lambda_max: float = 1e10
+    worker_cache_nodes: int = 250_000  # partitions a worker keeps between iterations (memory bound)
 
 
 @dataclass(frozen=True)
@@ -66,6 +72,7 @@ class PartitionedSolve:
     iterations: int
     error: float
     timings: dict[str, float] = field(default_factory=dict)
+    history: list[tuple[float, float, float]] = field(default_factory=list)  # per iteration: error, largest step, λ
 
 
 def by_region(values: gtsam.Values, cell_m: float) -> dict[int, int]:
@@ -126,7 +133,7 @@ def split(
     return partitions, coordinator, sorted(separators)
 
 
-def _values(keys: Sequence[int], poses: np.ndarray) -> gtsam.Values:
+def values_of(keys: Sequence[int], poses: np.ndarray) -> gtsam.Values:
     v = gtsam.Values()
     for k, T in zip(keys, poses):
         v.insert(k, gtsam.Pose3(T))
@@ -146,42 +153,119 @@ def _eliminated(part: Partition, values: gtsam.Values, lam: float):
     """The partition's linearisation, damped by λ on its interior, with the interior eliminated:
     (Bayes net of the interior given the separators, the remaining factors on the separators)."""
     lin = part.graph.linearize(values)
-    damping = np.sqrt(lam) * np.eye(6)
-    unit = gtsam.noiseModel.Unit.Create(6)
-    for k in part.interior:
-        lin.push_back(gtsam.JacobianFactor(k, damping, np.zeros(6), unit))
+    if lam > 0:
+        # three interior keys per damping factor: a third of the Python calls of one per key
+        d = np.sqrt(lam) * np.eye(6)
+        blocks = [np.vstack([d if i == j else np.zeros((6, 6)) for i in range(3)]) for j in range(3)]
+        unit = gtsam.noiseModel.Unit.Create(18)
+        keys = part.interior
+        full = len(keys) - len(keys) % 3
+        for i in range(0, full, 3):
+            lin.push_back(
+                gtsam.JacobianFactor(
+                    keys[i], blocks[0], keys[i + 1], blocks[1], keys[i + 2], blocks[2], np.zeros(18), unit
+                )
+            )
+        for k in keys[full:]:
+            lin.push_back(gtsam.JacobianFactor(k, d, np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
     return lin.eliminatePartialSequential(part.interior)
 
 
-def _reduce_task(shared: Shared[None], item: tuple[Shared[Partition], np.ndarray, float]):
-    """(the separators' reduced Hessian and information vector, the partition's error)."""
-    handle, poses, lam = item
-    part = handle.get()
-    values = _values(part.keys, poses)
-    error = float(part.graph.error(values))
+# A worker keeps the partitions of the solve it works on, up to a budget of nodes, so that a
+# partition is unpickled once per worker rather than once per iteration (the process pool and Ray
+# send a task to whichever worker is free). A new solve clears it.
+_kept: dict[str, Partition] = {}
+_kept_solve = [""]
+
+
+def worker_partition(handle: Shared[Partition], solve: str, budget_nodes: int) -> Partition:
+    if _kept_solve[0] != solve:
+        _kept.clear()
+        _kept_solve[0] = solve
+    part = _kept.get(handle.token)
+    if part is None:
+        part = handle.get()
+        if sum(len(p.keys) for p in _kept.values()) + len(part.keys) <= budget_nodes:
+            _kept[handle.token] = part
+    return part
+
+
+@dataclass(frozen=True)
+class StepItem:
+    """One partition's task in one iteration: back-substitute ``sep_step`` (the separators' step
+    of the system damped by ``lam`` at ``poses``; None: no step, only reduce) and reduce again
+    where it lands, damped by ``lam_next``."""
+
+    partition: Shared[Partition]
+    solve: str
+    budget_nodes: int
+    poses: np.ndarray  # (n,4,4) in the partition's ``keys`` order
+    lam: float
+    sep_step: np.ndarray | None  # (S_p,6) in the partition's ``separators`` order
+    lam_next: float
+
+
+@dataclass(frozen=True)
+class StepResult:
+    poses: np.ndarray | None  # where the step lands (None when there was no step)
+    error: float  # the partition's error there
+    largest_step: float
+    H: np.ndarray  # the reduced system on the separators there, damped by lam_next
+    g: np.ndarray
+
+
+def _reduce(part: Partition, values: gtsam.Values, lam: float) -> tuple[np.ndarray, np.ndarray]:
     if not part.separators:
-        return np.zeros((0, 0)), np.zeros(0), error
+        return np.zeros((0, 0)), np.zeros(0)
     _, remaining = _eliminated(part, values, lam)
     H, g = remaining.hessian(gtsam.Ordering(part.separators))
-    return H, np.asarray(g).ravel(), error
+    return H, np.asarray(g).ravel()
 
 
-def _back_substitute_task(shared: Shared[None], item: tuple[Shared[Partition], np.ndarray, float, np.ndarray]):
-    """(the partition's new poses (``keys`` order), its error there, the largest interior step)."""
-    handle, poses, lam, sep_step = item
-    part = handle.get()
-    values = _values(part.keys, poses)
-    bayes_net, _ = _eliminated(part, values, lam)
-    given = gtsam.VectorValues()
-    for k, d in zip(part.separators, sep_step):
-        given.insert(k, d)
-    step = bayes_net.optimize(given) if part.separators else bayes_net.optimize()
-    largest = max((float(np.abs(step.at(k)).max()) for k in part.interior), default=0.0)
-    for k, d in zip(part.separators, sep_step):
-        if not step.exists(k):  # optimize(given) returns the given values too
-            step.insert(k, d)
-    moved = values.retract(step)
-    return _poses(moved), float(part.graph.error(moved)), largest
+def _step_task(shared: Shared[None], item: StepItem) -> StepResult:
+    """Back-substitution of one step and the reduction at the new point in one task: one load of
+    the partition and one ``Values`` built from Python per iteration (both cost as much as an
+    elimination at 10^4 nodes)."""
+    part = worker_partition(item.partition, item.solve, item.budget_nodes)
+    values = values_of(part.keys, item.poses)
+    moved, largest = values, 0.0
+    if item.sep_step is not None:
+        bayes_net, _ = _eliminated(part, values, item.lam)
+        given = gtsam.VectorValues()
+        for k, d in zip(part.separators, item.sep_step):
+            given.insert(k, d)
+        step = bayes_net.optimize(given) if part.separators else bayes_net.optimize()
+        largest = float(np.abs(step.vector()).max()) if step.size() else 0.0  # with the given separators'
+        for k, d in zip(part.separators, item.sep_step):
+            if not step.exists(k):  # optimize(given) returns the given values too
+                step.insert(k, d)
+        moved = values.retract(step)
+    H, g = _reduce(part, moved, item.lam_next)
+    poses = _poses(moved) if item.sep_step is not None else None
+    return StepResult(poses, float(part.graph.error(moved)), largest, H, g)
+
+
+class SharedPartitions:
+    """The partitions of one solve as the driver sees them: their handles and rows in the poses."""
+
+    def __init__(self, ex: Executor, partitions: list[Partition], index: dict[int, int], budget_nodes: int) -> None:
+        self.ex, self.parts, self.budget = ex, partitions, budget_nodes
+        self.solve = uuid.uuid4().hex
+        self.none = ex.share(None)
+        self.handles = [ex.share(p) for p in partitions]
+        self.rows = [np.array([index[k] for k in p.keys], dtype=np.int64) for p in partitions]
+
+    def step(self, poses: np.ndarray, lam: float, sep_steps: list[np.ndarray] | None, lam_next: float):
+        steps = sep_steps or [None] * len(self.parts)
+        items = [
+            StepItem(h, self.solve, self.budget, poses[r], lam, s, lam_next)
+            for h, r, s in zip(self.handles, self.rows, steps)
+        ]
+        return run_ordered(self.ex, _step_task, self.none, items)
+
+    def release(self) -> None:
+        for h in [self.none, *self.handles]:
+            self.ex.release(h)
 
 
 def solve_partitioned(
@@ -198,59 +282,65 @@ def solve_partitioned(
     partitions, coordinator, separators = split(graph, part_of)
     keys = list(initial.keys())
     index = {k: i for i, k in enumerate(keys)}
-    poses = np.array([initial.atPose3(k).matrix() for k in keys])
+    poses = _poses(initial) if keys == sorted(keys) else np.array([initial.atPose3(k).matrix() for k in keys])
     sep_index = {k: i for i, k in enumerate(separators)}
     coord_keys = sorted(set(coordinator.keyVector())) if coordinator.size() else []
+    sep_rows = np.array([index[k] for k in separators], dtype=np.int64)
     timings = {"split_s": time.perf_counter() - t0}
+
+    def coordinator_error(P: np.ndarray) -> float:
+        return float(coordinator.error(values_of(separators, P[sep_rows]))) if coord_keys else 0.0
+
     with using(executor) as ex:
         t1 = time.perf_counter()
-        none = ex.share(None)
-        handles = [ex.share(p) for p in partitions]
-        rows = [np.array([index[k] for k in p.keys], dtype=np.int64) for p in partitions]
-        sep_rows = np.array([index[k] for k in separators], dtype=np.int64)
+        parts = SharedPartitions(ex, partitions, index, cfg.worker_cache_nodes)
         timings["share_s"] = time.perf_counter() - t1
-        lam, error, it = cfg.lambda_initial, float("inf"), 0
-        t2 = time.perf_counter()
-        while it < cfg.max_iterations:
-            reduced = run_ordered(ex, _reduce_task, none, [(h, poses[r], lam) for h, r in zip(handles, rows)])
-            sep_values = _values(separators, poses[sep_rows]) if separators else gtsam.Values()
-            error = sum(e for _, _, e in reduced) + (float(coordinator.error(sep_values)) if coord_keys else 0.0)
-            step = _separator_step(partitions, reduced, coordinator, sep_values, coord_keys, sep_index, lam)
-            items = [
-                (h, poses[r], lam, step[[sep_index[k] for k in p.separators]])
-                for h, r, p in zip(handles, rows, partitions)
-            ]
-            back = run_ordered(ex, _back_substitute_task, none, items)
-            new_error = sum(e for _, e, _ in back)
-            if coord_keys:
-                sep_step = gtsam.VectorValues()
-                for k in coord_keys:
-                    sep_step.insert(k, step[sep_index[k]])
-                new_error += float(coordinator.error(sep_values.retract(sep_step)))
-            it += 1
-            if new_error <= error:
-                for (moved, _, _), r in zip(back, rows):
-                    poses[r] = moved  # a separator shared by partitions moves the same in each
-                largest = max([float(np.abs(step).max()) if len(step) else 0.0] + [m for _, _, m in back])
-                done = error - new_error <= cfg.relative_error_tol * max(error, 1e-12) or largest < cfg.step_tol
-                error, lam = new_error, max(lam / cfg.lambda_factor, 1e-12)
-                if done:
-                    break
-            else:
-                lam *= cfg.lambda_factor
-                if lam > cfg.lambda_max:
-                    break
-        timings["iterations_s"] = time.perf_counter() - t2
+        try:
+            lam, it, passes, history = cfg.lambda_initial, 0, 1, []
+            t2 = time.perf_counter()
+            here = parts.step(poses, lam, None, lam)  # the reduced systems at the start
+            error = sum(r.error for r in here) + coordinator_error(poses)
+            while it < cfg.max_iterations:
+                sep_values = values_of(separators, poses[sep_rows]) if separators else gtsam.Values()
+                step = _separator_step(partitions, here, coordinator, sep_values, coord_keys, sep_index, lam)
+                lam_next = max(lam / cfg.lambda_factor, 1e-12)
+                sep_steps = [step[[sep_index[k] for k in p.separators]] for p in partitions]
+                there = parts.step(poses, lam, sep_steps, lam_next)  # reduced again, betting on success
+                passes += 1
+                moved = poses.copy()
+                for r, rows in zip(there, parts.rows):
+                    moved[rows] = r.poses  # a separator shared by partitions moves the same in each
+                new_error = sum(r.error for r in there) + coordinator_error(moved)
+                it += 1
+                largest = max([float(np.abs(step).max()) if len(step) else 0.0] + [r.largest_step for r in there])
+                history.append((new_error, largest, lam))
+                if new_error <= error:
+                    done = error - new_error <= cfg.relative_error_tol * max(error, 1e-12) or largest < cfg.step_tol
+                    poses, here, error, lam = moved, there, new_error, lam_next
+                    if done:
+                        break
+                else:
+                    lam *= cfg.lambda_factor
+                    if lam > cfg.lambda_max:
+                        break
+                    here = parts.step(poses, lam, None, lam)  # the bet lost: reduce again, more damped
+                    passes += 1
+            timings["iterations_s"] = time.perf_counter() - t2
+            timings["passes"] = passes
+        finally:
+            parts.release()
     if not np.isfinite(error):
         raise GeoalignError("the partitioned graph optimisation diverged (non-finite error)")
     largest_part = max((len(p.interior) + len(p.separators) for p in partitions), default=0)
     timings["total_s"] = time.perf_counter() - t0
-    return PartitionedSolve(_values(keys, poses), len(partitions), len(separators), largest_part, it, error, timings)
+    return PartitionedSolve(
+        values_of(keys, poses), len(partitions), len(separators), largest_part, it, error, timings, history
+    )
 
 
 def _separator_step(
     partitions: list[Partition],
-    reduced: list[tuple[np.ndarray, np.ndarray, float]],
+    reduced: list[StepResult],
     coordinator: gtsam.NonlinearFactorGraph,
     sep_values: gtsam.Values,
     coord_keys: list[int],
@@ -273,9 +363,9 @@ def _separator_step(
         vals.append(H.ravel())
         g[dof] += eta
 
-    for p, (H, eta, _) in zip(partitions, reduced):
+    for p, r in zip(partitions, reduced):
         if p.separators:
-            add(p.separators, H, eta)
+            add(p.separators, r.H, r.g)
     if coord_keys:
         H, eta = coordinator.linearize(sep_values).hessian(gtsam.Ordering(coord_keys))
         add(coord_keys, H, np.asarray(eta).ravel())

@@ -99,11 +99,21 @@ def marginal_sigmas(
 
     def compute() -> np.ndarray:
         marginals = gtsam.Marginals(graph, values)
-        idx = sorted(set(list(range(0, len(keys), every)) + [len(keys) - 1]))
-        sig = np.array([np.sqrt(np.diag(marginals.marginalCovariance(keys[i]))) for i in idx])
-        return np.column_stack([np.interp(np.arange(len(keys)), idx, sig[:, d]) for d in range(6)])
+        idx = marginal_queries(len(keys), every)
+        return interpolated_sigmas(len(keys), idx, [marginals.marginalCovariance(keys[i]) for i in idx])
 
     return with_large_stack(compute, stack_mb)
+
+
+def marginal_queries(n: int, every: int) -> list[int]:
+    """The node indices of a run whose marginals are computed: every ``every``-th and the last."""
+    return sorted(set(list(range(0, n, every)) + [n - 1]))
+
+
+def interpolated_sigmas(n: int, idx: list[int], covariances: list[np.ndarray]) -> np.ndarray:
+    """(n,6) 1-sigmas from the (6,6) covariances at ``idx``, linearly interpolated between."""
+    sig = np.array([np.sqrt(np.diag(c)) for c in covariances])
+    return np.column_stack([np.interp(np.arange(n), idx, sig[:, d]) for d in range(6)])
 
 
 def pose_matrices(values: gtsam.Values, keys: list[int]) -> np.ndarray:

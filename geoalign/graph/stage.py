@@ -8,7 +8,6 @@ errors against the simulator's truth when the caller passes one.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,7 @@ import numpy as np
 from geoalign.config import to_dict
 from geoalign.errors import GeoalignError
 from geoalign.graph.build import GraphResult, build_self_consistent_graph
-from geoalign.graph.config import GraphConfig
+from geoalign.graph.config import GraphConfig, digest_fields
 from geoalign.graph.export import write_trajectories
 from geoalign.graph.figure import draw_graph
 from geoalign.graph.loops import LoopClosure
@@ -46,7 +45,7 @@ def graph_inputs(store: DatasetStore, cfg: GraphConfig) -> dict[str, str]:
     files = [store.root / "dataset.yaml"] + [
         p for r in store.run_names for p in (store.root / "runs" / r).rglob("*") if p.is_file()
     ]
-    return {"store": digest_files(files, store_root=store.root), "config": digest_config(dataclasses.asdict(cfg))}
+    return {"store": digest_files(files, store_root=store.root), "config": digest_config(digest_fields(cfg))}
 
 
 def run_graph_stage(

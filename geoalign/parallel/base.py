@@ -29,6 +29,11 @@ class Executor(ABC):
     def imap(self, fn: Callable[[Shared[S], I], R], shared: Shared[S], items: Sequence[I]) -> Iterator[tuple[int, R]]:
         """(index, result) of every item, in the order the tasks finish."""
 
+    def release(self, shared: Shared[Any]) -> None:
+        """Forget a shared input before the executor closes (a solve that shares a graph's
+        partitions on a long-lived executor): here, and where the executor keeps a copy."""
+        shared.release()
+
     def close(self) -> None:  # noqa: B027 (in-process: nothing to stop)
         """Stop what this executor started (a pool, a local Ray)."""
 

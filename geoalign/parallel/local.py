@@ -48,6 +48,11 @@ class ProcessPoolTaskExecutor(Executor):
             pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
         return FileShared(token, path)
 
+    def release(self, shared: Shared[S]) -> None:
+        super().release(shared)
+        if isinstance(shared, FileShared):
+            Path(shared.path).unlink(missing_ok=True)  # workers that loaded it keep their copy
+
     def imap(self, fn: Callable[[Shared[S], I], R], shared: Shared[S], items: Sequence[I]) -> Iterator[tuple[int, R]]:
         todo = list(range(len(items)))[::-1]  # popped from the end: submitted in item order
         running: dict[Future, int] = {}

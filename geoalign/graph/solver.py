@@ -1,0 +1,56 @@
+"""Which solver a graph gets: gtsam's Levenberg-Marquardt in one piece (every graph up to
+``GraphConfig.partition_above_nodes``: tiny, demo, city) or, for a fleet-sized graph, the
+partitioned solve by regions of ``partition_cell_m`` (partition.py) with its marginals
+(partition_marginals.py), as tasks of the stage's executor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from geoalign.graph.config import GraphConfig
+from geoalign.graph.partition import by_region, region_solver
+from geoalign.graph.partition_marginals import partitioned_marginals
+from geoalign.graph.solve import interpolated_sigmas, marginal_queries, marginal_sigmas, optimize
+from geoalign.parallel import Executor
+
+
+@dataclass(frozen=True)
+class GraphSolver:
+    """``solve`` (the signature of ``solve.optimize``, so ``robust_two_stage``'s ``solver``) and
+    ``sigmas`` (per run, as ``solve.marginal_sigmas`` gives them)."""
+
+    partitioned: bool
+    cell_m: float
+    executor: Executor | None
+
+    def solve(
+        self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, stack_mb: int
+    ) -> gtsam.Values:
+        if not self.partitioned:
+            return optimize(graph, initial, max_iterations, stack_mb)
+        return region_solver(self.cell_m, self.executor)(graph, initial, max_iterations, stack_mb)
+
+    def sigmas(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        keys: list[list[int]],
+        every: int,
+        stack_mb: int,
+    ) -> list[np.ndarray]:
+        """Per run (``keys``), the (K,6) marginal 1-sigmas at every ``every``-th node,
+        interpolated between."""
+        if not self.partitioned:
+            return [marginal_sigmas(graph, values, k, every, stack_mb) for k in keys]
+        idx = [marginal_queries(len(k), every) for k in keys]
+        query = [k[i] for k, ix in zip(keys, idx) for i in ix]
+        cov = partitioned_marginals(graph, values, by_region(values, self.cell_m), query, self.executor)
+        return [interpolated_sigmas(len(k), ix, [cov[k[i]] for i in ix]) for k, ix in zip(keys, idx)]
+
+
+def graph_solver(cfg: GraphConfig, nodes: int, executor: Executor | None = None) -> GraphSolver:
+    """The solver for a graph of ``nodes`` poses under ``cfg``; ``executor`` runs the partitions."""
+    return GraphSolver(nodes > cfg.partition_above_nodes, cfg.partition_cell_m, executor)
