@@ -367,8 +367,13 @@ def _separator_step(
         if p.separators:
             add(p.separators, r.H, r.g)
     if coord_keys:
-        H, eta = coordinator.linearize(sep_values).hessian(gtsam.Ordering(coord_keys))
-        add(coord_keys, H, np.asarray(eta).ravel())
+        # factor by factor: the graph's hessian() is dense over every key it touches (at 10^6 laps
+        # the GNSS factors on 3000 separators made the whole separator system dense: 20 GB)
+        lin = coordinator.linearize(sep_values)
+        for i in range(lin.size()):
+            f = lin.at(i)
+            A, b = f.jacobian()  # whitened, robust weights applied
+            add(list(f.keys()), A.T @ A, A.T @ b)
     rows.append(np.arange(n))
     cols.append(np.arange(n))
     vals.append(np.full(n, lam))
