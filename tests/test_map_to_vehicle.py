@@ -30,6 +30,7 @@ from geoalign.graph.stage import read_trajectories, run_graph_stage
 from geoalign.io.raster import Raster, read_raster
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
+from geoalign.registration.dsm_target import dsm_surface_points
 from geoalign.sim.truth import SimTruth
 
 CFG = MapToVehicleConfig()
@@ -113,6 +114,34 @@ def test_tiles_without_data_are_filled_from_their_neighbours():
         if divmod(k, grid.cols) in hole:
             got = K[k][:3, :3] @ centers[k] + K[k][:3, 3] - centers[k]
             assert np.linalg.norm(got - true_t(centers[k])) < 0.03, (k, got, true_t(centers[k]))
+
+
+def _block_world() -> tuple[Raster, np.ndarray]:
+    """A 128 m flat DSM (0.5 m pixels) with one 10 x 16 m, 8 m high block at x 70-80, y 40-56:
+    tile (1, 1) of a 32 m grid (x and y 32-64) holds only ground, its 64 m window the block."""
+    h = np.zeros((256, 256), np.float32)
+    rows, cols = np.mgrid[0:256, 0:256]
+    x, y = (cols + 0.5) * 0.5, 128.0 - (rows + 0.5) * 0.5
+    h[(x > 70) & (x < 80) & (y > 40) & (y < 56)] = 8.0
+    dsm = Raster(h[None], Affine(0.5, 0.0, 0.0, 0.0, -0.5, 128.0), "EPSG:32632")
+    return dsm, np.zeros(3)
+
+
+def test_a_bare_tile_is_registered_over_its_window():
+    # the vehicle map is the DSM surface moved by a known offset; the bare tile alone cannot see
+    # it (x and y weak), its window with the block can (only its yaw, 27 m from the block, is weak)
+    dsm, origin = _block_world()
+    offset = np.array([0.3, -0.2, 0.1])
+    vehicle = dsm_surface_points(dsm, origin, with_walls=True) + offset
+    grid = tile_grid_over(dsm, origin, vehicle[:, :2], 32.0)
+    k = 1 * grid.cols + 1
+    alone = register_tiles(dsm, origin, vehicle, grid, dataclasses.replace(CFG, window_tiles=1.0))[k]
+    assert alone.degenerate and {"tx", "ty"} <= set(alone.weak_axes.split(","))
+    windowed = register_tiles(dsm, origin, vehicle, grid, CFG)[k]
+    assert windowed.status == "accepted" and not {"tx", "ty"} & set(windowed.weak_axes.split(",")), windowed
+    assert windowed.n_source > 2 * alone.n_source  # the window's DSM points, not the tile's
+    moved = windowed.K_local @ np.r_[windowed.center, 1.0]
+    assert np.linalg.norm(moved[:3] - windowed.center - offset) < 0.05, moved[:3] - windowed.center
 
 
 @pytest.fixture(scope="module")
@@ -218,6 +247,8 @@ def test_bad_config_is_refused():
         MapToVehicleConfig(tile_m=0)
     with pytest.raises(GeoalignError, match="map-to-vehicle sigmas must be positive"):
         MapToVehicleConfig(smoothness_sigma_m=-1)
+    with pytest.raises(GeoalignError, match="invalid MapToVehicleConfig"):
+        MapToVehicleConfig(window_tiles=0.5)  # a window smaller than its tile would leave gaps
 
 
 def test_map_to_vehicle_labels_pair_the_graph_poses_with_the_warped_rasters(staged):

@@ -1,8 +1,10 @@
 """Map-to-vehicle alignment: warp the aerial map into the frame of the vehicle map.
 
 The DSM and the vehicle LiDAR map are cut into ``tile_m`` tiles. Per tile, GICP registers the
-DSM's points (with walls, and only where the vehicle saw anything) to the vehicle points: a
-rigid K̂ that carries the aerial map onto the vehicle map there. A gtsam graph with one Pose3 per
+DSM's points (with walls, and only where the vehicle saw anything) to the vehicle points over a
+window ``window_tiles`` tiles wide centred on the tile: a rigid K̂ that carries the aerial map
+onto the vehicle map there (neighbouring windows overlap: a tile alone is too often one wall or
+bare road). A gtsam graph with one Pose3 per
 tile fuses them: the unary factor K̂ (robust), an identity-deformation BetweenFactorPose3 to each
 4-neighbour, and a weak identity prior so tiles without data are held by their neighbours.
 
@@ -50,7 +52,13 @@ class MapToVehicleConfig:
     # a wide coarse search first (align/coarse_start.py): tiles start from the voted offset, so
     # a vehicle map 2-5 m off the DSM is still inside GICP's basin
     coarse: CoarseStartConfig = field(default_factory=lambda: CoarseStartConfig(every=1))
-    target_margin_m: float = 4.0  # vehicle points this far beyond the tile: room to slide
+    # each tile is registered over a window this many tiles wide around its centre (DSM and vehicle
+    # points), not over the tile alone: a 32 m tile is often bare road or one wall, its yaw poorly
+    # held (0.2-0.5 deg against a truth-placed vehicle map) and its xy errors 0.1-0.2 m; a 64 m
+    # window holds crossings and buildings on both sides. tiny seeds 0-10 (docs/notes/
+    # map-to-vehicle-seeds.md): worst 0.217 -> 0.178 m, median 0.096 -> 0.088 m; 1.5 and 3 did worse
+    window_tiles: float = 2.0
+    target_margin_m: float = 4.0  # vehicle points this far beyond the window: room to slide
     mask_voxel_m: float = 2.0  # DSM points only in (dilated) voxels the vehicle map occupies
     min_source_points: int = 300  # fewer DSM points under the vehicle's view: "too little data"
     # between 4-neighbours, at the neighbour's centre. The self-consistent frame bends with the
@@ -71,8 +79,9 @@ class MapToVehicleConfig:
             self.tile_m > 0
             and self.field_spacing_m > 0
             and self.mask_voxel_m > 0
+            and self.window_tiles >= 1
             and 0 <= self.target_margin_m <= self.tile_m
-        ):  # the margin reaches the neighbours only
+        ):
             raise GeoalignError(f"invalid MapToVehicleConfig: sizes must be positive ({self})")
         if not (self.smoothness_sigma_m > 0 and self.smoothness_sigma_deg > 0 and self.prior_sigma_m > 0):
             raise GeoalignError("map-to-vehicle sigmas must be positive")
@@ -164,8 +173,8 @@ def register_tiles(
     executor: Executor | ExecutorConfig | None = None,
     starts: np.ndarray | None = None,
 ) -> list[TileResult]:
-    """GICP (DSM tile -> vehicle tile) for every tile of ``grid``, from ``starts`` (n,4,4,
-    tile-centred; default identity); never raises on a bad tile.
+    """GICP (DSM -> vehicle points, over each tile's window) for every tile of ``grid``, from
+    ``starts`` (n,4,4, tile-centred; default identity); never raises on a bad tile.
     The tiles are tasks of ``executor`` (parallel/; default: in this process); the list is in
     tile order."""
     progress = progress or NullProgress()
@@ -207,27 +216,37 @@ def _tiles_task(shared: Shared[TileTasks], tiles: list[int]) -> list[TileResult]
     t = shared.get()
     centers = t.grid.centers()
     out = []
+    half = window_half_m(t.cfg)
+    reach = int(np.ceil((half + t.cfg.target_margin_m) / t.grid.size - 0.5))  # in tiles, beyond tile k
     for k in tiles:
         c = np.array([centers[k, 0], centers[k, 1], t.heights[k]])
-        nearby = t.vehicle_points[np.concatenate([t.vehicle_by_tile[n] for n in _neighbourhood(t.grid, k)])]
-        out.append(_register_tile(k, c, t.dsm_points[t.dsm_by_tile[k]], nearby, t.starts[k], t.cfg))
+        near = _neighbourhood(t.grid, k, reach)
+        source = t.dsm_points[np.concatenate([t.dsm_by_tile[n] for n in near])]
+        source = source[np.all(np.abs(source[:, :2] - c[:2]) <= half, axis=1)]
+        nearby = t.vehicle_points[np.concatenate([t.vehicle_by_tile[n] for n in near])]
+        out.append(_register_tile(k, c, source, nearby, t.starts[k], t.cfg))
     return out
 
 
-def _neighbourhood(grid: TileGrid, k: int) -> list[int]:
-    """Tile k and its (up to 8) neighbours: where a tile's target margin can reach."""
+def window_half_m(cfg: MapToVehicleConfig) -> float:
+    """Half the width of the square a tile is registered over (DSM points), centred on the tile."""
+    return cfg.window_tiles * cfg.tile_m / 2
+
+
+def _neighbourhood(grid: TileGrid, k: int, reach: int = 1) -> list[int]:
+    """Tile k and the tiles up to ``reach`` rows and columns away: where its window can reach."""
     i, j = divmod(k, grid.cols)
     return [
         a * grid.cols + b
-        for a in range(max(i - 1, 0), min(i + 2, grid.rows))
-        for b in range(max(j - 1, 0), min(j + 2, grid.cols))
+        for a in range(max(i - reach, 0), min(i + reach + 1, grid.rows))
+        for b in range(max(j - reach, 0), min(j + reach + 1, grid.cols))
     ]
 
 
 def _register_tile(
     k: int, c: np.ndarray, source: np.ndarray, vehicle: np.ndarray, start: np.ndarray, cfg: MapToVehicleConfig
 ) -> TileResult:
-    half = cfg.tile_m / 2 + cfg.target_margin_m
+    half = window_half_m(cfg) + cfg.target_margin_m
     near = np.all(np.abs(vehicle[:, :2] - c[:2]) <= half, axis=1)
     target = vehicle[near]
     if len(source) < cfg.min_source_points or len(target) < cfg.min_source_points:
