@@ -35,7 +35,7 @@ from geoalign.localize.infer import localize_window
 from geoalign.localize.raster import AerialMaps
 from geoalign.localize.samples import OnlineRasterBuilder
 from geoalign.track.batch import BatchTracker
-from geoalign.track.calibration import read_sigma_scale
+from geoalign.track.calibration import read_error_correlation, read_sigma_scale
 from geoalign.track.tracker import Tracker
 from geoalign.track.window import TrackWindow, replay_windows
 
@@ -79,7 +79,14 @@ def main() -> None:
     if not inside.all():
         raise SystemExit("the windows leave the labels' time span: choose another --first-spin")
     poses = se2.from_se3(T)
-    tracker = Tracker(model, maps, store.meta.T_vehicle_lidar, prior=poses[0], sigma_scale=read_sigma_scale(args.model))
+    tracker = Tracker(
+        model,
+        maps,
+        store.meta.T_vehicle_lidar,
+        prior=poses[0],
+        sigma_scale=read_sigma_scale(args.model),
+        error_correlation=read_error_correlation(args.model),
+    )
     builder = OnlineRasterBuilder(store, labels, cfg)
     rng = np.random.default_rng(0)
     track_s, window_s, wide = [], [], []
@@ -123,7 +130,7 @@ def batch_main(args: argparse.Namespace, sizes: list[int]) -> None:
     model, cfg, modality = api.load_model(args.model)
     labels = api.resolve_labels(store, args.labels, modality)
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
-    scale = read_sigma_scale(args.model)
+    scale, corr = read_sigma_scale(args.model), read_error_correlation(args.model)
     starts = stretch_starts(store, cfg, max(sizes), args.steps)
 
     def streams(b: int) -> tuple[list, np.ndarray]:
@@ -147,7 +154,15 @@ def batch_main(args: argparse.Namespace, sizes: list[int]) -> None:
     last = None
     for b in sizes:
         its, priors = streams(b)
-        bt = BatchTracker(model, maps, store.meta.T_vehicle_lidar, priors=priors, sigma_scale=scale, device=args.device)
+        bt = BatchTracker(
+            model,
+            maps,
+            store.meta.T_vehicle_lidar,
+            priors=priors,
+            sigma_scale=scale,
+            device=args.device,
+            error_correlation=corr,
+        )
         seconds, out = 0.0, []
         for k in range(args.steps):
             rows = window_rows(its)
@@ -161,7 +176,16 @@ def batch_main(args: argparse.Namespace, sizes: list[int]) -> None:
     b, batched = last
     its, priors = streams(b)
     singles = [
-        Tracker(model, maps, store.meta.T_vehicle_lidar, prior=p, sigma_scale=scale, device=args.device) for p in priors
+        Tracker(
+            model,
+            maps,
+            store.meta.T_vehicle_lidar,
+            prior=p,
+            sigma_scale=scale,
+            device=args.device,
+            error_correlation=corr,
+        )
+        for p in priors
     ]
     seconds, diff = 0.0, 0.0
     for k in range(args.steps):

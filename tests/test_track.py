@@ -280,3 +280,71 @@ def test_a_batch_of_tracks_equals_the_tracks_stepped_alone(tiny_store, tiny_mode
             if a.measurement is not None:
                 np.testing.assert_allclose(b.measurement, a.measurement, atol=1e-3)
                 np.testing.assert_allclose(b.measurement_sigma, a.measurement_sigma, rtol=1e-3)
+
+
+def correlated_errors(n: int, rng: np.random.Generator, share: float, length_m: float, step_m: float) -> np.ndarray:
+    """(n,3) measurement errors with SIGMA's variance, ``share`` of it a Gauss-Markov bias of
+    correlation length ``length_m`` (windows ``step_m`` apart), the rest white."""
+    phi = math.exp(-step_m / length_m)
+    bias = np.zeros((n, 3))
+    bias[0] = rng.normal(0.0, math.sqrt(share) * SIGMA)
+    for k in range(1, n):
+        bias[k] = phi * bias[k - 1] + rng.normal(0.0, math.sqrt(share * (1 - phi**2)) * SIGMA)
+    return bias + rng.normal(0.0, math.sqrt(1 - share) * SIGMA, (n, 3))
+
+
+def test_errors_that_persist_from_window_to_window_are_modelled_by_the_bias_state() -> None:
+    """Measurement errors 80 % correlated over 50 m (the same scene seen from overlapping rasters):
+    the plain filter averages them as independent and is overconfident; with the bias state
+    (share, length) it is consistent. Share 0 is the plain filter exactly."""
+    cfg = TrackerConfig()
+    rng = np.random.default_rng(11)
+    truth, odometry = drive(600, rng, cfg)
+    e = correlated_errors(len(truth), rng, 0.8, 50.0, 5.0)
+    meas = np.array([se2.compose(p, d) for p, d in zip(truth, e)])
+    prior_cov = np.diag([1.5**2, 1.5**2, math.radians(1.5) ** 2])
+
+    def nees(share: np.ndarray | None, length: float = 50.0) -> tuple[float, list]:
+        f = TrackFilter(cfg, truth[0], prior_cov, share, length)
+        steps = []
+        for k in range(len(truth)):
+            if k:
+                f.predict(odometry[k - 1])
+            steps.append(f.correct(Measurement(meas[k], SIGMA)))
+        err = errors(truth, np.array([s.pose for s in steps]))[20:]
+        cov = np.array([s.cov for s in steps])[20:]
+        return float(np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err).mean()), steps
+
+    plain, plain_steps = nees(None)
+    zero, zero_steps = nees(np.zeros(3))
+    biased, _ = nees(np.full(3, 0.8))
+    assert plain > 6.0, plain  # overconfident: measured 2-4x its dof
+    assert 1.5 < biased < 4.5, biased  # dof 3
+    for a, b in zip(plain_steps, zero_steps, strict=True):
+        np.testing.assert_allclose(b.pose, a.pose, atol=1e-12)
+        np.testing.assert_allclose(b.cov, a.cov, atol=1e-15)
+
+
+def test_error_correlation_recovers_a_persistent_share_and_its_length() -> None:
+    """Samples every 2 m along blocks of a road, normalised errors 60 % a Gauss-Markov bias of
+    correlation length 15 m on x, independent on y, a bias that never decays on yaw."""
+    from geoalign.track.calibration import error_correlation
+
+    rng = np.random.default_rng(2)
+    blocks, per_block, step = 40, 50, 2.0
+    run = np.repeat([f"run_{b % 3}" for b in range(blocks)], per_block)
+    spin = np.concatenate([b * 1000 + np.arange(per_block) * 2 for b in range(blocks)])
+    xy = np.column_stack(
+        [np.tile(np.arange(per_block) * step, blocks), np.repeat(np.arange(blocks) * 500.0, per_block)]
+    )
+    z = np.empty((len(run), 3))
+    for b in range(blocks):
+        sl = slice(b * per_block, (b + 1) * per_block)
+        z[sl] = correlated_errors(per_block, rng, 0.6, 15.0, step) / SIGMA
+        z[sl, 1] = rng.normal(size=per_block)
+        z[sl, 2] = math.sqrt(0.6) * rng.normal() + math.sqrt(0.4) * rng.normal(size=per_block)
+    share, length = error_correlation(z, run, spin, xy, extent_m=51.2)
+    # near pairs (<= 12.8 m, 6 m on average) see 0.6 exp(-6/15) = 0.4 of the share
+    assert 0.25 < share[0] < 0.55 and 8.0 < length[0] < 30.0, (share, length)
+    assert share[1] < 0.08  # independent
+    assert 0.45 < share[2] < 0.75 and length[2] > 100.0  # no decay within the extent

@@ -28,7 +28,12 @@ from geoalign.localize.labels import LabelSource
 from geoalign.localize.raster import AerialMaps
 from geoalign.localize.train import torch_threads
 from geoalign.progress import NullProgress, Progress
-from geoalign.track.calibration import calibrate_sigma, read_calibration, write_calibration
+from geoalign.track.calibration import (
+    calibrate_sigma,
+    calibration_correlation,
+    read_calibration,
+    write_calibration,
+)
 from geoalign.track.config import TrackerConfig
 from geoalign.track.figure import track_figure
 from geoalign.track.log import TrackLog
@@ -192,7 +197,7 @@ def _sigma_scale(
     if sigma == "raw":
         return np.ones(3), None
     stored = read_calibration(model_dir) if model_dir is not None else None
-    if stored is None:
+    if stored is None or "correlated_share" not in stored:  # none, or made before correlations were
         cal = calibrate_sigma(store, model, labels, floor=sigma_floor(model.cfg, config))
         if model_dir is not None:
             write_calibration(model_dir, cal)
@@ -222,6 +227,7 @@ def run_track(
     last_spin: int | None = None,
     figure: bool = True,
     progress: Progress | None = None,
+    error_correlation: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TrackRunResult:
     """Track ``run`` from the label pose at its first window moved by ``start_offset`` (m, m,
     deg), write the trajectory, the report and the figure into ``out_dir``."""
@@ -232,6 +238,8 @@ def run_track(
         raise GeoalignError(f"unknown run {run!r}; the store has {', '.join(store.run_names)}")
     config = config or TrackerConfig()
     scale, calibration = _sigma_scale(store, model, model_dir, labels, sigma, config)
+    if error_correlation is None and calibration is not None:
+        error_correlation = calibration_correlation(calibration)
     windows = list(replay_windows(store, run, cfg, first_spin=first_spin, last_spin=last_spin))
     if not windows:
         raise GeoalignError(f"run {run}: no complete window with odometry between the given spins")
@@ -241,7 +249,15 @@ def run_track(
     dx, dy, dyaw = start_offset
     prior = se2.compose(se2.from_se3(T0[0]), np.array([dx, dy, np.radians(dyaw)]))
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
-    tracker = Tracker(model, maps, store.meta.T_vehicle_lidar, prior=prior, cfg=config, sigma_scale=scale)
+    tracker = Tracker(
+        model,
+        maps,
+        store.meta.T_vehicle_lidar,
+        prior=prior,
+        cfg=config,
+        sigma_scale=scale,
+        error_correlation=error_correlation,
+    )
     estimates = []
     with torch_threads(cfg.cpu_threads), progress.stage(f"track {run}", total=len(windows)) as bar:
         for w in windows:
@@ -263,6 +279,12 @@ def run_track(
             "sigma": sigma,
             "calibration": _clean(calibration),
             "tracker": tracker.cfg.to_dict(),
+            "error_correlation": None
+            if error_correlation is None or not tracker.cfg.correlated_errors
+            else {
+                "share": [float(v) for v in error_correlation[0]],
+                "length_m": [float(v) if np.isfinite(v) else None for v in error_correlation[1]],
+            },
             "truth_frame": labels.truth_frame if truth is not None else None,
         }
     )

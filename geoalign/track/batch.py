@@ -45,6 +45,7 @@ class BatchTracker:
         sigma_scale: np.ndarray | None = None,
         prior_sigma: np.ndarray | None = None,
         device: str | torch.device | None = None,
+        error_correlation: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         priors = np.asarray(priors, dtype=np.float64)
         if priors.ndim != 2 or priors.shape[1] != 3 or len(priors) == 0:
@@ -52,7 +53,14 @@ class BatchTracker:
         self.model = (model if device is None else model.to(device)).eval()
         self.tracks = [
             Tracker(
-                self.model, maps, T_vehicle_lidar, prior=p, cfg=cfg, sigma_scale=sigma_scale, prior_sigma=prior_sigma
+                self.model,
+                maps,
+                T_vehicle_lidar,
+                prior=p,
+                cfg=cfg,
+                sigma_scale=sigma_scale,
+                prior_sigma=prior_sigma,
+                error_correlation=error_correlation,
             )
             for p in priors
         ]

@@ -12,6 +12,7 @@ made for other weights (the folder retrained since: ``model_digest``) is ignored
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -26,7 +27,14 @@ from geoalign.errors import GeoalignError
 from geoalign.io.atomic import atomic_write_text
 from geoalign.io.store import DatasetStore
 from geoalign.localize.labels import LabelSource
-from geoalign.localize.samples import LocalizerDataset, build_sample_set, fixed_keys, select_samples, validation_mask
+from geoalign.localize.samples import (
+    VAL_BLOCK_SPINS,
+    LocalizerDataset,
+    build_sample_set,
+    fixed_keys,
+    select_samples,
+    validation_mask,
+)
 
 if TYPE_CHECKING:
     from geoalign.localize.baseline import NCCBaseline
@@ -47,6 +55,10 @@ class SigmaCalibration:
     samples: int
     rms_z_before: np.ndarray  # (3,) per-axis RMS of error / sigma
     info: dict[str, Any]
+    # errors that persist from window to window (error_correlation): the share of each axis'
+    # variance that is correlated, and its correlation length along the road
+    correlated_share: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    correlation_length_m: np.ndarray = dataclasses.field(default_factory=lambda: np.full(3, np.inf))
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -58,6 +70,8 @@ class SigmaCalibration:
             "outlier_fraction": self.outlier_fraction,
             "samples": self.samples,
             "rms_z_before": [float(v) for v in self.rms_z_before],
+            "correlated_share": [float(v) for v in self.correlated_share],
+            "correlation_length_m": [float(v) if np.isfinite(v) else None for v in self.correlation_length_m],
             "dof": 3,
             **self.info,
         }
@@ -78,6 +92,46 @@ def per_axis_scale(z: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.
             break
         scale = new
     return scale, inliers
+
+
+MIN_PAIRS = 30  # per distance bin: fewer and the correlation is left at zero (the plain filter)
+
+
+def error_correlation(
+    z: np.ndarray, run: np.ndarray, spin: np.ndarray, xy: np.ndarray, extent_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(share (3,), length m (3,)) of errors that persist along the road, from normalised errors
+    ``z`` (N,3, unit variance, outliers NaN) of samples at ``xy`` (N,2) of ``run`` / ``spin``.
+
+    Pairs of samples of one validation block (same run, fewer than ``VAL_BLOCK_SPINS`` apart)
+    are binned by distance: near (up to a quarter of the raster's extent: the two rasters mostly
+    overlap) and far (up to the extent). E[z_i z_j] of the near pairs is the correlated share (not
+    extrapolated to zero distance: the conservative reading); its decay to the far pairs gives an
+    exponential correlation length, bounded by the near pairs' distance and four extents."""
+    same = (run[:, None] == run[None, :]) & (np.abs(spin[:, None] - spin[None, :]) < VAL_BLOCK_SPINS)
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    upper = np.triu(np.ones_like(same), k=1)
+    near = same & upper & (d > 0) & (d <= extent_m / 4)
+    far = same & upper & (d > extent_m / 4) & (d <= extent_m)
+    share, length = np.zeros(3), np.full(3, np.inf)
+    for ax in range(3):
+        prod = z[:, None, ax] * z[None, :, ax]
+        ok = np.isfinite(prod)
+        n_near, n_far = near & ok, far & ok
+        if n_near.sum() < MIN_PAIRS or n_far.sum() < MIN_PAIRS:
+            continue
+        r_near, r_far = float(prod[n_near].mean()), float(prod[n_far].mean())
+        if r_near <= 0:
+            continue
+        d_near, d_far = float(d[n_near].mean()), float(d[n_far].mean())
+        share[ax] = min(r_near, 0.95)
+        if r_far >= r_near:  # no decay within the extent: as long as it may be
+            length[ax] = 4 * extent_m
+        elif r_far <= 0:  # gone before the far pairs
+            length[ax] = d_near
+        else:
+            length[ax] = float(np.clip((d_far - d_near) / np.log(r_near / r_far), d_near, 4 * extent_m))
+    return share, length
 
 
 def calibrate_sigma(
@@ -118,6 +172,11 @@ def calibrate_sigma(
     e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
     z = e / s
     scale, inliers = per_axis_scale(z)
+    idx = keys[:, 0].astype(int)
+    unit = np.where(np.abs(z / scale) <= 3.0, z / scale, np.nan)
+    share, length = error_correlation(
+        unit, samples.index.run[idx], samples.index.spin[idx], samples.index.pose[idx][:, :2, 3], cfg.extent_m
+    )
     nees = np.sum(z**2, axis=1)
     nees_scaled = np.sum((z / scale) ** 2, axis=1)
     return SigmaCalibration(
@@ -129,13 +188,16 @@ def calibrate_sigma(
         outlier_fraction=float(1.0 - inliers.mean()),
         samples=len(z),
         rms_z_before=np.sqrt(np.mean(z**2, axis=0)),
+        correlated_share=share,
+        correlation_length_m=length,
         info={
             "labels": labels.name,
             "labels_digest": labels.digest(),
             "split": "validation (training region)",
             "seed": seed,
             "seconds": time.perf_counter() - start,
-            "method": "per-axis RMS of error/sigma over the 3-sigma inliers (truncation corrected)",
+            "method": "per-axis RMS of error/sigma over the 3-sigma inliers (truncation corrected); "
+            "correlation: E[z_i z_j] of sample pairs of one validation block, by distance",
         },
     )
 
@@ -188,3 +250,21 @@ def read_sigma_scale(model_dir: str | os.PathLike) -> np.ndarray:
     """The per-axis sigma scale of a model folder: ones where it has no calibration."""
     data = read_calibration(model_dir)
     return np.ones(3) if data is None else np.asarray(data["sigma_scale"], dtype=np.float64)
+
+
+def read_error_correlation(model_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray] | None:
+    """(share (3,), length m (3,)) of the model's errors that persist from window to window, from
+    its calibration; None where it has none (no calibration, or one made before it was measured)."""
+    data = read_calibration(model_dir)
+    if data is None or "correlated_share" not in data:
+        return None
+    return calibration_correlation(data)
+
+
+def calibration_correlation(data: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The (share, length) of a calibration's dict (``to_dict`` or the stored file), None without."""
+    if "correlated_share" not in data:
+        return None
+    share = np.asarray(data["correlated_share"], dtype=np.float64)
+    length = np.asarray([np.inf if v is None else v for v in data["correlation_length_m"]], dtype=np.float64)
+    return share, length

@@ -24,6 +24,11 @@ class TrackerConfig:
     process_sigma_m: float = 0.03
     process_sigma_deg: float = 0.05
     # --- measurements -----------------------------------------------------------------------------
+    # the matcher's errors persist from window to window (overlapping rasters see the same
+    # scene): model them as a bias state with the share and length its calibration measured
+    # (PoseEKF). Off by default: with a model whose sigma is the same everywhere it trades the
+    # ring road's NEES for the city's lateral accuracy (docs/tracking.md, consistency)
+    correlated_errors: bool = False
     gate_probability: float = 0.997  # chi-square(3) quantile of the Mahalanobis gate
     edge_cells: float = 1.0  # an estimate this close to the search window's edge is rejected
     # a softmax collapsed onto one cell claims a precision the grid cannot give (the NCC baseline

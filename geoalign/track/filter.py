@@ -77,9 +77,18 @@ def odometry_cov(increment: np.ndarray, cfg: TrackerConfig) -> np.ndarray:
 class TrackFilter:
     """See the module docstring. Start it from a prior pose and covariance (mode ``acquiring``)."""
 
-    def __init__(self, cfg: TrackerConfig, prior_pose: np.ndarray, prior_cov: np.ndarray) -> None:
+    def __init__(
+        self,
+        cfg: TrackerConfig,
+        prior_pose: np.ndarray,
+        prior_cov: np.ndarray,
+        bias_share: np.ndarray | None = None,
+        bias_length_m: float | np.ndarray = float("inf"),
+    ) -> None:
+        """``bias_share``, ``bias_length_m``: the matcher's correlated errors (``PoseEKF``;
+        ``calibration.read_error_correlation``); none by default."""
         self.cfg = cfg
-        self.ekf = PoseEKF(prior_pose, prior_cov)
+        self.ekf = PoseEKF(prior_pose, prior_cov, bias_share, bias_length_m)
         self.mode = "acquiring"
         self.rejections = 0
         self.candidate: PoseEKF | None = None

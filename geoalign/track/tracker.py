@@ -83,7 +83,9 @@ class TrackEstimate:
 class Tracker:
     """See the module docstring. ``sigma_scale``: per-axis factors on the model's sigma
     (``calibration.read_sigma_scale``); ``prior_sigma``: the cold-start 1-sigma (x m, y m,
-    yaw rad), default the config's; ``device``: moves the model there first."""
+    yaw rad), default the config's; ``device``: moves the model there first;
+    ``error_correlation``: (share (3,), length m) of the matcher's errors that persist from window
+    to window (``calibration.read_error_correlation``; ``PoseEKF``), default none."""
 
     def __init__(
         self,
@@ -96,6 +98,7 @@ class Tracker:
         sigma_scale: np.ndarray | None = None,
         prior_sigma: np.ndarray | None = None,
         device: str | torch.device | None = None,
+        error_correlation: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         # device: where the model runs ("cpu", "cuda"); None leaves it where it is
         self.model, self.maps = (model if device is None else model.to(device)).eval(), maps
@@ -109,7 +112,11 @@ class Tracker:
             prior_sigma = np.array(
                 [self.cfg.prior_sigma_m, self.cfg.prior_sigma_m, math.radians(self.cfg.prior_sigma_deg)]
             )
-        self.filter = TrackFilter(self.cfg, np.asarray(prior, dtype=np.float64), np.diag(np.asarray(prior_sigma) ** 2))
+        use = error_correlation is not None and self.cfg.correlated_errors
+        share, length = error_correlation if use else (None, np.inf)  # type: ignore[misc]
+        self.filter = TrackFilter(
+            self.cfg, np.asarray(prior, dtype=np.float64), np.diag(np.asarray(prior_sigma) ** 2), share, length
+        )
         self._last_odometry: np.ndarray | None = None
         self._z: float | None = None  # the last height used, and the odometry's height then
         self._z_odometry: float | None = None
