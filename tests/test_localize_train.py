@@ -196,3 +196,26 @@ def test_a_trained_tiny_model_beats_its_prior(tiny_store, tmp_path) -> None:
     # measured 0.62 m against the prior's 0.83 m, 1.48 deg against 1.74 deg (600 steps, 40 samples)
     assert res.metrics["horizontal"]["rms_m"] < 0.85 * prior_rms
     assert res.metrics["yaw"]["rms_deg"] < np.degrees(np.sqrt(np.mean(prior[:, 2] ** 2)))
+
+
+def test_sigma_target_error_trains_sigma_on_the_models_own_error(train_set, labels, cfg) -> None:
+    """``sigma_target="error"``: the sigma term's target is 1.4826 |mu - mu_hat| (floored), not
+    the label's sigma; the default keeps the label's."""
+    from geoalign.localize.train import ERROR_TO_SIGMA, _Run
+
+    ds = LocalizerDataset(train_set, labels, "rgb+dsm", cfg)
+    batch = [ds[k] for k in fixed_keys(train_set.pool(), 4, cfg, seed=1)]
+    b = {k: torch.stack([x[k] for x in batch]) for k in batch[0]}
+    losses = {}
+    for target in ("labels", "error"):
+        run = _Run(dataclasses.replace(cfg, sigma_target=target), "rgb+dsm", torch.device("cpu"))
+        with torch.no_grad():
+            losses[target], out = run.loss(b)
+        floor = torch.as_tensor(cfg.sigma_floor(), dtype=torch.float32)
+        own = torch.maximum(ERROR_TO_SIGMA * (out["mu"] - b["target"]).abs(), floor)
+        sigma_hat = b["sigma"] if target == "labels" else own
+        expected = localization_loss(out["mu"], out["sigma"], b["target"], sigma_hat, cfg.alpha_xy, cfg.alpha_yaw)
+        assert float(losses[target]) == pytest.approx(float(expected), rel=1e-6)
+    assert float(losses["labels"]) != pytest.approx(float(losses["error"]), rel=1e-3)
+    with pytest.raises(GeoalignError, match="sigma_target"):
+        localizer_preset("tiny", sigma_target="nll")

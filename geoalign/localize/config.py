@@ -54,6 +54,10 @@ class LocalizerConfig:
     alpha_yaw: float = 0.2  # weight of |sigma - sigma_hat| for yaw (loss in degrees)
     sigma_floor_px: float = 0.5  # sigma_hat >= this many cells (x, y) ...
     sigma_floor_yaw_steps: float = 0.5  # ... and this many yaw steps
+    # what sigma_hat is: "labels" (the label's sigma, floored: the reference's loss) or "error"
+    # (the model's own error, 1.4826 |mu - mu_hat| without gradient, floored: sigma then learns
+    # where the model is wrong; the L1 optimum is the error's Gaussian-equivalent sigma)
+    sigma_target: str = "labels"
     # --- training ------------------------------------------------------------------------------
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -139,6 +143,8 @@ def _problems(c: LocalizerConfig) -> list[str]:
         p.append(f"perturb_yaw_deg ({c.perturb_yaw_deg}) exceeds yaw_range_deg ({c.yaw_range_deg})")
     if c.correlation not in ("auto", "fft", "conv"):
         p.append(f"correlation must be 'auto', 'fft' or 'conv', got {c.correlation!r}")
+    if c.sigma_target not in ("labels", "error"):
+        p.append(f"sigma_target must be 'labels' or 'error', got {c.sigma_target!r}")
     if c.yaw_representation not in ("rotated", "polar"):
         p.append(f"yaw_representation must be 'rotated' or 'polar', got {c.yaw_representation!r}")
     elif c.yaw_representation == "polar":

@@ -40,6 +40,7 @@ from geoalign.localize.samples import (
 )
 from geoalign.progress import NullProgress, Progress
 
+ERROR_TO_SIGMA = 1.4826  # the median of |e| is 0.6745 sigma for a Gaussian error (sigma_target "error")
 CHECKPOINT, MODEL, CURVE, META, CACHE = "checkpoint.pt", "model.pt", "curve.json", "meta.json", "cache"
 # config fields that may change between an interrupted run and its resumption
 _RESUMABLE = ("steps", "workers", "val_every", "checkpoint_every", "cpu_threads")
@@ -109,6 +110,7 @@ class _Run:
         torch.manual_seed(cfg.seed)
         self.cfg, self.device = cfg, device
         self.model = Localizer(cfg, modality).to(device)
+        self.floor = torch.as_tensor(cfg.sigma_floor(), dtype=torch.float32, device=device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.step = 0
         self.losses: list[float] = []
@@ -137,6 +139,8 @@ class _Run:
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
             out = self.model(on, ae)
         tgt, sig = batch["target"].to(self.device), batch["sigma"].to(self.device)
+        if self.cfg.sigma_target == "error":  # sigma learns the model's own error (config.py)
+            sig = torch.maximum(ERROR_TO_SIGMA * (out["mu"].detach().float() - tgt).abs(), self.floor)
         return localization_loss(out["mu"], out["sigma"], tgt, sig, self.cfg.alpha_xy, self.cfg.alpha_yaw), out
 
     def train_step(self, batch: dict[str, torch.Tensor]) -> float:
