@@ -28,7 +28,7 @@ from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key, robust_gaussian
-from geoalign.graph.nodes import RunNodes
+from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled
 from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
 from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
@@ -77,12 +77,22 @@ class VehicleToMapConfig:
     # consecutive degenerate registrations share one stretch's information (shared_stretches)
     degenerate_stretches_shared: bool = True
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
+    # the odometry's scale, measured by the registrations (field unaries): one solve with the
+    # odometry this loose along-track (fraction of distance: 5x the 1 % scale error), each run's scale fitted to its
+    # solved world poses, then the graph with that scale and the normal odometry sigmas. The
+    # self-consistent graph's GNSS-fitted scale is 0.3-0.8 % off on tiny's seeds (seed 3: true
+    # 1.009, GNSS 1.004); None keeps the GNSS-fitted one (docs/notes/vehicle-to-map.md)
+    scale_pass_along_track_per_m: float | None = 0.05
 
     def __post_init__(self) -> None:
         if self.tau_s <= 0 or self.every < 1 or self.field_marginal_every < 1 or not self.rerun_max_jump_m > 0:
             raise GeoalignError(
                 f"need tau_s > 0, every >= 1, field_marginal_every >= 1 and rerun_max_jump_m > 0, "
                 f"got {self.tau_s}, {self.every}, {self.field_marginal_every}, {self.rerun_max_jump_m}"
+            )
+        if self.scale_pass_along_track_per_m is not None and not self.scale_pass_along_track_per_m > 0:
+            raise GeoalignError(
+                f"scale_pass_along_track_per_m must be > 0 or null, got {self.scale_pass_along_track_per_m}"
             )
         if self.unaries not in ("field", "pose"):
             raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
@@ -209,12 +219,13 @@ def with_degenerate_reregistered(
 
 
 def map_consistent_base(
-    sc: SelfConsistentGraph, graph_cfg: GraphConfig, cfg: VehicleToMapConfig
+    sc: SelfConsistentGraph, graph_cfg: GraphConfig, cfg: VehicleToMapConfig, runs: list[RunNodes] | None = None
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """What the registrations are added to: odometry, weak GNSS and the saved loop closures, with
-    the self-consistent poses as the initial estimate."""
+    """What the registrations are added to: odometry (at the scale the self-consistent solve gave
+    it), weak GNSS and the saved loop closures, with the self-consistent poses as the initial
+    estimate; ``runs``: the nodes with their odometry as given (default ``solved_scale_runs``)."""
     weak_gnss = dataclasses.replace(graph_cfg.gnss, sigma_floor_m=cfg.gnss_sigma_floor_m)
-    graph, _ = base_graph(sc.runs, dataclasses.replace(graph_cfg, gnss=weak_gnss))
+    graph, _ = base_graph(runs or solved_scale_runs(sc), dataclasses.replace(graph_cfg, gnss=weak_gnss))
     for lc in sc.loops:
         graph.add(
             loop_factor(
@@ -233,6 +244,36 @@ def map_consistent_base(
     return graph, initial
 
 
+def solved_scale_runs(sc: SelfConsistentGraph) -> list[RunNodes]:
+    """The runs' odometry rescaled to the self-consistent poses. Rebuilt nodes carry the raw
+    odometry, whose scale error (0.3-0.9 % on tiny's seeds) the world-frame poses of the
+    map-consistent graph would otherwise follow; the field then soaks up the stretch as a false
+    gradient and carries it from the features to the car (tiny seed 4: 0.109 -> 0.048 m)."""
+    return [rescaled(run, fitted_scale(run.T_odom, T)) for run, T in zip(sc.runs, sc.T)]
+
+
+def registration_scaled_runs(
+    sc: SelfConsistentGraph, use: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig
+) -> list[RunNodes]:
+    """The runs' odometry rescaled to what the registrations say: the field graph solved with
+    the odometry free along-track (``scale_pass_along_track_per_m``), each run's scale fitted to its
+    world poses there. GNSS (a 0.5 m floor, biased) fixes the scale only to a few 0.1 %, and
+    at 1 % along-track sigma the final graph would keep most of that error (tiny seeds 0-10, the
+    same registrations: worst 0.118 -> 0.097 m, RMS over the seeds 0.064 -> 0.058 m, median 0.046
+    -> 0.050 m)."""
+    runs = solved_scale_runs(sc)
+    if cfg.scale_pass_along_track_per_m is None or not use:
+        return runs
+    free = dataclasses.replace(
+        graph_cfg, odometry=dataclasses.replace(graph_cfg.odometry, translation_per_m=cfg.scale_pass_along_track_per_m)
+    )
+    _, values, _, _ = field_solution(sc, use, free, cfg, runs)
+    return [
+        rescaled(run, fitted_scale(run.T_odom, pose_matrices(values, [node_key(r, k) for k in range(len(run))])))
+        for r, run in enumerate(runs)
+    ]
+
+
 def map_consistent_graph(
     sc: SelfConsistentGraph,
     unaries: list[NodeResult],
@@ -247,7 +288,8 @@ def map_consistent_graph(
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(sc.T)]
     use = [u for u in unaries if u.accepted]
     if cfg.unaries == "field":
-        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg)
+        runs = registration_scaled_runs(sc, use, graph_cfg, cfg)
+        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs)
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = (
             [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
@@ -266,10 +308,16 @@ def map_consistent_graph(
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
 
 
-def field_solution(sc: SelfConsistentGraph, unaries: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig):
-    """The base graph plus the accepted registrations as field measurements, solved: (final graph,
-    values, field grid, pruned indices into the accepted)."""
-    graph, initial = map_consistent_base(sc, graph_cfg, cfg)
+def field_solution(
+    sc: SelfConsistentGraph,
+    unaries: list[NodeResult],
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    runs: list[RunNodes] | None = None,
+):
+    """The base graph (of ``runs``, see map_consistent_base) plus the accepted registrations as
+    field measurements, solved: (final graph, values, field grid, pruned indices into the accepted)."""
+    graph, initial = map_consistent_base(sc, graph_cfg, cfg, runs)
     use = [u for u in unaries if u.accepted]
     return solve_with_field(
         graph,
