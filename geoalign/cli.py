@@ -421,10 +421,16 @@ def track(
     ),
     modality: str = typer.Option(None, "--modality", help="Needed for the baseline; a model knows its own."),
     preset: str = typer.Option("demo", "--preset", help="The baseline's geometry: localizer preset."),
+    correlated_errors: bool = typer.Option(
+        False,
+        "--correlated-errors",
+        help="Model the matcher's errors that persist from window to window (a bias state; docs/tracking.md).",
+    ),
 ) -> None:
     """Track a run window by window: the localizer fused with the odometry (docs/tracking.md)."""
     from geoalign import api
     from geoalign.progress import RichProgress
+    from geoalign.track.config import TrackerConfig
 
     progress = RichProgress()
     with progress.running():
@@ -436,6 +442,7 @@ def track(
             start_offset=start_offset,
             out=out,
             sigma=sigma,
+            config=TrackerConfig(correlated_errors=correlated_errors),
             modality=modality,
             preset=preset,
             progress=progress,

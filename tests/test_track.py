@@ -348,3 +348,18 @@ def test_error_correlation_recovers_a_persistent_share_and_its_length() -> None:
     assert 0.25 < share[0] < 0.55 and 8.0 < length[0] < 30.0, (share, length)
     assert share[1] < 0.08  # independent
     assert 0.45 < share[2] < 0.75 and length[2] > 100.0  # no decay within the extent
+
+
+def test_track_command_with_correlated_errors(tiny_store, tiny_model, tmp_path) -> None:
+    """``geoalign track --correlated-errors``: the filter runs with the calibration's bias state."""
+    from geoalign.cli import app
+
+    args = ["track", str(tiny_store.root), "--model", str(tiny_model), "--run", "run_01", "--labels", "truth"]
+    result = CliRunner().invoke(app, [*args, "--correlated-errors", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "report.json").read_text())
+    cal = json.loads((tiny_model / "calibration.json").read_text())
+    assert report["tracker"]["correlated_errors"] is True
+    assert report["error_correlation"]["share"] == pytest.approx(cal["correlated_share"])
+    assert all(0.0 <= v <= 0.95 for v in cal["correlated_share"]) and len(cal["correlation_length_m"]) == 3
+    assert report["frames"] > 50 and np.isfinite(report["rms_lateral_m"])
