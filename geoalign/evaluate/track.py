@@ -227,7 +227,7 @@ def run_track(
     last_spin: int | None = None,
     figure: bool = True,
     progress: Progress | None = None,
-    error_correlation: tuple[np.ndarray, np.ndarray] | None = None,
+    error_correlation: tuple[np.ndarray, np.ndarray | float] | None = None,
 ) -> TrackRunResult:
     """Track ``run`` from the label pose at its first window moved by ``start_offset`` (m, m,
     deg), write the trajectory, the report and the figure into ``out_dir``."""
@@ -282,8 +282,11 @@ def run_track(
             "error_correlation": None
             if error_correlation is None or not tracker.cfg.correlated_errors
             else {
-                "share": [float(v) for v in error_correlation[0]],
-                "length_m": [float(v) if np.isfinite(v) else None for v in error_correlation[1]],
+                "share": [float(v) for v in np.broadcast_to(np.asarray(error_correlation[0], dtype=float), (3,))],
+                "length_m": [
+                    float(v) if np.isfinite(v) else None
+                    for v in np.broadcast_to(np.asarray(error_correlation[1], dtype=float), (3,))
+                ],
             },
             "truth_frame": labels.truth_frame if truth is not None else None,
         }
