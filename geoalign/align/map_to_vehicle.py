@@ -56,7 +56,8 @@ class MapToVehicleConfig:
     # points), not over the tile alone: a 32 m tile is often bare road or one wall, its yaw poorly
     # held (0.2-0.5 deg against a truth-placed vehicle map) and its xy errors 0.1-0.2 m; a 64 m
     # window holds crossings and buildings on both sides. tiny seeds 0-10 (docs/notes/
-    # map-to-vehicle-seeds.md): worst 0.217 -> 0.178 m, median 0.096 -> 0.088 m; 1.5 and 3 did worse
+    # map-to-vehicle-seeds.md): worst 0.217 -> 0.178 m, median 0.096 -> 0.088 m; 1.5 and 3 did worse;
+    # hard seeds 0, 4, 7: 0.239 / 0.289 / 0.160 -> 0.205 / 0.209 / 0.214 m (7 loses: clutter in windows)
     window_tiles: float = 2.0
     target_margin_m: float = 4.0  # vehicle points this far beyond the window: room to slide
     mask_voxel_m: float = 2.0  # DSM points only in (dilated) voxels the vehicle map occupies
