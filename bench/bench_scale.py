@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -159,8 +160,13 @@ def solve_case(args: argparse.Namespace) -> dict:
             out.update(marginals_s=time.perf_counter() - t2, marginals=len(cov))
     T = pose_matrices(result, keys)
     np.save(args.save, T[:, :3, 3]) if args.save else None
-    out["peak_rss_mb_driver"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out["peak_rss_mb_largest_worker"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    me, workers = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    out["peak_rss_mb_driver"] = me.ru_maxrss / 1024
+    out["peak_rss_mb_largest_worker"] = workers.ru_maxrss / 1024
+    # CPU time beside wall time: on a shared machine the wall time says as much about the others' load
+    out["cpu_s_driver"] = me.ru_utime + me.ru_stime
+    out["cpu_s_workers"] = workers.ru_utime + workers.ru_stime
+    out["load_average_1min_at_end"] = os.getloadavg()[0]
     return out
 
 

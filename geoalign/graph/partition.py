@@ -43,9 +43,9 @@ from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, usi
 @dataclass(frozen=True)
 class PartitionSolveConfig:
     max_iterations: int = 100
-    # stop when a step lowers the error by less than this fraction (gtsam's LM stops at 1e-7: at
-    # 1e-8 the partitioned solve reaches gtsam's iterate, 10^4 laps: the same 7 iterations)
-    relative_error_tol: float = 1e-8
+    # stop when a step lowers the error by less than this fraction: gtsam's LM rule (1e-7), so
+    # both stop at the same iterate (10^6 laps at 1e-8: one iteration more, 0.04 mm further)
+    relative_error_tol: float = 1e-7
     step_tol: float = 1e-5  # ... or moves no pose by more than this (m, rad)
     lambda_initial: float = 1e-5  # LM damping λ·I, as gtsam's default
     lambda_factor: float = 10.0
