@@ -28,7 +28,7 @@ from geoalign.align.vehicle_to_map import (
 )
 from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
 from geoalign.config import to_dict
-from geoalign.graph.config import GraphConfig
+from geoalign.graph.config import GraphConfig, digest_fields
 from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent, read_trajectories
 from geoalign.io.checkpoint import Checkpoint
 from geoalign.io.digests import digest_files
@@ -105,7 +105,7 @@ def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig, graph_cf
         ),
         "aerial": digest_files([store.root / AERIAL_FILES["dsm"]], store_root=store.root),
         "config": digest_config(dataclasses.asdict(cfg)),
-        "graph_config": digest_config(dataclasses.asdict(graph_cfg)),  # its noise models shape the solve
+        "graph_config": digest_config(digest_fields(graph_cfg)),  # its noise models shape the solve
     }
 
 
