@@ -227,7 +227,7 @@ def run_track(
     last_spin: int | None = None,
     figure: bool = True,
     progress: Progress | None = None,
-    error_correlation: tuple[np.ndarray, np.ndarray | float] | None = None,
+    error_correlation: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TrackRunResult:
     """Track ``run`` from the label pose at its first window moved by ``start_offset`` (m, m,
     deg), write the trajectory, the report and the figure into ``out_dir``."""

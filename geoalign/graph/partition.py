@@ -256,7 +256,7 @@ class SharedPartitions:
         self.rows = [np.array([index[k] for k in p.keys], dtype=np.int64) for p in partitions]
 
     def step(self, poses: np.ndarray, lam: float, sep_steps: list[np.ndarray] | None, lam_next: float):
-        steps = sep_steps or [None] * len(self.parts)
+        steps: list[np.ndarray | None] = list(sep_steps) if sep_steps else [None] * len(self.parts)
         items = [
             StepItem(h, self.solve, self.budget, poses[r], lam, s, lam_next)
             for h, r, s in zip(self.handles, self.rows, steps)
@@ -264,7 +264,8 @@ class SharedPartitions:
         return run_ordered(self.ex, _step_task, self.none, items)
 
     def release(self) -> None:
-        for h in [self.none, *self.handles]:
+        self.ex.release(self.none)
+        for h in self.handles:
             self.ex.release(h)
 
 

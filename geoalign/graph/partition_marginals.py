@@ -65,7 +65,8 @@ def _interior_task(shared: Shared[None], item: MarginalItem) -> np.ndarray:
         for i in range(bayes_net.size()):
             joint.push_back(bayes_net.at(i))
         # the separators' Gaussian as one square-root factor: R^T R = Σ^-1
-        R = np.linalg.cholesky(np.linalg.inv(item.separator_cov)).T
+        assert item.separator_cov is not None  # a partition with separators always gets theirs
+        R = np.linalg.cholesky(np.linalg.inv(np.asarray(item.separator_cov, dtype=np.float64))).T
         terms = [(k, R[:, 6 * j : 6 * j + 6]) for j, k in enumerate(part.separators)]
         n = R.shape[0]
         joint.push_back(gtsam.GaussianConditional(terms, len(terms), np.zeros(n), gtsam.noiseModel.Unit.Create(n)))

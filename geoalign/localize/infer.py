@@ -93,7 +93,7 @@ def localize_batch(model: Localizer | NCCBaseline, online_rasters, aerial_patche
     prior frame. Every module acts per sample (GroupNorm, one correlation group per item), so each
     equals its single-frame ``localize`` to float rounding."""
     stack = [
-        np.stack([getattr(a, "data", a) for a in x]) if isinstance(x, (list, tuple)) else x
+        np.stack([np.asarray(getattr(a, "data", a)) for a in x]) if isinstance(x, (list, tuple)) else x
         for x in (online_rasters, aerial_patches)
     ]
     on, ae = prepare_inputs(model, *stack)
