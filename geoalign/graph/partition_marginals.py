@@ -11,7 +11,8 @@ graph reaches I only through S_p, so the joint marginal of (I, S_p) is p(I | S_p
 A partition's task puts its Bayes net and a Gaussian on S_p with covariance Σ_{S_p} into one
 linear graph and asks ``gtsam.Marginals`` for the queried nodes: in closed form
 Σ_oo = H_oo⁻¹ + H_oo⁻¹ H_os Σ_ss H_so H_oo⁻¹, computed by gtsam. Two passes of tasks (the
-separators' factors, then the interior marginals) at the solution, undamped.
+separators' factors, then the interior marginals) at the solution, undamped. Variables are Pose3
+or vectors, as in the solve; every factor must pickle (no recipes here).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import gtsam
 import numpy as np
 
 from geoalign.graph.partition import (
+    Layout,
     Partition,
     PartitionSolveConfig,
     SharedPartitions,
@@ -38,27 +40,28 @@ class MarginalItem:
     partition: Shared[Partition]
     solve: str
     budget_nodes: int
-    poses: np.ndarray  # (n,4,4) in the partition's ``keys`` order
-    separator_cov: np.ndarray | None  # (6 S_p, 6 S_p) Σ_{S_p}, separators in the partition's order; None: first pass
+    poses: np.ndarray  # (n,4,4) its Pose3 keys, in the order of its ``keys``
+    vector: np.ndarray  # flat, in the order of its ``vector_keys()``
+    separator_cov: np.ndarray | None  # Σ_{S_p}, separators in the partition's order; None: first pass
     query: list[int]  # interior keys whose marginal is wanted
 
 
 def _remaining_task(shared: Shared[None], item: MarginalItem) -> gtsam.GaussianFactorGraph:
     """The partition's factors on its separators once its interior is eliminated (undamped)."""
     part = worker_partition(item.partition, item.solve, item.budget_nodes)
-    lin = part.graph.linearize(values_of(part.keys, item.poses))
+    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
     if not part.separators:
         return gtsam.GaussianFactorGraph()
     return lin.eliminatePartialSequential(part.interior)[1]
 
 
-def _interior_task(shared: Shared[None], item: MarginalItem) -> np.ndarray:
-    """(Q,6,6) marginal covariances of ``item.query``: the Bayes net of the interior given the
+def _interior_task(shared: Shared[None], item: MarginalItem) -> list[np.ndarray]:
+    """The marginal covariances of ``item.query``: the Bayes net of the interior given the
     separators, times the separators' Gaussian, through ``gtsam.Marginals``."""
     part = worker_partition(item.partition, item.solve, item.budget_nodes)
     if not item.query:
-        return np.zeros((0, 6, 6))
-    lin = part.graph.linearize(values_of(part.keys, item.poses))
+        return []
+    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
     joint = gtsam.GaussianFactorGraph()
     if part.separators:
         bayes_net, _ = lin.eliminatePartialSequential(part.interior)
@@ -67,16 +70,17 @@ def _interior_task(shared: Shared[None], item: MarginalItem) -> np.ndarray:
         # the separators' Gaussian as one square-root factor: R^T R = Σ^-1
         assert item.separator_cov is not None  # a partition with separators always gets theirs
         R = np.linalg.cholesky(np.linalg.inv(np.asarray(item.separator_cov, dtype=np.float64))).T
-        terms = [(k, R[:, 6 * j : 6 * j + 6]) for j, k in enumerate(part.separators)]
+        at = np.cumsum([0] + [part.dim(k) for k in part.separators])
+        terms = [(k, R[:, at[j] : at[j + 1]]) for j, k in enumerate(part.separators)]
         n = R.shape[0]
         joint.push_back(gtsam.GaussianConditional(terms, len(terms), np.zeros(n), gtsam.noiseModel.Unit.Create(n)))
     else:
         joint = lin
     zeros = gtsam.VectorValues()
     for k in part.keys:
-        zeros.insert(k, np.zeros(6))
+        zeros.insert(k, np.zeros(part.dim(k)))
     marginals = gtsam.Marginals(joint, zeros)
-    return np.array([marginals.marginalCovariance(k) for k in item.query])
+    return [marginals.marginalCovariance(k) for k in item.query]
 
 
 def partitioned_marginals(
@@ -87,29 +91,30 @@ def partitioned_marginals(
     executor: Executor | ExecutorConfig | None = None,
     cfg: PartitionSolveConfig | None = None,
 ) -> dict[int, np.ndarray]:
-    """Each key of ``query``: its (6,6) marginal covariance in ``graph`` linearised at ``values``
-    (gtsam's tangent order: rotation, translation), computed by partitions (module docstring)."""
+    """Each key of ``query``: its marginal covariance in ``graph`` linearised at ``values`` (a
+    Pose3's (6,6) in gtsam's tangent order: rotation, translation), computed by partitions
+    (module docstring)."""
     cfg = cfg or PartitionSolveConfig()
-    partitions, coordinator, separators = split(graph, part_of)
-    keys = list(values.keys())
-    index = {k: i for i, k in enumerate(keys)}
-    poses = np.array([values.atPose3(k).matrix() for k in keys])
+    layout, poses, vector = Layout.of(values)
+    partitions, coordinator, separators = split(graph, part_of, layout.vector_dims)
     wanted = set(query)
     out: dict[int, np.ndarray] = {}
     with using(executor) as ex:
-        parts = SharedPartitions(ex, partitions, index, cfg.worker_cache_nodes)
+        parts = SharedPartitions(ex, partitions, layout, cfg.worker_cache_nodes)
         try:
 
             def items(covs: list[np.ndarray | None]) -> list[MarginalItem]:
                 return [
-                    MarginalItem(h, parts.solve, parts.budget, poses[r], c, [k for k in p.interior if k in wanted])
-                    for h, r, p, c in zip(parts.handles, parts.rows, partitions, covs)
+                    MarginalItem(
+                        h, parts.solve, parts.budget, poses[r], vector[f], c, [k for k in p.interior if k in wanted]
+                    )
+                    for h, r, f, p, c in zip(parts.handles, parts.rows, parts.flats, partitions, covs)
                 ]
 
             covs: list[np.ndarray | None] = [None] * len(partitions)
             if separators:
                 remaining = run_ordered(ex, _remaining_task, parts.none, items(covs))
-                marginals = _separator_marginals(remaining, coordinator, separators, values)
+                marginals = _separator_marginals(remaining, coordinator, separators, values, layout.vector_dims)
                 covs = [_joint(marginals, p.separators) if p.separators else None for p in partitions]
                 out.update((k, marginals.marginalCovariance(k)) for k in separators if k in wanted)
             for p, cov in zip(partitions, run_ordered(ex, _interior_task, parts.none, items(covs))):
@@ -124,6 +129,7 @@ def _separator_marginals(
     coordinator: gtsam.NonlinearFactorGraph,
     separators: list[int],
     values: gtsam.Values,
+    vector_dims: dict[int, int],
 ) -> gtsam.Marginals:
     """``gtsam.Marginals`` of the separators' reduced system: every partition's remaining factors
     and the coordinator's factors linearised at ``values``."""
@@ -131,17 +137,14 @@ def _separator_marginals(
     for g in remaining:
         system.push_back(g)
     if coordinator.size():
-        sep_values = gtsam.Values()
-        for k in sorted(set(coordinator.keyVector())):
-            sep_values.insert(k, values.atPose3(k))
-        system.push_back(coordinator.linearize(sep_values))
+        system.push_back(coordinator.linearize(values))  # it reads only its own keys
     zeros = gtsam.VectorValues()
     for k in separators:
-        zeros.insert(k, np.zeros(6))
+        zeros.insert(k, np.zeros(vector_dims.get(k, 6)))
     return gtsam.Marginals(system, zeros)
 
 
 def _joint(marginals: gtsam.Marginals, keys: list[int]) -> np.ndarray:
-    """(6K,6K) joint marginal covariance of ``keys``, blocks in the order of ``keys``."""
+    """The joint marginal covariance of ``keys``, blocks in the order of ``keys``."""
     joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
     return np.block([[joint.at(a, b) for b in keys] for a in keys])

@@ -1,20 +1,22 @@
 """Which solver a graph gets: gtsam's Levenberg-Marquardt in one piece (every graph up to
 ``GraphConfig.partition_above_nodes``: tiny, demo, city) or, for a fleet-sized graph, the
 partitioned solve by regions of ``partition_cell_m`` (partition.py) with its marginals
-(partition_marginals.py), as tasks of the stage's executor."""
+(partition_marginals.py), as tasks of the stage's executor. The map-consistent graph of
+vehicle-to-map takes the same choice (its field's Python factors travel as recipes)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.partition import by_region, region_solver
+from geoalign.graph.partition import RecipeOf, by_region, region_solver
 from geoalign.graph.partition_marginals import partitioned_marginals
 from geoalign.graph.solve import interpolated_sigmas, marginal_queries, marginal_sigmas, optimize
-from geoalign.parallel import Executor
+from geoalign.parallel import Executor, ExecutorConfig
 
 
 @dataclass(frozen=True)
@@ -24,14 +26,21 @@ class GraphSolver:
 
     partitioned: bool
     cell_m: float
-    executor: Executor | None
+    executor: Executor | ExecutorConfig | None
 
     def solve(
-        self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int, stack_mb: int
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        initial: gtsam.Values,
+        max_iterations: int,
+        stack_mb: int,
+        recipes: RecipeOf | None = None,
+        places: Mapping[int, np.ndarray] | None = None,
     ) -> gtsam.Values:
+        """``recipes`` and ``places`` serve the partitioned solve only (``region_solver``)."""
         if not self.partitioned:
             return optimize(graph, initial, max_iterations, stack_mb)
-        return region_solver(self.cell_m, self.executor)(graph, initial, max_iterations, stack_mb)
+        return region_solver(self.cell_m, self.executor)(graph, initial, max_iterations, stack_mb, recipes, places)
 
     def sigmas(
         self,
@@ -51,6 +60,6 @@ class GraphSolver:
         return [interpolated_sigmas(len(k), ix, [cov[k[i]] for i in ix]) for k, ix in zip(keys, idx)]
 
 
-def graph_solver(cfg: GraphConfig, nodes: int, executor: Executor | None = None) -> GraphSolver:
+def graph_solver(cfg: GraphConfig, nodes: int, executor: Executor | ExecutorConfig | None = None) -> GraphSolver:
     """The solver for a graph of ``nodes`` poses under ``cfg``; ``executor`` runs the partitions."""
     return GraphSolver(nodes > cfg.partition_above_nodes, cfg.partition_cell_m, executor)
