@@ -15,10 +15,15 @@ that distance. Here each registration is a measurement of the field at its featu
   Gaussian-correlated field of the configured std and length gives them (constant and linear
   parts cost nothing), and a weak zero-mean level prior;
 - the map-consistent pose: X = E(x) ∘ W, E the field's local rigid transform at the car x.
+
+Above ``GraphConfig.partition_above_nodes`` the graph solves by partitions (graph/partition.py:
+the grid nodes cut with the poses by their place, the measurements sent to the workers as
+recipes); its marginal sigmas are still computed in one piece.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
@@ -29,7 +34,9 @@ import numpy as np
 from geoalign.errors import GeoalignError
 from geoalign.geometry import wrap_angle, yaw_of
 from geoalign.graph.factors import node_key, robust_gaussian
+from geoalign.graph.partition import Recipe, Recipes
 from geoalign.graph.solve import optimize_python_factors, robust_two_stage, with_large_stack
+from geoalign.graph.solver import GraphSolver
 from geoalign.registration import translation_adjoint
 
 
@@ -68,6 +75,15 @@ class FieldGrid:
 
     def key(self, row: int, col: int) -> int:
         return gtsam.symbol("F", row * self.shape[1] + col)
+
+    def places(self) -> dict[int, np.ndarray]:
+        """Every node's key and (x, y): where a partitioned solve puts it."""
+        h, w = self.shape
+        return {
+            self.key(r, c): np.array([self.x0 + c * self.spacing, self.y0 + r * self.spacing])
+            for r in range(h)
+            for c in range(w)
+        }
 
     def corners(self, xy: np.ndarray) -> list[tuple[int, float]]:
         """Bilinear (key, weight) of the four grid nodes around ``xy`` (clamped to the grid)."""
@@ -229,10 +245,12 @@ def solve_with_field(
     stack_mb: int,
     margin_m: float,
     solver: Callable[..., gtsam.Values] = optimize_python_factors,
+    partitions: GraphSolver | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
     """``base`` (world-frame poses: odometry, GNSS, loops) plus the field and the accepted
     registrations ``unaries`` (vehicle_to_map.NodeResult) as field measurements, solved robustly
-    (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM).
+    (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM), or by
+    partitions where ``partitions`` (the graph stage's choice, graph/solver.py) says so.
     Returns (final graph, values, grid, pruned indices into the accepted)."""
     grid = FieldGrid.covering(np.vstack([T[:, :2, 3] for T in T_sc]), margin_m + cfg.spacing_m, cfg.spacing_m)
     graph = gtsam.NonlinearFactorGraph(base)
@@ -259,9 +277,14 @@ def solve_with_field(
         e = measurement_error(m, v.atPose3(m.pose_key).matrix(), interpolate(v, m.corners))
         return float(e @ np.linalg.solve(m.covariance, e))
 
-    def factor(i: int, kernel: str):
-        return measurement_factor(meas[i], kernel, kernel_k[0] if kernel == "huber" else kernel_k[1])
+    recipes = Recipes()  # a CustomFactor cannot be pickled: a partition's worker makes it again
 
+    def factor(i: int, kernel: str):
+        k = kernel_k[0] if kernel == "huber" else kernel_k[1]
+        return recipes.make(Recipe(measurement_factor, (meas[i], kernel, k)))
+
+    if partitions is not None and partitions.partitioned:
+        solver = functools.partial(partitions.solve, recipes=recipes, places=grid.places())
     values, pruned, final = robust_two_stage(
         graph, values, len(meas), factor, residual2, prune_chi2, max_iterations, stack_mb, solver
     )

@@ -29,7 +29,8 @@ from geoalign.graph.build import base_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.factors import between_mahalanobis2, loop_factor, node_key, robust_gaussian
 from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled
-from geoalign.graph.solve import marginal_sigmas, pose_matrices, robust_two_stage
+from geoalign.graph.solve import pose_matrices, robust_two_stage
+from geoalign.graph.solver import GraphSolver, graph_solver
 from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
 from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
@@ -214,7 +215,7 @@ def with_degenerate_reregistered(
     map-consistent solve."""
     if not cfg.reregister_degenerate:
         return results, []
-    first, _, _ = map_consistent_graph(sc, results, graph_cfg, cfg, with_sigmas=False)
+    first, _, _ = map_consistent_graph(sc, results, graph_cfg, cfg, with_sigmas=False, executor=executor)
     return reregister_degenerate(store, sc, results, first, cfg, progress, executor)
 
 
@@ -253,7 +254,11 @@ def solved_scale_runs(sc: SelfConsistentGraph) -> list[RunNodes]:
 
 
 def registration_scaled_runs(
-    sc: SelfConsistentGraph, use: list[NodeResult], graph_cfg: GraphConfig, cfg: VehicleToMapConfig
+    sc: SelfConsistentGraph,
+    use: list[NodeResult],
+    graph_cfg: GraphConfig,
+    cfg: VehicleToMapConfig,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> list[RunNodes]:
     """The runs' odometry rescaled to what the registrations say: the field graph solved with
     the odometry free along-track (``scale_pass_along_track_per_m``), each run's scale fitted to its
@@ -267,7 +272,7 @@ def registration_scaled_runs(
     free = dataclasses.replace(
         graph_cfg, odometry=dataclasses.replace(graph_cfg.odometry, translation_per_m=cfg.scale_pass_along_track_per_m)
     )
-    _, values, _, _ = field_solution(sc, use, free, cfg, runs)
+    _, values, _, _ = field_solution(sc, use, free, cfg, runs, executor)
     return [
         rescaled(run, fitted_scale(run.T_odom, pose_matrices(values, [node_key(r, k) for k in range(len(run))])))
         for r, run in enumerate(runs)
@@ -280,16 +285,20 @@ def map_consistent_graph(
     graph_cfg: GraphConfig,
     cfg: VehicleToMapConfig,
     with_sigmas: bool = True,
+    executor: Executor | ExecutorConfig | None = None,
 ):
     """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
     solved from the self-consistent poses: as measurements of the correction field where their
-    features are (``unaries="field"``) or as pose priors at the node (``"pose"``). Returns (poses
+    features are (``unaries="field"``) or as pose priors at the node (``"pose"``); above
+    ``graph_cfg.partition_above_nodes`` by partitions, as tasks of ``executor``. Returns (poses
     per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node))."""
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(sc.T)]
     use = [u for u in unaries if u.accepted]
+    solver = graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor)
     if cfg.unaries == "field":
-        runs = registration_scaled_runs(sc, use, graph_cfg, cfg)
-        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs)
+        # the four-argument call stays as it was (bench/experiments/v2m_scale.py replaces the function)
+        runs = registration_scaled_runs(sc, use, graph_cfg, cfg, *([executor] if executor is not None else []))
+        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs, executor)
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = (
             [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
@@ -298,13 +307,9 @@ def map_consistent_graph(
         )
         return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
     graph, initial = map_consistent_base(sc, graph_cfg, cfg)
-    final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg)
+    final, values, pruned = _solve_with_pose_priors(graph, initial, use, graph_cfg, cfg, solver)
     poses = [pose_matrices(values, k) for k in keys]
-    sigmas = (
-        [marginal_sigmas(final, values, k, graph_cfg.marginal_every, graph_cfg.stack_mb) for k in keys]
-        if with_sigmas
-        else None
-    )
+    sigmas = solver.sigmas(final, values, keys, graph_cfg.marginal_every, graph_cfg.stack_mb) if with_sigmas else None
     return poses, sigmas, [(use[i].run, use[i].node) for i in pruned]
 
 
@@ -314,9 +319,11 @@ def field_solution(
     graph_cfg: GraphConfig,
     cfg: VehicleToMapConfig,
     runs: list[RunNodes] | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ):
     """The base graph (of ``runs``, see map_consistent_base) plus the accepted registrations as
-    field measurements, solved: (final graph, values, field grid, pruned indices into the accepted)."""
+    field measurements, solved (by partitions above ``graph_cfg.partition_above_nodes``, as tasks
+    of ``executor``): (final graph, values, field grid, pruned indices into the accepted)."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg, runs)
     use = [u for u in unaries if u.accepted]
     return solve_with_field(
@@ -330,6 +337,7 @@ def field_solution(
         graph_cfg.max_iterations,
         graph_cfg.stack_mb,
         max(cfg.submap_ranges_m),
+        partitions=graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor),
     )
 
 
@@ -355,6 +363,7 @@ def _solve_with_pose_priors(
     use: list[NodeResult],
     graph_cfg: GraphConfig,
     cfg: VehicleToMapConfig,
+    solver: GraphSolver,
 ):
     """The reference's form: each registration a robust PriorFactorPose3 on its node."""
 
@@ -369,7 +378,15 @@ def _solve_with_pose_priors(
         return between_mahalanobis2(np.eye(4), X, u.T_map_vehicle, u.covariance)
 
     values, pruned, final = robust_two_stage(
-        graph, initial, len(use), factor, residual2, cfg.prune_chi2, graph_cfg.max_iterations, graph_cfg.stack_mb
+        graph,
+        initial,
+        len(use),
+        factor,
+        residual2,
+        cfg.prune_chi2,
+        graph_cfg.max_iterations,
+        graph_cfg.stack_mb,
+        solver.solve,
     )
     return final, values, pruned
 
