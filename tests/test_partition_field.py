@@ -121,8 +121,13 @@ def test_partitioned_field_solve_equals_gtsams_monolithic_lm():
 
 @pytest.fixture(scope="module")
 def tiny_sc(tiny_store):
+    return tiny_inputs(tiny_store)
+
+
+def tiny_inputs(tiny_store):
     """tiny's GNSS + odometry graph solved (as the self-consistent graph, without loops) and
-    registrations made from the truth with a smooth misregistration and 3 cm noise."""
+    registrations made from the truth with a smooth misregistration and 3 cm noise:
+    (self-consistent graph, registrations, graph config)."""
     cfg = GraphConfig(node_every=2)
     runs = [run_nodes(tiny_store, r, cfg) for r in tiny_store.run_names]
     base, initial = base_graph(runs, cfg)
