@@ -56,6 +56,28 @@ def test_partitioned_solve_equals_the_monolithic_one_on_laps():
     assert rms_xy(T_part) < 0.5 * rms_xy(pose_matrices(values, keys))
 
 
+def test_a_separator_only_the_coordinator_touches_moves_too():
+    import gtsam
+
+    graph, values, _ = laps(600)
+    keys = [node_key(0, k) for k in range(600)]
+    part_of = by_sequence([keys], 300)
+    # a spur node in its own partition, tied only to the first node of the second block (itself a
+    # separator): the factor between them has no interior key, so it goes to the coordinator and
+    # no partition holds the spur node
+    spur, anchor = node_key(0, 600), keys[300]
+    offset = gtsam.Pose3(gtsam.Rot3(), np.array([5.0, 0.0, 0.0]))
+    graph.add(gtsam.BetweenFactorPose3(anchor, spur, offset, gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+    values.insert(spur, values.atPose3(anchor).compose(offset).compose(gtsam.Pose3(gtsam.Rot3(), np.ones(3))))
+    part_of[spur] = 2
+    partitions, _, separators = split(graph, part_of)
+    assert spur in separators and not any(spur in p.keys for p in partitions)
+    mono = optimize(graph, values, 100, 256)
+    part = solve_partitioned(graph, values, part_of, ExecutorConfig(workers=1)).values
+    assert np.abs(part.atPose3(spur).translation() - mono.atPose3(spur).translation()).max() < 1e-3
+    assert np.abs(part.atPose3(spur).translation() - values.atPose3(spur).translation()).max() > 0.5
+
+
 def test_partitions_in_a_process_pool_give_the_same_poses():
     graph, values, _ = laps(1200)
     keys = [node_key(0, k) for k in range(1200)]
