@@ -137,7 +137,8 @@ def align_vehicle_to_map(
     with using(executor) as ex:  # one pool (or Ray) for both passes
         first_pass = register_all(store, start.sc, cfg, done=done, progress=progress, on_result=record, executor=ex)  # type: ignore[arg-type]
         results, again = with_degenerate_reregistered(store, start.sc, first_pass, graph_cfg, cfg, progress, ex)
-    poses, sigmas, pruned = map_consistent_graph(start.sc, results, graph_cfg, cfg)
+        # a graph above GraphConfig.partition_above_nodes solves its partitions on the same executor
+        poses, sigmas, pruned = map_consistent_graph(start.sc, results, graph_cfg, cfg, executor=ex)
     return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start)
 
 
