@@ -59,7 +59,7 @@ def row(store: DatasetStore, res: VehicleToMapResult, results, cfg, runs_of=None
     sc = res.coarse.sc if res.coarse is not None else res.sc
     default = v2m.registration_scaled_runs
     if runs_of is not None:
-        v2m.registration_scaled_runs = lambda sc_, use, g, c: runs_of(sc_)
+        v2m.registration_scaled_runs = lambda sc_, *_rest: runs_of(sc_)
     try:
         poses, sig, _ = v2m.map_consistent_graph(sc, results, GRAPH, cfg)
     finally:

@@ -296,8 +296,7 @@ def map_consistent_graph(
     use = [u for u in unaries if u.accepted]
     solver = graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor)
     if cfg.unaries == "field":
-        # the four-argument call stays as it was (bench/experiments/v2m_scale.py replaces the function)
-        runs = registration_scaled_runs(sc, use, graph_cfg, cfg, *([executor] if executor is not None else []))
+        runs = registration_scaled_runs(sc, use, graph_cfg, cfg, executor)
         final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs, executor)
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = (
