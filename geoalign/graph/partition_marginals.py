@@ -12,21 +12,36 @@ A partition's task puts its Bayes net and a Gaussian on S_p with covariance Σ_{
 linear graph and asks ``gtsam.Marginals`` for the queried nodes: in closed form
 Σ_oo = H_oo⁻¹ + H_oo⁻¹ H_os Σ_ss H_so H_oo⁻¹, computed by gtsam. Two passes of tasks (the
 separators' factors, then the interior marginals) at the solution, undamped. Variables are Pose3
-or vectors, as in the solve; every factor must pickle (no recipes here).
+or vectors, as in the solve; factors that cannot be pickled travel as recipes (``recipe_of``).
+
+``partitioned_joint_marginals`` gives the *joint* covariance of small key sets whose keys may lie
+in different partitions or be separators. A partition's task keeps its queried interior keys o
+to the end of its elimination and returns their conditional on its separators s,
+o = A s + noise of covariance C (from the dense system left on o and s: C = H_oo⁻¹,
+A = -H_oo⁻¹ H_os). Interiors of different partitions are independent given the separators, so
+any joint is J Σ J^T + blockdiag(C), J stacking the A rows (and identities for separator keys)
+over the separators' marginal Σ = H_red⁻¹. The driver never forms Σ densely: it factors the
+sparse reduced system H_red once and solves it for the columns a key set needs (a partition's
+separators for the sets inside it, the set's own rows J^T for one that crosses partitions).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
+from geoalign.errors import GeoalignError
 from geoalign.graph.partition import (
     Layout,
     Partition,
     PartitionSolveConfig,
+    RecipeOf,
     SharedPartitions,
     split,
     values_of,
@@ -90,13 +105,14 @@ def partitioned_marginals(
     query: Sequence[int],
     executor: Executor | ExecutorConfig | None = None,
     cfg: PartitionSolveConfig | None = None,
+    recipe_of: RecipeOf | None = None,
 ) -> dict[int, np.ndarray]:
     """Each key of ``query``: its marginal covariance in ``graph`` linearised at ``values`` (a
     Pose3's (6,6) in gtsam's tangent order: rotation, translation), computed by partitions
-    (module docstring)."""
+    (module docstring); ``recipe_of`` as in partition.split."""
     cfg = cfg or PartitionSolveConfig()
     layout, poses, vector = Layout.of(values)
-    partitions, coordinator, separators = split(graph, part_of, layout.vector_dims)
+    partitions, coordinator, separators = split(graph, part_of, layout.vector_dims, recipe_of)
     wanted = set(query)
     out: dict[int, np.ndarray] = {}
     with using(executor) as ex:
@@ -148,3 +164,287 @@ def _joint(marginals: gtsam.Marginals, keys: list[int]) -> np.ndarray:
     """The joint marginal covariance of ``keys``, blocks in the order of ``keys``."""
     joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
     return np.block([[joint.at(a, b) for b in keys] for a in keys])
+
+
+# ---- joint marginals of key sets -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointItem:
+    partition: Shared[Partition]
+    solve: str
+    budget_nodes: int
+    poses: np.ndarray  # (n,4,4) its Pose3 keys, in the order of its ``keys``
+    vector: np.ndarray  # flat, in the order of its ``vector_keys()``
+    key_sets: list[list[int]]  # per key set that reaches its interior: those interior keys, in the set's order
+    max_query_dim: int  # the most interior dimensions kept to the end of one elimination
+
+
+@dataclass(frozen=True)
+class Conditional:
+    """Interior keys of one partition given its separators: o = A s + noise of covariance C."""
+
+    A: np.ndarray  # (d_o, d_s), the partition's ``separators`` in order
+    C: np.ndarray  # (d_o, d_o)
+
+
+def _separator_system_task(shared: Shared[None], item: JointItem) -> np.ndarray:
+    """The partition's dense system on its separators once its interior is eliminated (undamped)."""
+    part = worker_partition(item.partition, item.solve, item.budget_nodes)
+    if not part.separators:
+        return np.zeros((0, 0))
+    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+    H, _ = lin.eliminatePartialSequential(part.interior)[1].hessian(gtsam.Ordering(part.separators))
+    return np.asarray(H)
+
+
+def _conditional_task(shared: Shared[None], item: JointItem) -> list[Conditional]:
+    """Each of ``item.key_sets``: its keys' conditional on the partition's separators."""
+    part = worker_partition(item.partition, item.solve, item.budget_nodes)
+    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+    out: list[Conditional] = []
+    for batch in _batches(item.key_sets, part.dim, item.max_query_dim):
+        query = sorted({k for ks in batch for k in ks})
+        A, C = _conditional(lin, part, query)
+        at = _offsets(query, part.dim)
+        for ks in batch:
+            rows = np.concatenate([at[k] for k in ks])
+            out.append(Conditional(A[rows], C[np.ix_(rows, rows)]))
+    return out
+
+
+def _batches(key_sets: list[list[int]], dim: Callable[[int], int], limit: int) -> Iterable[list[list[int]]]:
+    """``key_sets`` in consecutive groups whose distinct keys stay within ``limit`` dimensions
+    (the dense system a group leaves grows with them); a larger set goes alone."""
+    batch: list[list[int]] = []
+    keys: set[int] = set()
+    for ks in key_sets:
+        more = keys | set(ks)
+        if batch and sum(dim(k) for k in more) > limit:
+            yield batch
+            batch, more = [], set(ks)
+        batch.append(ks)
+        keys = more
+    if batch:
+        yield batch
+
+
+def _offsets(keys: Sequence[int], dim: Callable[[int], int]) -> dict[int, np.ndarray]:
+    """Each key's entries when ``keys`` are stacked in order, each its dimension."""
+    out: dict[int, np.ndarray] = {}
+    at = 0
+    for k in keys:
+        out[k] = np.arange(at, at + dim(k))
+        at += dim(k)
+    return out
+
+
+def _conditional(lin: gtsam.GaussianFactorGraph, part: Partition, query: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(A, C) of the interior keys ``query`` given the separators: the rest of the interior
+    eliminated, then the dense system left on (query, separators)."""
+    wanted = set(query)
+    rest = [k for k in part.interior if k not in wanted]
+    left = lin.eliminatePartialSequential(rest)[1] if rest else lin
+    H, _ = left.hessian(gtsam.Ordering(query + part.separators))
+    d = sum(part.dim(k) for k in query)
+    H = np.asarray(H)
+    chol = la.cho_factor(H[:d, :d])
+    C = la.cho_solve(chol, np.eye(d))
+    return -C @ H[:d, d:], 0.5 * (C + C.T)
+
+
+class SeparatorInverse:
+    """The separators' marginal Σ = H⁻¹ of the sparse reduced system H, never formed densely:
+    H is factored once (sparse LU) and solved for the columns asked for."""
+
+    def __init__(self, H: sp.csc_matrix) -> None:
+        self.n = H.shape[0]
+        self.nnz_system = H.nnz
+        self.lu = (
+            splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            if self.n
+            else None
+        )
+        self.nnz_factor = self.lu.L.nnz + self.lu.U.nnz if self.lu is not None else 0
+        self.columns = 0  # right-hand sides solved so far (the measure of the driver's work)
+        self.widest = 0  # the most in one solve (its dense (n, m) result is the driver's peak)
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """H⁻¹ B for a dense (n, m) B."""
+        self.columns += B.shape[1]
+        self.widest = max(self.widest, B.shape[1])
+        return self.lu.solve(B) if self.lu is not None and B.shape[1] else np.zeros_like(B)
+
+    def block(self, dofs: np.ndarray) -> np.ndarray:
+        """Σ[dofs, dofs]."""
+        E = np.zeros((self.n, len(dofs)))
+        E[dofs, np.arange(len(dofs))] = 1.0
+        return self.solve(E)[dofs]
+
+
+def partitioned_joint_marginals(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    part_of: dict[int, int],
+    key_sets: Sequence[Sequence[int]],
+    executor: Executor | ExecutorConfig | None = None,
+    cfg: PartitionSolveConfig | None = None,
+    recipe_of: RecipeOf | None = None,
+    max_query_dim: int = 3000,
+) -> list[np.ndarray]:
+    """Each of ``key_sets`` (distinct keys): the joint marginal covariance of its keys in
+    ``graph`` linearised at ``values``, blocks in the set's order (a Pose3's 6 in gtsam's tangent
+    order, a vector's its length), computed by partitions (module docstring). ``recipe_of``: the
+    recipes of the factors that cannot be pickled (partition.split); ``max_query_dim``: the most
+    interior dimensions a task keeps to the end of one elimination (its dense system's size)."""
+    cfg = cfg or PartitionSolveConfig()
+    layout, poses, vector = Layout.of(values)
+    partitions, coordinator, separators = split(graph, part_of, layout.vector_dims, recipe_of)
+    sets = [list(ks) for ks in key_sets]
+    joints = _Joints(sets, partitions, separators, layout.vector_dims)
+    with using(executor) as ex:
+        parts = SharedPartitions(ex, partitions, layout, cfg.worker_cache_nodes)
+        try:
+            items = [
+                JointItem(h, parts.solve, parts.budget, poses[r], vector[f], [ks for _, ks in reach], max_query_dim)
+                for h, r, f, reach in zip(parts.handles, parts.rows, parts.flats, joints.reach)
+            ]
+            with_seps = [i for i, p in enumerate(partitions) if p.separators]
+            blocks = run_ordered(ex, _separator_system_task, parts.none, [items[i] for i in with_seps])
+            H = _reduced_system([partitions[i] for i in with_seps], blocks, coordinator, values, joints.sep_dof)
+            del blocks
+            inverse = SeparatorInverse(H)
+            joints.separators_only(inverse)
+            asked = [i for i, reach in enumerate(joints.reach) if reach]
+            got = 0
+            for j, conds in ex.imap(_conditional_task, parts.none, [items[i] for i in asked]):
+                joints.arrived(asked[j], conds, inverse)  # and dropped: the driver keeps no partition's answers
+                got += 1
+            if got != len(asked):
+                raise RuntimeError(f"the executor returned no result for {len(asked) - got} of {len(asked)} tasks")
+        finally:
+            parts.release()
+    return joints.result()
+
+
+def _reduced_system(
+    partitions: list[Partition],
+    blocks: list[np.ndarray],
+    coordinator: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    sep_dof: dict[int, np.ndarray],
+) -> sp.csc_matrix:
+    """The separators' information matrix, sparse: every partition's system on its separators
+    plus the coordinator's factors, one factor at a time (the graph's ``hessian()`` is dense over
+    every key it touches)."""
+    n = sum(len(d) for d in sep_dof.values())
+    rows, cols, vals = [], [], []
+
+    def add(keys: Sequence[int], H: np.ndarray) -> None:
+        dof = np.concatenate([sep_dof[k] for k in keys])
+        r, c = np.meshgrid(dof, dof, indexing="ij")
+        rows.append(r.ravel())
+        cols.append(c.ravel())
+        vals.append(np.asarray(H).ravel())
+
+    for p, H in zip(partitions, blocks):
+        add(p.separators, H)
+    if coordinator.size():
+        lin = coordinator.linearize(values)  # it reads only its own keys
+        for i in range(lin.size()):
+            f = lin.at(i)
+            add(list(f.keys()), f.information())
+    if not vals:
+        return sp.csc_matrix((n, n))
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+class _Joints:
+    """The driver's assembly of the key sets' joints as the partitions' conditionals arrive."""
+
+    def __init__(self, sets: list[list[int]], partitions: list[Partition], separators: list[int], dims: dict[int, int]):
+        self.sets, self.parts = sets, partitions
+        self.dim = lambda k: dims.get(k, 6)
+        self.sep_dof = _offsets(separators, self.dim)
+        self.home = {k: i for i, p in enumerate(partitions) for k in p.interior}
+        unknown = {k for ks in sets for k in ks if k not in self.home and k not in self.sep_dof}
+        if unknown:
+            raise GeoalignError(f"{len(unknown)} keys of the key sets are not in the graph")
+        if any(len(set(ks)) != len(ks) for ks in sets):
+            raise GeoalignError("a key set names a key twice")
+        # per partition: (set index, the set's keys interior to it, in the set's order)
+        self.reach: list[list[tuple[int, list[int]]]] = [[] for _ in partitions]
+        self.waiting = [0] * len(sets)  # partitions a set still waits for
+        for i, ks in enumerate(sets):
+            for p in sorted({self.home[k] for k in ks if k in self.home}):
+                self.reach[p].append((i, [k for k in ks if self.home.get(k) == p]))
+                self.waiting[i] += 1
+        self.pieces: dict[int, dict[int, Conditional]] = {}
+        self.out: list[np.ndarray | None] = [None] * len(sets)
+
+    def separators_only(self, inverse: SeparatorInverse) -> None:
+        for i, n in enumerate(self.waiting):
+            if n == 0:
+                self.out[i] = self._through(i, inverse)
+
+    def arrived(self, p: int, conds: list[Conditional], inverse: SeparatorInverse) -> None:
+        """Partition ``p``'s conditionals: finish the sets that waited only for them; those inside
+        ``p`` (its interior and its separators) through one block Σ over ``p``'s separators where
+        that takes fewer columns than their rows."""
+        inside = []
+        own = set(self.parts[p].separators)
+        for (i, _), c in zip(self.reach[p], conds):
+            self.pieces.setdefault(i, {})[p] = c
+            self.waiting[i] -= 1
+            if self.waiting[i]:
+                continue
+            if len(self.pieces[i]) == 1 and all(k in own for k in self.sets[i] if k in self.sep_dof):
+                inside.append(i)
+            else:
+                self.out[i] = self._through(i, inverse)
+                del self.pieces[i]
+        basis = self._dofs(self.parts[p].separators)
+        rows = sum(self.dim(k) for i in inside for k in self.sets[i])
+        if rows >= len(basis) and inside:  # one block over p's separators is the fewer columns
+            S = inverse.block(basis)
+            for i in inside:
+                J, C = self._lift(i, basis)
+                self.out[i] = _symmetric(J @ S @ J.T + C)
+        else:
+            for i in inside:
+                self.out[i] = self._through(i, inverse)
+        for i in inside:
+            del self.pieces[i]
+
+    def result(self) -> list[np.ndarray]:
+        assert all(o is not None for o in self.out)  # every set got its partitions' answers
+        return [o for o in self.out if o is not None]
+
+    def _through(self, i: int, inverse: SeparatorInverse) -> np.ndarray:
+        """J Σ J^T + C with Σ J^T solved from the sparse system: as many columns as the set has rows."""
+        J, C = self._lift(i, np.arange(inverse.n))
+        return _symmetric(J @ inverse.solve(np.ascontiguousarray(J.T)) + C)
+
+    def _dofs(self, keys: Sequence[int]) -> np.ndarray:
+        return np.concatenate([self.sep_dof[k] for k in keys]) if keys else np.zeros(0, dtype=np.int64)
+
+    def _lift(self, i: int, basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, C) of set ``i`` over the separator entries ``basis`` (sorted): a separator key's rows
+        pick its own entries, an interior key's are its partition's A; C the conditionals'
+        covariances, block-diagonal by partition."""
+        keys = self.sets[i]
+        at = _offsets(keys, self.dim)
+        d = sum(len(r) for r in at.values())
+        J, C = np.zeros((d, len(basis))), np.zeros((d, d))
+        for k in keys:
+            if k in self.sep_dof:
+                J[at[k], np.searchsorted(basis, self.sep_dof[k])] = 1.0
+        for p, c in self.pieces.get(i, {}).items():
+            rows = np.concatenate([at[k] for k in keys if self.home.get(k) == p])
+            J[np.ix_(rows, np.searchsorted(basis, self._dofs(self.parts[p].separators)))] = c.A
+            C[np.ix_(rows, rows)] = c.C
+        return J, C
+
+
+def _symmetric(M: np.ndarray) -> np.ndarray:
+    return 0.5 * (M + M.T)

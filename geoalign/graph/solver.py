@@ -2,11 +2,12 @@
 ``GraphConfig.partition_above_nodes``: tiny, demo, city) or, for a fleet-sized graph, the
 partitioned solve by regions of ``partition_cell_m`` (partition.py) with its marginals
 (partition_marginals.py), as tasks of the stage's executor. The map-consistent graph of
-vehicle-to-map takes the same choice (its field's Python factors travel as recipes)."""
+vehicle-to-map takes the same choice (its field's Python factors travel as recipes), its field
+form's sigmas through ``joint_marginals``."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -14,8 +15,8 @@ import numpy as np
 
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.partition import RecipeOf, by_region, region_solver
-from geoalign.graph.partition_marginals import partitioned_marginals
-from geoalign.graph.solve import interpolated_sigmas, marginal_queries, marginal_sigmas, optimize
+from geoalign.graph.partition_marginals import partitioned_joint_marginals, partitioned_marginals
+from geoalign.graph.solve import interpolated_sigmas, marginal_queries, marginal_sigmas, optimize, with_large_stack
 from geoalign.parallel import Executor, ExecutorConfig
 
 
@@ -58,6 +59,39 @@ class GraphSolver:
         query = [k[i] for k, ix in zip(keys, idx) for i in ix]
         cov = partitioned_marginals(graph, values, by_region(values, self.cell_m), query, self.executor)
         return [interpolated_sigmas(len(k), ix, [cov[k[i]] for i in ix]) for k, ix in zip(keys, idx)]
+
+    def joint_marginals(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        key_sets: Sequence[Sequence[int]],
+        stack_mb: int,
+        recipes: RecipeOf | None = None,
+        places: Mapping[int, np.ndarray] | None = None,
+    ) -> list[np.ndarray]:
+        """Each key set's joint marginal covariance (blocks in its order): ``gtsam.Marginals`` in
+        one piece, or by partitions of ``cell_m`` squares of ``values`` (``recipes`` and ``places``
+        as in ``solve``)."""
+        if not self.partitioned:
+            return one_piece_joint_marginals(graph, values, key_sets, stack_mb)
+        part_of = by_region(values, self.cell_m, places)
+        return partitioned_joint_marginals(graph, values, part_of, key_sets, self.executor, recipe_of=recipes)
+
+
+def one_piece_joint_marginals(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, key_sets: Sequence[Sequence[int]], stack_mb: int
+) -> list[np.ndarray]:
+    """Each key set's joint marginal covariance from ``gtsam.Marginals`` of the whole graph."""
+
+    def compute() -> list[np.ndarray]:
+        marginals = gtsam.Marginals(graph, values)
+        out = []
+        for ks in key_sets:
+            joint = marginals.jointMarginalCovariance(gtsam.KeyVector(list(ks)))
+            out.append(np.block([[joint.at(a, b) for b in ks] for a in ks]))
+        return out
+
+    return with_large_stack(compute, stack_mb)
 
 
 def graph_solver(cfg: GraphConfig, nodes: int, executor: Executor | ExecutorConfig | None = None) -> GraphSolver:
