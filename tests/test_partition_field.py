@@ -1,6 +1,7 @@
 """The partitioned solve (graph/partition.py) on the map-consistent graph's field form: Pose3 and
 4-vector variables, Python ``CustomFactor`` measurements sent to the workers as recipes, linear
-field-prior factors; against gtsam's monolithic LM, and through vehicle-to-map's solve on tiny."""
+field-prior factors; against gtsam's monolithic LM, and through vehicle-to-map's solve and
+sigmas on tiny (the field form's by joint marginals, graph/partition_marginals.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 import geoalign.graph.partition as partition
+import geoalign.graph.solver as solver
 from geoalign.align.correction_field import (
     FieldConfig,
     FieldGrid,
@@ -164,16 +166,26 @@ def test_map_consistent_graph_solves_by_partitions_above_the_threshold(tiny_sc, 
         return solve(*args, **kwargs)
 
     monkeypatch.setattr(partition, "solve_partitioned", counting)
+    joint_calls = []
+    joints = solver.partitioned_joint_marginals
+
+    def counting_joints(*args, **kwargs):
+        joint_calls.append(1)
+        return joints(*args, **kwargs)
+
+    monkeypatch.setattr(solver, "partitioned_joint_marginals", counting_joints)
     mono, mono_sigmas, mono_pruned = map_consistent_graph(sc, results, graph_cfg, cfg)
-    assert not calls  # tiny is far below the default threshold
+    assert not calls and not joint_calls  # tiny is far below the default threshold
     lowered = dataclasses.replace(graph_cfg, partition_above_nodes=100, partition_cell_m=100.0)
     with using(ExecutorConfig(workers=2)) as ex:  # the stage's executor: a pool, so the recipes are pickled
         part, part_sigmas, part_pruned = map_consistent_graph(sc, results, lowered, cfg, executor=ex)
     # field: the free-scale pass and the final graph, each Huber then Cauchy; pose: Huber, Cauchy
     assert len(calls) == (4 if unaries == "field" else 2)
+    # the field form's sigmas: one partitioned joint-marginal pass for all runs (pose: one key at a time)
+    assert len(joint_calls) == (1 if unaries == "field" else 0)
     assert part_pruned == mono_pruned
     for a, b in zip(mono, part):
         assert np.abs(a[:, :3, 3] - b[:, :3, 3]).max() < 1e-3
     assert mono_sigmas is not None and part_sigmas is not None
-    for a, b in zip(mono_sigmas, part_sigmas):  # field: in one piece; pose: by partitions, at poses within 1 mm
+    for a, b in zip(mono_sigmas, part_sigmas):  # by partitions, at poses within 1 mm
         assert np.allclose(a, b, rtol=1e-3, atol=0)

@@ -18,7 +18,8 @@ that distance. Here each registration is a measurement of the field at its featu
 
 Above ``GraphConfig.partition_above_nodes`` the graph solves by partitions (graph/partition.py:
 the grid nodes cut with the poses by their place, the measurements sent to the workers as
-recipes); its marginal sigmas are still computed in one piece.
+recipes), and so do its marginal sigmas (joint marginals of a pose and four grid nodes,
+graph/partition_marginals.py).
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from geoalign.errors import GeoalignError
 from geoalign.geometry import wrap_angle, yaw_of
 from geoalign.graph.factors import node_key, robust_gaussian
 from geoalign.graph.partition import Recipe, Recipes
-from geoalign.graph.solve import optimize_python_factors, robust_two_stage, with_large_stack
-from geoalign.graph.solver import GraphSolver
+from geoalign.graph.solve import optimize_python_factors, robust_two_stage
+from geoalign.graph.solver import GraphSolver, one_piece_joint_marginals
 from geoalign.registration import translation_adjoint
 
 
@@ -251,7 +252,7 @@ def solve_with_field(
     registrations ``unaries`` (vehicle_to_map.NodeResult) as field measurements, solved robustly
     (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM), or by
     partitions where ``partitions`` (the graph stage's choice, graph/solver.py) says so.
-    Returns (final graph, values, grid, pruned indices into the accepted)."""
+    Returns (final graph, a ``FieldGraph``; values; grid; pruned indices into the accepted)."""
     grid = FieldGrid.covering(np.vstack([T[:, :2, 3] for T in T_sc]), margin_m + cfg.spacing_m, cfg.spacing_m)
     graph = gtsam.NonlinearFactorGraph(base)
     for f in field_prior(grid, cfg):
@@ -288,7 +289,16 @@ def solve_with_field(
     values, pruned, final = robust_two_stage(
         graph, values, len(meas), factor, residual2, prune_chi2, max_iterations, stack_mb, solver
     )
-    return final, values, grid, pruned
+    return FieldGraph(final, recipes), values, grid, pruned
+
+
+class FieldGraph(gtsam.NonlinearFactorGraph):
+    """A map-consistent graph and the recipes of its measurements (Python factors, which cannot
+    be pickled): what a partitioned marginal sends its workers (``map_pose_sigmas_of_runs``)."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, recipes: Recipes) -> None:
+        super().__init__(graph)
+        self.recipes = recipes
 
 
 def map_poses(values: gtsam.Values, grid: FieldGrid, keys: list[int]) -> np.ndarray:
@@ -301,30 +311,63 @@ def map_poses(values: gtsam.Values, grid: FieldGrid, keys: list[int]) -> np.ndar
 
 
 def map_pose_sigmas(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, grid: FieldGrid, keys: list[int], every: int, stack_mb: int
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    grid: FieldGrid,
+    keys: list[int],
+    every: int,
+    stack_mb: int,
+    solver: GraphSolver | None = None,
 ) -> np.ndarray:
-    """(K,6) 1-sigma [rx ry rz tx ty tz] (body frame) of the map-consistent poses: the joint
-    marginal of W and the field's four grid nodes at the car, through X = E(x) ∘ W; queried at
-    every ``every``-th key and interpolated between."""
+    """(K,6) 1-sigma [rx ry rz tx ty tz] (body frame) of the map-consistent poses of one run:
+    ``map_pose_sigmas_of_runs`` of that run."""
+    return map_pose_sigmas_of_runs(graph, values, grid, [keys], every, stack_mb, solver)[0]
 
-    def compute() -> np.ndarray:
-        marginals = gtsam.Marginals(graph, values)
-        idx = sorted(set(list(range(0, len(keys), every)) + [len(keys) - 1]))
-        sig = []
-        for i in idx:
-            W = values.atPose3(keys[i]).matrix()
-            corners = grid.corners(W[:2, 3])
-            R = compose(W, field_at(values, grid, W[:2, 3]))[:3, :3]
-            J = np.zeros((6, 6 + 4 * len(corners)))
-            J[:, :6] = np.eye(6)  # a body perturbation of W is (to first order) one of X
-            for j, (_, w) in enumerate(corners):
-                J[3:, 6 + 4 * j : 9 + 4 * j] = w * R.T  # the field's shift, into X's body frame
-                J[:3, 9 + 4 * j] = w * R.T[:, 2]  # its rotation about the vertical
-            all_keys = [keys[i]] + [k for k, _ in corners]
-            joint = marginals.jointMarginalCovariance(gtsam.KeyVector(all_keys))
-            C = np.block([[joint.at(a, b) for b in all_keys] for a in all_keys])
-            sig.append(np.sqrt(np.diag(J @ C @ J.T)))
-        sigmas = np.array(sig)
-        return np.column_stack([np.interp(np.arange(len(keys)), idx, sigmas[:, d]) for d in range(6)])
 
-    return with_large_stack(compute, stack_mb)
+def map_pose_sigmas_of_runs(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    grid: FieldGrid,
+    runs: list[list[int]],
+    every: int,
+    stack_mb: int,
+    solver: GraphSolver | None = None,
+) -> list[np.ndarray]:
+    """Per run, (K,6) 1-sigma [rx ry rz tx ty tz] (body frame) of the map-consistent poses: the
+    joint marginal of W and the field's four grid nodes at the car, through X = E(x) ∘ W; queried
+    at every ``every``-th key and interpolated between. The joints come from ``gtsam.Marginals``
+    of the whole graph, or by partitions where ``solver`` partitions (graph/solver.py; the
+    measurements travel as the recipes a ``FieldGraph`` carries)."""
+    queries = [_sigma_queries(values, grid, keys, every) for keys in runs]
+    key_sets = [ks for q in queries for ks, _ in q[1]]
+    if solver is not None and solver.partitioned:
+        recipes = graph.recipes if isinstance(graph, FieldGraph) else None
+        joints = solver.joint_marginals(graph, values, key_sets, stack_mb, recipes, grid.places())
+    else:
+        joints = one_piece_joint_marginals(graph, values, key_sets, stack_mb)
+    out, at = [], 0
+    for keys, (idx, sets) in zip(runs, queries):
+        sig = np.array([np.sqrt(np.diag(J @ C @ J.T)) for (_, J), C in zip(sets, joints[at : at + len(sets)])])
+        at += len(sets)
+        out.append(np.column_stack([np.interp(np.arange(len(keys)), idx, sig[:, d]) for d in range(6)]))
+    return out
+
+
+def _sigma_queries(
+    values: gtsam.Values, grid: FieldGrid, keys: list[int], every: int
+) -> tuple[list[int], list[tuple[list[int], np.ndarray]]]:
+    """(queried indices, per index: the keys [W, four grid nodes at the car] and the Jacobian of
+    X = E(x) ∘ W's body perturbation with respect to them)."""
+    idx = sorted(set(list(range(0, len(keys), every)) + [len(keys) - 1]))
+    out = []
+    for i in idx:
+        W = values.atPose3(keys[i]).matrix()
+        corners = grid.corners(W[:2, 3])
+        R = compose(W, field_at(values, grid, W[:2, 3]))[:3, :3]
+        J = np.zeros((6, 6 + 4 * len(corners)))
+        J[:, :6] = np.eye(6)  # a body perturbation of W is (to first order) one of X
+        for j, (_, w) in enumerate(corners):
+            J[3:, 6 + 4 * j : 9 + 4 * j] = w * R.T  # the field's shift, into X's body frame
+            J[:3, 9 + 4 * j] = w * R.T[:, 2]  # its rotation about the vertical
+        out.append(([keys[i]] + [k for k, _ in corners], J))
+    return idx, out

@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 
 from geoalign.align.coarse_start import CoarseStartConfig
-from geoalign.align.correction_field import FieldConfig, map_pose_sigmas, map_poses, solve_with_field
+from geoalign.align.correction_field import FieldConfig, map_pose_sigmas_of_runs, map_poses, solve_with_field
 from geoalign.align.node_result import NodeResult
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
@@ -300,7 +300,7 @@ def map_consistent_graph(
         final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs, executor)
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = (
-            [map_pose_sigmas(final, values, grid, k, cfg.field_marginal_every, graph_cfg.stack_mb) for k in keys]
+            map_pose_sigmas_of_runs(final, values, grid, keys, cfg.field_marginal_every, graph_cfg.stack_mb, solver)
             if with_sigmas
             else None
         )
