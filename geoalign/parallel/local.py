@@ -4,14 +4,19 @@ Processes, not threads: small_gicp's Python binding keeps the GIL during a regis
 (docs/scale.md measures it), so threads would run one registration at a time. Workers are started
 with ``spawn`` (a fork of a process that already runs gtsam's or torch's threads can deadlock).
 A worker that dies (killed, out of memory) breaks the pool: a new pool takes the tasks that had
-not finished, up to ``restarts`` times.
+not finished, up to ``restarts`` times. A driver that dies takes its workers with it (Linux: the
+kernel signals them), so a killed stage leaves no registrations running on.
 """
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
 import pickle
 import shutil
+import signal
+import sys
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -28,6 +33,18 @@ I = TypeVar("I")  # noqa: E741
 R = TypeVar("R")
 
 
+_PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool initializer: a worker is killed when the driver that started it dies (elsewhere than
+    Linux, it notices only when it asks for its next task)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:  # the driver died before the call above
+        os._exit(1)
+
+
 class ProcessPoolTaskExecutor(Executor):
     def __init__(self, workers: int, restarts: int = 3) -> None:
         self.workers, self.restarts = workers, restarts
@@ -36,7 +53,12 @@ class ProcessPoolTaskExecutor(Executor):
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(
+                self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_die_with_parent,
+                initargs=(os.getpid(),),
+            )
         return self._pool
 
     def share(self, value: S) -> Shared[S]:

@@ -1,0 +1,65 @@
+"""A driver killed mid-stage takes the local pool's workers with it: none runs on, burning a core."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+TASK = """
+import os, time
+from pathlib import Path
+
+def long_task(shared, item):
+    Path(shared.get()).joinpath(f"worker-{os.getpid()}").touch()
+    time.sleep(120)
+    return item
+"""
+
+DRIVER = """
+import os, signal, sys, time
+from pathlib import Path
+sys.path.insert(0, {folder!r})
+from slow_tasks import long_task
+from geoalign.parallel import ExecutorConfig, open_executor
+
+folder = Path({folder!r})
+ex = open_executor(ExecutorConfig(workers=2))
+results = ex.imap(long_task, ex.share(str(folder)), [0, 1])
+import threading
+threading.Thread(target=lambda: list(results), daemon=True).start()
+while len(list(folder.glob("worker-*"))) < 2:
+    time.sleep(0.1)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (dead, not yet reaped by init) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux's")
+def test_workers_die_with_a_killed_driver(tmp_path: Path) -> None:
+    (tmp_path / "slow_tasks.py").write_text(textwrap.dedent(TASK))
+    driver = subprocess.run(
+        [sys.executable, "-c", DRIVER.format(folder=str(tmp_path))], timeout=120, capture_output=True, text=True
+    )
+    assert driver.returncode == -9, driver.stderr  # it did kill itself mid-stage
+    pids = [int(p.name.split("-")[1]) for p in tmp_path.glob("worker-*")]
+    assert len(pids) == 2
+    deadline = time.monotonic() + 20.0
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in pids), "a worker outlived its killed driver"
