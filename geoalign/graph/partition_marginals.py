@@ -18,7 +18,8 @@ or vectors, as in the solve; factors that cannot be pickled travel as recipes (`
 in different partitions or be separators. A partition's task keeps its queried interior keys o
 to the end of its elimination and returns their conditional on its separators s,
 o = A s + noise of covariance C (from the dense system left on o and s: C = H_oo⁻¹,
-A = -H_oo⁻¹ H_os). Interiors of different partitions are independent given the separators, so
+A = -H_oo⁻¹ H_os; o in batches of ``max_query_dim``, each one more elimination, as that system
+grows with o cubed). Interiors of different partitions are independent given the separators, so
 any joint is J Σ J^T + blockdiag(C), J stacking the A rows (and identities for separator keys)
 over the separators' marginal Σ = H_red⁻¹. The driver never forms Σ densely: it factors the
 sparse reduced system H_red once and solves it for the columns a key set needs (a partition's
@@ -241,16 +242,50 @@ def _offsets(keys: Sequence[int], dim: Callable[[int], int]) -> dict[int, np.nda
 
 def _conditional(lin: gtsam.GaussianFactorGraph, part: Partition, query: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """(A, C) of the interior keys ``query`` given the separators: the rest of the interior
-    eliminated, then the dense system left on (query, separators)."""
+    eliminated, then the dense system left on (query, separators), C = H_oo⁻¹ and
+    A = -H_oo⁻¹ H_os from one Cholesky factor."""
     wanted = set(query)
     rest = [k for k in part.interior if k not in wanted]
     left = lin.eliminatePartialSequential(rest)[1] if rest else lin
-    H, _ = left.hessian(gtsam.Ordering(query + part.separators))
+    H = np.asarray(left.hessian(gtsam.Ordering(query + part.separators))[0])
     d = sum(part.dim(k) for k in query)
-    H = np.asarray(H)
-    chol = la.cho_factor(H[:d, :d])
-    C = la.cho_solve(chol, np.eye(d))
-    return -C @ H[:d, d:], 0.5 * (C + C.T)
+    X = la.cho_solve(la.cho_factor(H[:d, :d]), np.hstack([np.eye(d), H[:d, d:]]))
+    return -X[:, d:], _symmetric(X[:, :d])
+
+
+def _spd_lu(H: sp.csc_matrix):
+    """A sparse factor of the symmetric positive definite ``H``: symmetric fill-reducing order,
+    no pivoting (as a Cholesky)."""
+    return splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+class _Blocks:
+    """A sparse matrix summed from dense blocks on index sets."""
+
+    def __init__(self) -> None:
+        self.rows: list[np.ndarray] = []
+        self.cols: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+
+    def add(self, dof: np.ndarray, H: np.ndarray) -> None:
+        r, c = np.meshgrid(dof, dof, indexing="ij")
+        self.rows.append(r.ravel())
+        self.cols.append(c.ravel())
+        self.vals.append(np.asarray(H).ravel())
+
+    def add_factors(self, graph: gtsam.GaussianFactorGraph, at: dict[int, np.ndarray]) -> None:
+        """Each linear factor's information, one at a time (the graph's ``hessian()`` is dense
+        over every key it touches)."""
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is not None:
+                self.add(np.concatenate([at[k] for k in f.keys()]), f.information())
+
+    def matrix(self, n: int) -> sp.csc_matrix:
+        if not self.vals:
+            return sp.csc_matrix((n, n))
+        rows, cols, vals = (np.concatenate(x) for x in (self.rows, self.cols, self.vals))
+        return sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
 
 
 class SeparatorInverse:
@@ -260,11 +295,7 @@ class SeparatorInverse:
     def __init__(self, H: sp.csc_matrix) -> None:
         self.n = H.shape[0]
         self.nnz_system = H.nnz
-        self.lu = (
-            splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-            if self.n
-            else None
-        )
+        self.lu = _spd_lu(H) if self.n else None
         self.nnz_factor = self.lu.L.nnz + self.lu.U.nnz if self.lu is not None else 0
         self.columns = 0  # right-hand sides solved so far (the measure of the driver's work)
         self.widest = 0  # the most in one solve (its dense (n, m) result is the driver's peak)
@@ -290,13 +321,14 @@ def partitioned_joint_marginals(
     executor: Executor | ExecutorConfig | None = None,
     cfg: PartitionSolveConfig | None = None,
     recipe_of: RecipeOf | None = None,
-    max_query_dim: int = 3000,
+    max_query_dim: int = 600,
 ) -> list[np.ndarray]:
     """Each of ``key_sets`` (distinct keys): the joint marginal covariance of its keys in
     ``graph`` linearised at ``values``, blocks in the set's order (a Pose3's 6 in gtsam's tangent
     order, a vector's its length), computed by partitions (module docstring). ``recipe_of``: the
     recipes of the factors that cannot be pickled (partition.split); ``max_query_dim``: the most
-    interior dimensions a task keeps to the end of one elimination (its dense system's size)."""
+    interior dimensions a task keeps to the end of one elimination (its dense system's size;
+    each batch costs one elimination of the partition)."""
     cfg = cfg or PartitionSolveConfig()
     layout, poses, vector = Layout.of(values)
     partitions, coordinator, separators = split(graph, part_of, layout.vector_dims, recipe_of)
@@ -335,28 +367,13 @@ def _reduced_system(
     sep_dof: dict[int, np.ndarray],
 ) -> sp.csc_matrix:
     """The separators' information matrix, sparse: every partition's system on its separators
-    plus the coordinator's factors, one factor at a time (the graph's ``hessian()`` is dense over
-    every key it touches)."""
-    n = sum(len(d) for d in sep_dof.values())
-    rows, cols, vals = [], [], []
-
-    def add(keys: Sequence[int], H: np.ndarray) -> None:
-        dof = np.concatenate([sep_dof[k] for k in keys])
-        r, c = np.meshgrid(dof, dof, indexing="ij")
-        rows.append(r.ravel())
-        cols.append(c.ravel())
-        vals.append(np.asarray(H).ravel())
-
+    plus the coordinator's factors."""
+    system = _Blocks()
     for p, H in zip(partitions, blocks):
-        add(p.separators, H)
+        system.add(np.concatenate([sep_dof[k] for k in p.separators]), H)
     if coordinator.size():
-        lin = coordinator.linearize(values)  # it reads only its own keys
-        for i in range(lin.size()):
-            f = lin.at(i)
-            add(list(f.keys()), f.information())
-    if not vals:
-        return sp.csc_matrix((n, n))
-    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        system.add_factors(coordinator.linearize(values), sep_dof)  # it reads only its own keys
+    return system.matrix(sum(len(d) for d in sep_dof.values()))
 
 
 class _Joints:
@@ -407,9 +424,14 @@ class _Joints:
         rows = sum(self.dim(k) for i in inside for k in self.sets[i])
         if rows >= len(basis) and inside:  # one block over p's separators is the fewer columns
             S = inverse.block(basis)
-            for i in inside:
-                J, C = self._lift(i, basis)
-                self.out[i] = _symmetric(J @ S @ J.T + C)
+            lifts = [self._lift(i, basis) for i in inside]
+            # one product for all the sets: thousands of small ones crawl where BLAS's threads
+            # compete with the workers' (10 ms each, 15x slower, beside two busy processes)
+            Y = np.vstack([J for J, _ in lifts]) @ S
+            at = 0
+            for i, (J, C) in zip(inside, lifts):
+                self.out[i] = _symmetric(np.einsum("ik,jk->ij", Y[at : at + len(J)], J) + C)
+                at += len(J)
         else:
             for i in inside:
                 self.out[i] = self._through(i, inverse)
