@@ -70,14 +70,14 @@ def test_joint_marginals_equal_gtsams_whole_graph(solved, workers, monkeypatch):
     cars = [ks for name, ks in sets.items() if name.startswith("car")]
     assert any(len({home.get(k, -1) for k in ks}) > 1 for ks in cars)
     assert any(any(k not in home for k in ks) for ks in cars)
-    inverses = []
+    made = []
 
-    class Counted(pm.SeparatorInverse):
-        def __init__(self, H):
-            super().__init__(H)
-            inverses.append(self)
+    class Counted(pm.SeparatorMarginal):
+        def __init__(self, *args):
+            super().__init__(*args)
+            made.append(self)
 
-    monkeypatch.setattr(pm, "SeparatorInverse", Counted)
+    monkeypatch.setattr(pm, "SeparatorMarginal", Counted)
     # a pool (workers=2): the partitions, with the measurements' recipes, pickled to the workers
     got = partitioned_joint_marginals(
         graph, values, part_of, list(sets.values()), ExecutorConfig(workers=workers), recipe_of=recipes
@@ -90,12 +90,19 @@ def test_joint_marginals_equal_gtsams_whole_graph(solved, workers, monkeypatch):
     # the cross-partition block is not zero: it comes from A1 Σ A2^T, not from one partition
     C = got[0]
     assert np.abs(C[:6, 6:12]).max() > 1e-3 * np.abs(C).max()
-    # the driver never solves for every separator at once: at most one partition's separators
-    # or one set's rows per solve, and only the columns the sets need
-    (inverse,) = inverses
-    widest = max([sum(4 if k in grid.places() else 6 for k in p.separators) for p in partitions] + [30])
-    assert inverse.n == dof and 0 < inverse.widest <= widest < dof
-    assert inverse.columns <= sum(G.shape[0] for G in got)
+    # the driver never forms Σ over every separator: a block per partition with sets inside it,
+    # and for the sets that cross, only as many columns as they have rows, 256 at a time
+    (marginal,) = made
+
+    def inside(ks: list[int]) -> int | None:
+        """The partition a set lies inside (its interior and its separators), if one."""
+        homes = {home[k] for k in ks if k in home}
+        p = homes.pop() if len(homes) == 1 else None
+        return p if p is not None and all(k in home or k in partitions[p].separators for k in ks) else None
+
+    assert marginal.n == dof and 0 < marginal.blocks <= len({inside(ks) for ks in sets.values()} - {None})
+    crossing = [G.shape[0] for ks, G in zip(sets.values(), got) if inside(ks) is None]
+    assert marginal.columns == sum(crossing) and 0 < marginal.widest <= min(sum(crossing), 256 + max(crossing)) < dof
 
 
 def test_small_batches_and_one_partition_give_the_same_joints(solved):

@@ -21,9 +21,11 @@ o = A s + noise of covariance C (from the dense system left on o and s: C = H_oo
 A = -H_oo⁻¹ H_os; o in batches of ``max_query_dim``, each one more elimination, as that system
 grows with o cubed). Interiors of different partitions are independent given the separators, so
 any joint is J Σ J^T + blockdiag(C), J stacking the A rows (and identities for separator keys)
-over the separators' marginal Σ = H_red⁻¹. The driver never forms Σ densely: it factors the
-sparse reduced system H_red once and solves it for the columns a key set needs (a partition's
-separators for the sets inside it, the set's own rows J^T for one that crosses partitions).
+over the separators' marginal Σ. The driver never forms Σ densely: a set inside one partition
+(its interior and its separators) takes the block of Σ over that partition's separators from
+gtsam's Bayes tree of the reduced system, one block per partition; a set that crosses
+partitions, or holds only separators, takes Σ J^T from a sparse LU of the same system, as many
+columns as the set has rows.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import gtsam
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import SuperLU, splu
 
 from geoalign.errors import GeoalignError
 from geoalign.graph.partition import (
@@ -62,7 +64,7 @@ class MarginalItem:
     query: list[int]  # interior keys whose marginal is wanted
 
 
-def _remaining_task(shared: Shared[None], item: MarginalItem) -> gtsam.GaussianFactorGraph:
+def _remaining_task(shared: Shared[None], item: MarginalItem | JointItem) -> gtsam.GaussianFactorGraph:
     """The partition's factors on its separators once its interior is eliminated (undamped)."""
     part = worker_partition(item.partition, item.solve, item.budget_nodes)
     lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
@@ -148,15 +150,26 @@ def _separator_marginals(
     values: gtsam.Values,
     vector_dims: dict[int, int],
 ) -> gtsam.Marginals:
-    """``gtsam.Marginals`` of the separators' reduced system: every partition's remaining factors
-    and the coordinator's factors linearised at ``values``."""
+    """``gtsam.Marginals`` of the separators' reduced system (``_separator_system``)."""
+    return _zero_marginals(_separator_system(remaining, coordinator, values), separators, vector_dims)
+
+
+def _separator_system(
+    remaining: list[gtsam.GaussianFactorGraph], coordinator: gtsam.NonlinearFactorGraph, values: gtsam.Values
+) -> gtsam.GaussianFactorGraph:
+    """The separators' reduced system: every partition's remaining factors and the coordinator's
+    factors linearised at ``values``."""
     system = gtsam.GaussianFactorGraph()
     for g in remaining:
         system.push_back(g)
     if coordinator.size():
         system.push_back(coordinator.linearize(values))  # it reads only its own keys
+    return system
+
+
+def _zero_marginals(system: gtsam.GaussianFactorGraph, keys: list[int], vector_dims: dict[int, int]) -> gtsam.Marginals:
     zeros = gtsam.VectorValues()
-    for k in separators:
+    for k in keys:
         zeros.insert(k, np.zeros(vector_dims.get(k, 6)))
     return gtsam.Marginals(system, zeros)
 
@@ -253,7 +266,7 @@ def _conditional(lin: gtsam.GaussianFactorGraph, part: Partition, query: list[in
     return -X[:, d:], _symmetric(X[:, :d])
 
 
-def _spd_lu(H: sp.csc_matrix):
+def _spd_lu(H: sp.csc_matrix) -> SuperLU:
     """A sparse factor of the symmetric positive definite ``H``: symmetric fill-reducing order,
     no pivoting (as a Cholesky)."""
     return splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
@@ -288,29 +301,42 @@ class _Blocks:
         return sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
 
 
-class SeparatorInverse:
-    """The separators' marginal Σ = H⁻¹ of the sparse reduced system H, never formed densely:
-    H is factored once (sparse LU) and solved for the columns asked for."""
+class SeparatorMarginal:
+    """The separators' marginal Σ from their reduced system, never formed densely: the block over
+    one partition's separators from gtsam's Bayes tree of the system (``gtsam.Marginals``), and
+    Σ B, for a set that crosses partitions, from a sparse LU of the same system (factored when
+    first needed)."""
 
-    def __init__(self, H: sp.csc_matrix) -> None:
-        self.n = H.shape[0]
-        self.nnz_system = H.nnz
-        self.lu = _spd_lu(H) if self.n else None
-        self.nnz_factor = self.lu.L.nnz + self.lu.U.nnz if self.lu is not None else 0
-        self.columns = 0  # right-hand sides solved so far (the measure of the driver's work)
+    def __init__(self, system: gtsam.GaussianFactorGraph, sep_dof: dict[int, np.ndarray], dims: dict[int, int]) -> None:
+        self.system, self.sep_dof = system, sep_dof
+        self.n = sum(len(d) for d in sep_dof.values())
+        self.marginals = _zero_marginals(system, list(sep_dof), dims) if self.n else None
+        self.lu: SuperLU | None = None
+        self.blocks = 0  # partitions' blocks taken from the Bayes tree
+        self.columns = 0  # right-hand sides solved with the LU
         self.widest = 0  # the most in one solve (its dense (n, m) result is the driver's peak)
+        self.nnz_factor = 0
+
+    def block(self, keys: list[int]) -> np.ndarray:
+        """Σ over ``keys``, blocks in their order."""
+        if not keys:  # a partition without separators: nothing outside reaches it
+            return np.zeros((0, 0))
+        assert self.marginals is not None  # there are separators
+        self.blocks += 1
+        return _joint(self.marginals, keys)
 
     def solve(self, B: np.ndarray) -> np.ndarray:
-        """H⁻¹ B for a dense (n, m) B."""
+        """Σ B for a dense (n, m) B."""
         self.columns += B.shape[1]
         self.widest = max(self.widest, B.shape[1])
-        return self.lu.solve(B) if self.lu is not None and B.shape[1] else np.zeros_like(B)
-
-    def block(self, dofs: np.ndarray) -> np.ndarray:
-        """Σ[dofs, dofs]."""
-        E = np.zeros((self.n, len(dofs)))
-        E[dofs, np.arange(len(dofs))] = 1.0
-        return self.solve(E)[dofs]
+        if not self.n or not B.shape[1]:
+            return np.zeros_like(B)
+        if self.lu is None:
+            H = _Blocks()
+            H.add_factors(self.system, self.sep_dof)
+            self.lu = _spd_lu(H.matrix(self.n))
+            self.nnz_factor = self.lu.L.nnz + self.lu.U.nnz
+        return self.lu.solve(B)
 
 
 def partitioned_joint_marginals(
@@ -342,38 +368,23 @@ def partitioned_joint_marginals(
                 for h, r, f, reach in zip(parts.handles, parts.rows, parts.flats, joints.reach)
             ]
             with_seps = [i for i, p in enumerate(partitions) if p.separators]
-            blocks = run_ordered(ex, _separator_system_task, parts.none, [items[i] for i in with_seps])
-            H = _reduced_system([partitions[i] for i in with_seps], blocks, coordinator, values, joints.sep_dof)
-            del blocks
-            inverse = SeparatorInverse(H)
-            joints.separators_only(inverse)
+            remaining = run_ordered(ex, _remaining_task, parts.none, [items[i] for i in with_seps])
+            marginal = SeparatorMarginal(
+                _separator_system(remaining, coordinator, values), joints.sep_dof, layout.vector_dims
+            )
+            del remaining
+            joints.separators_only(marginal)
             asked = [i for i, reach in enumerate(joints.reach) if reach]
             got = 0
             for j, conds in ex.imap(_conditional_task, parts.none, [items[i] for i in asked]):
-                joints.arrived(asked[j], conds, inverse)  # and dropped: the driver keeps no partition's answers
+                joints.arrived(asked[j], conds, marginal)  # and dropped: the driver keeps no partition's answers
                 got += 1
             if got != len(asked):
                 raise RuntimeError(f"the executor returned no result for {len(asked) - got} of {len(asked)} tasks")
+            joints.flush(marginal)
         finally:
             parts.release()
     return joints.result()
-
-
-def _reduced_system(
-    partitions: list[Partition],
-    blocks: list[np.ndarray],
-    coordinator: gtsam.NonlinearFactorGraph,
-    values: gtsam.Values,
-    sep_dof: dict[int, np.ndarray],
-) -> sp.csc_matrix:
-    """The separators' information matrix, sparse: every partition's system on its separators
-    plus the coordinator's factors."""
-    system = _Blocks()
-    for p, H in zip(partitions, blocks):
-        system.add(np.concatenate([sep_dof[k] for k in p.separators]), H)
-    if coordinator.size():
-        system.add_factors(coordinator.linearize(values), sep_dof)  # it reads only its own keys
-    return system.matrix(sum(len(d) for d in sep_dof.values()))
 
 
 class _Joints:
@@ -398,16 +409,17 @@ class _Joints:
                 self.waiting[i] += 1
         self.pieces: dict[int, dict[int, Conditional]] = {}
         self.out: list[np.ndarray | None] = [None] * len(sets)
+        self.queued: list[int] = []  # sets that cross partitions, finished together
+        self.chunk = 256  # columns of one solve for them: (separators' dimension, 256) dense
 
-    def separators_only(self, inverse: SeparatorInverse) -> None:
+    def separators_only(self, marginal: SeparatorMarginal) -> None:
         for i, n in enumerate(self.waiting):
             if n == 0:
-                self.out[i] = self._through(i, inverse)
+                self._queue(i, marginal)
 
-    def arrived(self, p: int, conds: list[Conditional], inverse: SeparatorInverse) -> None:
+    def arrived(self, p: int, conds: list[Conditional], marginal: SeparatorMarginal) -> None:
         """Partition ``p``'s conditionals: finish the sets that waited only for them; those inside
-        ``p`` (its interior and its separators) through one block Σ over ``p``'s separators where
-        that takes fewer columns than their rows."""
+        ``p`` (its interior and its separators) through one block Σ over ``p``'s separators."""
         inside = []
         own = set(self.parts[p].separators)
         for (i, _), c in zip(self.reach[p], conds):
@@ -418,12 +430,10 @@ class _Joints:
             if len(self.pieces[i]) == 1 and all(k in own for k in self.sets[i] if k in self.sep_dof):
                 inside.append(i)
             else:
-                self.out[i] = self._through(i, inverse)
-                del self.pieces[i]
-        basis = self._dofs(self.parts[p].separators)
-        rows = sum(self.dim(k) for i in inside for k in self.sets[i])
-        if rows >= len(basis) and inside:  # one block over p's separators is the fewer columns
-            S = inverse.block(basis)
+                self._queue(i, marginal)
+        if inside:
+            basis = self._dofs(self.parts[p].separators)
+            S = marginal.block(self.parts[p].separators)
             lifts = [self._lift(i, basis) for i in inside]
             # one product for all the sets: thousands of small ones crawl where BLAS's threads
             # compete with the workers' (10 ms each, 15x slower, beside two busy processes)
@@ -432,20 +442,31 @@ class _Joints:
             for i, (J, C) in zip(inside, lifts):
                 self.out[i] = _symmetric(np.einsum("ik,jk->ij", Y[at : at + len(J)], J) + C)
                 at += len(J)
-        else:
-            for i in inside:
-                self.out[i] = self._through(i, inverse)
-        for i in inside:
-            del self.pieces[i]
+                del self.pieces[i]
 
     def result(self) -> list[np.ndarray]:
         assert all(o is not None for o in self.out)  # every set got its partitions' answers
         return [o for o in self.out if o is not None]
 
-    def _through(self, i: int, inverse: SeparatorInverse) -> np.ndarray:
-        """J Σ J^T + C with Σ J^T solved from the sparse system: as many columns as the set has rows."""
-        J, C = self._lift(i, np.arange(inverse.n))
-        return _symmetric(J @ inverse.solve(np.ascontiguousarray(J.T)) + C)
+    def _queue(self, i: int, marginal: SeparatorMarginal) -> None:
+        """Set ``i`` (across partitions, or of separators only) to be finished by ``flush``."""
+        self.queued.append(i)
+        if sum(sum(self.dim(k) for k in self.sets[j]) for j in self.queued) >= self.chunk:
+            self.flush(marginal)
+
+    def flush(self, marginal: SeparatorMarginal) -> None:
+        """The queued sets: J Σ J^T + C with Σ J^T solved from the sparse system, for all of them in
+        one solve (one small solve per set crawls where BLAS's threads compete with the workers')."""
+        if not self.queued:
+            return
+        lifts = [self._lift(i, np.arange(marginal.n)) for i in self.queued]
+        X = marginal.solve(np.ascontiguousarray(np.vstack([J for J, _ in lifts]).T))
+        at = 0
+        for i, (J, C) in zip(self.queued, lifts):
+            self.out[i] = _symmetric(np.einsum("ik,kj->ij", J, X[:, at : at + len(J)]) + C)
+            at += len(J)
+            self.pieces.pop(i, None)
+        self.queued = []
 
     def _dofs(self, keys: Sequence[int]) -> np.ndarray:
         return np.concatenate([self.sep_dof[k] for k in keys]) if keys else np.zeros(0, dtype=np.int64)
