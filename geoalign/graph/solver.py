@@ -22,8 +22,9 @@ from geoalign.parallel import Executor, ExecutorConfig
 
 @dataclass(frozen=True)
 class GraphSolver:
-    """``solve`` (the signature of ``solve.optimize``, so ``robust_two_stage``'s ``solver``) and
-    ``sigmas`` (per run, as ``solve.marginal_sigmas`` gives them)."""
+    """``solve`` (the signature of ``solve.optimize``, so ``robust_two_stage``'s ``solver``),
+    ``sigmas`` (per run, as ``solve.marginal_sigmas`` gives them) and ``joint_marginals`` (of key
+    sets: the field form's sigmas)."""
 
     partitioned: bool
     cell_m: float
