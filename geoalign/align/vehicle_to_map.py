@@ -75,8 +75,12 @@ class VehicleToMapConfig:
     # registrations are run again from the map-consistent poses and the graph solved again
     # (tiny 0.0305 -> 0.028 m, demo yaw 0.031 -> 0.027 deg; docs/vehicle-to-map.md)
     reregister_degenerate: bool = True
-    # consecutive degenerate registrations share one stretch's information (shared_stretches)
-    degenerate_stretches_shared: bool = True
+    # consecutive degenerate registrations share one stretch's information (shared_stretches:
+    # covariance x stretch length). Off: the registrations of a long stretch carry most of what is
+    # known there, and x N handed their weight to the field's extrapolation (same registrations,
+    # tiny seeds 0-10 median 0.051 -> 0.043 m, worst 0.098 -> 0.081; demo 0.070 -> 0.043; error /
+    # sigma at degenerate nodes in the band on 4 of 9 seeds either way; docs/notes/vehicle-to-map.md)
+    degenerate_stretches_shared: bool = False
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
     # the odometry's scale, measured by the registrations (field unaries): one solve with the
     # odometry this loose along-track (fraction of distance: 5x the 1 % scale error), each run's scale fitted to its
