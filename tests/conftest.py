@@ -53,3 +53,22 @@ def real_data() -> Path:
     if not REAL_DATA.is_dir():
         pytest.fail(f"the real test data is missing: {REAL_DATA} (../shared/data/real beside the checkout)")
     return REAL_DATA
+
+
+@pytest.fixture
+def count_calls(monkeypatch):
+    """``count_calls(module, name)``: ``module.name`` replaced, for this test, by a wrapper that
+    calls it and appends to the returned list (a test then asserts how often a path was taken)."""
+
+    def patch(module, name: str) -> list[int]:
+        calls: list[int] = []
+        original = getattr(module, name)
+
+        def counting(*args, **kwargs):
+            calls.append(1)
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, counting)
+        return calls
+
+    return patch

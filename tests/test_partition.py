@@ -153,20 +153,13 @@ def test_partitioned_marginals_equal_gtsam_marginals():
             assert np.abs(got[k] - C).max() <= 1e-8 * np.abs(C).max(), k
 
 
-def test_graph_stage_solves_by_partitions_above_the_threshold(tiny_store, monkeypatch):
+def test_graph_stage_solves_by_partitions_above_the_threshold(tiny_store, count_calls):
     import dataclasses
 
     import geoalign.graph.partition as partition
     from geoalign.graph.build import build_self_consistent_graph
 
-    calls = []
-    solve = partition.solve_partitioned
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return solve(*args, **kwargs)
-
-    monkeypatch.setattr(partition, "solve_partitioned", counting)
+    calls = count_calls(partition, "solve_partitioned")
     cfg = GraphConfig(node_every=2, loops=dataclasses.replace(GraphConfig().loops, enabled=False), scale_refinements=1)
     mono = build_self_consistent_graph(tiny_store, cfg)
     assert not calls  # tiny is far below the default threshold: gtsam's one-piece solve

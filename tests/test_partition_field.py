@@ -155,25 +155,11 @@ def tiny_inputs(tiny_store):
 
 
 @pytest.mark.parametrize("unaries", ["field", "pose"])
-def test_map_consistent_graph_solves_by_partitions_above_the_threshold(tiny_sc, unaries, monkeypatch):
+def test_map_consistent_graph_solves_by_partitions_above_the_threshold(tiny_sc, unaries, count_calls):
     sc, results, graph_cfg = tiny_sc
     cfg = VehicleToMapConfig(unaries=unaries)
-    calls = []
-    solve = partition.solve_partitioned
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return solve(*args, **kwargs)
-
-    monkeypatch.setattr(partition, "solve_partitioned", counting)
-    joint_calls = []
-    joints = solver.partitioned_joint_marginals
-
-    def counting_joints(*args, **kwargs):
-        joint_calls.append(1)
-        return joints(*args, **kwargs)
-
-    monkeypatch.setattr(solver, "partitioned_joint_marginals", counting_joints)
+    calls = count_calls(partition, "solve_partitioned")
+    joint_calls = count_calls(solver, "partitioned_joint_marginals")
     mono, mono_sigmas, mono_pruned = map_consistent_graph(sc, results, graph_cfg, cfg)
     assert not calls and not joint_calls  # tiny is far below the default threshold
     lowered = dataclasses.replace(graph_cfg, partition_above_nodes=100, partition_cell_m=100.0)
