@@ -336,14 +336,14 @@ def _reduce(part: Partition, values: gtsam.Values, lam: float) -> tuple[np.ndarr
     return H, np.asarray(g).ravel()
 
 
-def _separator_values(part: Partition, sep_step: np.ndarray) -> gtsam.VectorValues:
-    """The flat separators' step as gtsam's VectorValues."""
-    given, at = gtsam.VectorValues(), 0
-    for k in part.separators:
-        d = part.dim(k)
-        given.insert(k, sep_step[at : at + d])
+def _vector_values(keys: Sequence[int], flat: np.ndarray, dim: Callable[[int], int]) -> gtsam.VectorValues:
+    """The flat ``flat`` (``keys`` stacked in order, each ``dim(key)`` long) as gtsam's VectorValues."""
+    out, at = gtsam.VectorValues(), 0
+    for k in keys:
+        d = dim(k)
+        out.insert(k, flat[at : at + d])
         at += d
-    return given
+    return out
 
 
 def _step_task(shared: Shared[None], item: StepItem) -> StepResult:
@@ -355,7 +355,7 @@ def _step_task(shared: Shared[None], item: StepItem) -> StepResult:
     moved, largest = values, 0.0
     if item.sep_step is not None:
         bayes_net, _ = _eliminated(part, values, item.lam)
-        given = _separator_values(part, item.sep_step)
+        given = _vector_values(part.separators, item.sep_step, part.dim)
         step = bayes_net.optimize(given) if part.separators else bayes_net.optimize()
         largest = float(np.abs(step.vector()).max()) if step.size() else 0.0  # with the given separators'
         for k in part.separators:
@@ -525,12 +525,7 @@ def solve_partitioned(
 def _retract(layout: Layout, keys: list[int], step: np.ndarray, poses: np.ndarray, vector: np.ndarray) -> None:
     """``keys`` (sorted) moved by the flat ``step`` in place, in ``poses`` and ``vector``."""
     here = layout.values(keys, poses, vector)
-    delta, at = gtsam.VectorValues(), 0
-    for k in keys:
-        d = layout.vector_dims.get(k, 6)
-        delta.insert(k, step[at : at + d])
-        at += d
-    there = here.retract(delta)
+    there = here.retract(_vector_values(keys, step, lambda k: layout.vector_dims.get(k, 6)))
     poses[layout.rows(keys)] = _poses(there)
     vector[layout.flat(keys)] = _vector(there, [k for k in keys if k in layout.vector_dims])
 

@@ -64,10 +64,15 @@ class MarginalItem:
     query: list[int]  # interior keys whose marginal is wanted
 
 
+def _linearised(item: MarginalItem | JointItem) -> tuple[Partition, gtsam.GaussianFactorGraph]:
+    """The item's partition (as the worker keeps it) and its factors linearised at the item's values."""
+    part = worker_partition(item.partition, item.solve, item.budget_nodes)
+    return part, part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+
+
 def _remaining_task(shared: Shared[None], item: MarginalItem | JointItem) -> gtsam.GaussianFactorGraph:
     """The partition's factors on its separators once its interior is eliminated (undamped)."""
-    part = worker_partition(item.partition, item.solve, item.budget_nodes)
-    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+    part, lin = _linearised(item)
     if not part.separators:
         return gtsam.GaussianFactorGraph()
     return lin.eliminatePartialSequential(part.interior)[1]
@@ -76,10 +81,9 @@ def _remaining_task(shared: Shared[None], item: MarginalItem | JointItem) -> gts
 def _interior_task(shared: Shared[None], item: MarginalItem) -> list[np.ndarray]:
     """The marginal covariances of ``item.query``: the Bayes net of the interior given the
     separators, times the separators' Gaussian, through ``gtsam.Marginals``."""
-    part = worker_partition(item.partition, item.solve, item.budget_nodes)
     if not item.query:
         return []
-    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+    part, lin = _linearised(item)
     joint = gtsam.GaussianFactorGraph()
     if part.separators:
         bayes_net, _ = lin.eliminatePartialSequential(part.interior)
@@ -134,7 +138,7 @@ def partitioned_marginals(
             if separators:
                 remaining = run_ordered(ex, _remaining_task, parts.none, items(covs))
                 marginals = _separator_marginals(remaining, coordinator, separators, values, layout.vector_dims)
-                covs = [_joint(marginals, p.separators) if p.separators else None for p in partitions]
+                covs = [joint_block(marginals, p.separators) if p.separators else None for p in partitions]
                 out.update((k, marginals.marginalCovariance(k)) for k in separators if k in wanted)
             for p, cov in zip(partitions, run_ordered(ex, _interior_task, parts.none, items(covs))):
                 out.update(zip([k for k in p.interior if k in wanted], cov))
@@ -174,9 +178,9 @@ def _zero_marginals(system: gtsam.GaussianFactorGraph, keys: list[int], vector_d
     return gtsam.Marginals(system, zeros)
 
 
-def _joint(marginals: gtsam.Marginals, keys: list[int]) -> np.ndarray:
+def joint_block(marginals: gtsam.Marginals, keys: Sequence[int]) -> np.ndarray:
     """The joint marginal covariance of ``keys``, blocks in the order of ``keys``."""
-    joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+    joint = marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys)))
     return np.block([[joint.at(a, b) for b in keys] for a in keys])
 
 
@@ -202,20 +206,9 @@ class Conditional:
     C: np.ndarray  # (d_o, d_o)
 
 
-def _separator_system_task(shared: Shared[None], item: JointItem) -> np.ndarray:
-    """The partition's dense system on its separators once its interior is eliminated (undamped)."""
-    part = worker_partition(item.partition, item.solve, item.budget_nodes)
-    if not part.separators:
-        return np.zeros((0, 0))
-    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
-    H, _ = lin.eliminatePartialSequential(part.interior)[1].hessian(gtsam.Ordering(part.separators))
-    return np.asarray(H)
-
-
 def _conditional_task(shared: Shared[None], item: JointItem) -> list[Conditional]:
     """Each of ``item.key_sets``: its keys' conditional on the partition's separators."""
-    part = worker_partition(item.partition, item.solve, item.budget_nodes)
-    lin = part.graph.linearize(values_of(part.keys, item.poses, item.vector, part.vector_dims))
+    part, lin = _linearised(item)
     out: list[Conditional] = []
     for batch in _batches(item.key_sets, part.dim, item.max_query_dim):
         query = sorted({k for ks in batch for k in ks})
@@ -323,7 +316,7 @@ class SeparatorMarginal:
             return np.zeros((0, 0))
         assert self.marginals is not None  # there are separators
         self.blocks += 1
-        return _joint(self.marginals, keys)
+        return joint_block(self.marginals, keys)
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """Σ B for a dense (n, m) B."""

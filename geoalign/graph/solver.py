@@ -15,7 +15,7 @@ import numpy as np
 
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.partition import RecipeOf, by_region, region_solver
-from geoalign.graph.partition_marginals import partitioned_joint_marginals, partitioned_marginals
+from geoalign.graph.partition_marginals import joint_block, partitioned_joint_marginals, partitioned_marginals
 from geoalign.graph.solve import interpolated_sigmas, marginal_queries, marginal_sigmas, optimize, with_large_stack
 from geoalign.parallel import Executor, ExecutorConfig
 
@@ -86,11 +86,7 @@ def one_piece_joint_marginals(
 
     def compute() -> list[np.ndarray]:
         marginals = gtsam.Marginals(graph, values)
-        out = []
-        for ks in key_sets:
-            joint = marginals.jointMarginalCovariance(gtsam.KeyVector(list(ks)))
-            out.append(np.block([[joint.at(a, b) for b in ks] for a in ks]))
-        return out
+        return [joint_block(marginals, ks) for ks in key_sets]
 
     return with_large_stack(compute, stack_mb)
 
