@@ -201,8 +201,31 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "", base: 
         elif isinstance(default, tuple) and isinstance(value, list):
             kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         else:
-            kwargs[name] = value
+            kwargs[name] = coerce_scalar(value, default, f"{where}.{name}".lstrip("."))
     return dataclasses.replace(base, **kwargs)
+
+
+def coerce_scalar(value: Any, default: Any, where: str) -> Any:
+    """``value`` as the type of a numeric or boolean ``default``; anything else unchanged.
+
+    YAML 1.1 reads ``2e-3`` (no dot) as a string: a number written so is taken as the number;
+    a value that is no number where one is expected is a GeoalignError naming the key."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise GeoalignError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, str):
+            try:
+                value = float(value)
+            except ValueError:
+                raise GeoalignError(f"{where}: expected a number, got {value!r}") from None
+        if isinstance(value, (int, float)):
+            if isinstance(default, int) and not float(value).is_integer():
+                raise GeoalignError(f"{where}: expected a whole number, got {value!r}")
+            return type(default)(value)
+        raise GeoalignError(f"{where}: expected a number, got {value!r}")
+    return value
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

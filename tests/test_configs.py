@@ -11,7 +11,7 @@ import yaml
 from geoalign.config import to_dict
 from geoalign.configs import StageConfigs, read_config_file
 from geoalign.errors import GeoalignError
-from geoalign.localize.config import PRESETS, localizer_preset
+from geoalign.localize.config import PRESETS, LocalizerConfig, localizer_preset
 
 
 def test_the_template_preset_is_the_defaults() -> None:
@@ -54,6 +54,22 @@ def test_bad_config_files_name_the_problem(tmp_path) -> None:
     path.write_text("- graph\n")
     with pytest.raises(GeoalignError, match="expected sections"):
         read_config_file(path)
+    path.write_text("vehicle_to_map:\n  every: often\n")
+    with pytest.raises(GeoalignError, match=r"vehicle_to_map\.every: expected a number, got 'often'"):
+        read_config_file(path)
+    path.write_text("graph:\n  loops:\n    enabled: 1\n")
+    with pytest.raises(GeoalignError, match=r"loops\.enabled: expected true or false"):
+        read_config_file(path)
+
+
+def test_numbers_yaml_reads_as_strings_are_numbers(tmp_path) -> None:
+    """YAML 1.1 reads 2e-3 (no dot) as a string; as a number field it is the number."""
+    path = tmp_path / "c.yaml"
+    path.write_text("map_to_vehicle:\n  tile_m: 4e1\n")
+    assert read_config_file(path).map_to_vehicle.tile_m == 40.0
+    assert LocalizerConfig.from_dict({"lr": "2e-3", "steps": 900.0}).lr == 0.002
+    with pytest.raises(GeoalignError, match=r"localizer\.steps: expected a whole number"):
+        LocalizerConfig.from_dict({"steps": 1.5})
 
 
 def test_localizer_presets_load_from_their_files() -> None:

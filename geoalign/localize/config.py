@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from geoalign.config import coerce_scalar
 from geoalign.errors import GeoalignError
 
 MODALITIES = ("rgb", "dsm", "rgb+dsm")
@@ -119,7 +120,11 @@ class LocalizerConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise GeoalignError(f"unknown localizer config key(s) {unknown}")
-        kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        defaults = LocalizerConfig()
+        kwargs: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else coerce_scalar(v, getattr(defaults, k), f"localizer.{k}")
+            for k, v in data.items()
+        }
         return LocalizerConfig(**kwargs)
 
     def sample_key(self) -> str:
