@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from geoalign.config import coerce_scalar
+from geoalign.config import from_dict
 from geoalign.errors import GeoalignError
 
 MODALITIES = ("rgb", "dsm", "rgb+dsm")
@@ -116,16 +116,9 @@ class LocalizerConfig:
 
     @staticmethod
     def from_dict(data: dict[str, Any]) -> LocalizerConfig:
-        names = {f.name for f in dataclasses.fields(LocalizerConfig)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise GeoalignError(f"unknown localizer config key(s) {unknown}")
-        defaults = LocalizerConfig()
-        kwargs: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else coerce_scalar(v, getattr(defaults, k), f"localizer.{k}")
-            for k, v in data.items()
-        }
-        return LocalizerConfig(**kwargs)
+        """Over the defaults, as every stage config: unknown keys and values of the wrong kind
+        are errors naming the key (``geoalign.config.from_dict``)."""
+        return from_dict(LocalizerConfig, data, "localizer")
 
     def sample_key(self) -> str:
         """Digest of the fields that shape an online raster (the cache key)."""
