@@ -131,6 +131,7 @@ def track_report(
         "step_ms_p50": float(np.percentile(step_ms, 50)),
         "step_ms_p99": float(np.percentile(step_ms, 99)),
         "wide_searches": int(log.wide.sum()),
+        "verifications": int(log.verified.sum()),
     }
     if truth is None:
         return _clean(report), None

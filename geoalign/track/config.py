@@ -30,6 +30,10 @@ class TrackerConfig:
     # ring road's NEES for the city's lateral accuracy (docs/tracking.md, consistency)
     correlated_errors: bool = False
     gate_probability: float = 0.997  # chi-square(3) quantile of the Mahalanobis gate
+    # a measurement in the gate's tail (past this quantile) is checked by a wide search before it
+    # is believed: after a kidnap or a slow divergence the model's narrow answers around the
+    # wrong pose can fall just inside the gate, and the filter would walk after them
+    verify_probability: float = 0.95
     edge_cells: float = 1.0  # an estimate this close to the search window's edge is rejected
     # a softmax collapsed onto one cell claims a precision the grid cannot give (the NCC baseline
     # does): the matcher's sigma is floored at this many cells (x, y) and yaw steps
@@ -46,6 +50,10 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if not 0.5 < self.gate_probability < 1.0:
             raise GeoalignError(f"gate_probability must lie in (0.5, 1), got {self.gate_probability}")
+        if not 0.5 < self.verify_probability <= self.gate_probability:
+            raise GeoalignError(
+                f"verify_probability must lie in (0.5, gate_probability], got {self.verify_probability}"
+            )
         if self.lost_after < 1:
             raise GeoalignError(f"lost_after must be >= 1, got {self.lost_after}")
         if not 0 < self.wide_search_m <= self.wide_search_max_m:

@@ -8,7 +8,8 @@
   restarts the filter there: two independent windows must agree before one is believed.
 - ``tracking``: each measurement is gated by its Mahalanobis distance under S = P + R against the
   chi-square(3) quantile; an accepted one updates the filter, ``lost_after`` rejections in a row
-  declare the track lost.
+  declare the track lost. An invalid measurement (its peak at the search window's edge, or
+  contradicted by the tracker's verification search) is a rejection whatever its distance.
 
 It knows nothing of the model: measurements are poses with sigmas, so it is tested on synthetic
 ones (tests/test_track.py).
@@ -128,12 +129,16 @@ class TrackFilter:
     def _step(self, accepted: bool, reacquired: bool, d2: float) -> FilterStep:
         return FilterStep(self.pose.copy(), self.cov.copy(), self.mode, accepted, reacquired, d2)
 
+    def mahalanobis2(self, z: Measurement) -> float:
+        """The measurement's squared distance from the state under S = P + R."""
+        nu, s = self.ekf.innovation(z.pose, z.cov)
+        return mahalanobis2(nu, s)
+
     def _track(self, z: Measurement | None) -> FilterStep:
         d2 = float("nan")
-        if z is not None and z.valid:
-            nu, s = self.ekf.innovation(z.pose, z.cov)
-            d2 = mahalanobis2(nu, s)
-            if d2 <= self.gate:
+        if z is not None:
+            d2 = self.mahalanobis2(z)
+            if z.valid and d2 <= self.gate:
                 self.ekf.update(z.pose, z.cov)
                 self.rejections = 0
                 return self._step(True, False, d2)

@@ -35,6 +35,7 @@ class TrackLog:
     mode: np.ndarray  # (N,) str
     reacquired: np.ndarray  # (N,) bool
     wide: np.ndarray  # (N,) bool
+    verified: np.ndarray  # (N,) bool: a verification search checked the measurement
     mahalanobis2: np.ndarray  # (N,)
     seconds: np.ndarray  # (N,)
     z: np.ndarray  # (N,) the vehicle height the 3-D poses are written with (local frame)
@@ -65,6 +66,7 @@ class TrackLog:
             mode=np.array([e.mode for e in est]),
             reacquired=np.array([e.reacquired for e in est]),
             wide=np.array([e.wide for e in est]),
+            verified=np.array([e.verified for e in est]),
             mahalanobis2=np.array([e.mahalanobis2 for e in est]),
             seconds=np.array([e.seconds for e in est]),
             z=np.array([e.z for e in est]),
@@ -104,6 +106,7 @@ class TrackLog:
             "mode": np.array([MODE_CODES[m] for m in self.mode], dtype=np.int8),
             "reacquired": self.reacquired,
             "wide_search": self.wide,
+            "verified": self.verified,
             "mahalanobis2": self.mahalanobis2,
             "seconds": self.seconds,
         }

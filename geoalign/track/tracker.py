@@ -9,7 +9,10 @@ metres and degrees off). ``step(window)``:
    window while tracking; while acquiring or lost, first a wide search (the same model on a
    larger aerial patch, whose cost-volume peak is the coarse pose, radius from the covariance),
    then the normal search around that peak;
-4. hands the estimate, with the model's sigma (times the model's calibration, if it has one), to
+4. while tracking, checks an estimate from the gate's tail (``verify_probability``) by a wide
+   search around the same pose: if its peak lies beyond the normal search window, a better match
+   lies where the narrow search could not see, and the estimate is not believed;
+5. hands the estimate, with the model's sigma (times the model's calibration, if it has one), to
    the ``TrackFilter``: gate, update, loss, re-acquisition.
 
 It never reads labels or truth: a ROS node or a replay tool can drive it with live data.
@@ -24,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from scipy.stats import chi2
 
 from geoalign.errors import GeoalignError
 from geoalign.localize import se2
@@ -78,6 +82,7 @@ class TrackEstimate:
     seconds: float  # compute time of the whole step (raster, patch, inference, filter)
     z: float  # the vehicle height used for the aerial patch (local frame; NaN: none known yet)
     spin: int = -1
+    verified: bool = False  # a verification search checked the measurement (see ``Tracker``)
 
 
 class Tracker:
@@ -122,6 +127,7 @@ class Tracker:
         self._z_odometry: float | None = None
         self._edge_xy = (self.mcfg.search_px - self.cfg.edge_cells) * self.mcfg.grid_m
         self.sigma_floor = sigma_floor(self.mcfg, self.cfg)
+        self._verify_above = float(chi2.ppf(self.cfg.verify_probability, df=3))
         yaws = self.mcfg.yaws_rad()
         self._edge_yaw = float(np.max(np.abs(yaws))) - 0.5 * float(np.diff(yaws).min() if len(yaws) > 1 else 0.0)
 
@@ -166,6 +172,9 @@ class Tracker:
         to a measurement, the filter's gate and update. ``seconds``: the step's compute time when
         the caller measured it (a batch), else from ``begin`` on."""
         measured = None if est is None or pending.prior is None else self._measurement(pending.prior, est)
+        verified = measured is not None and self._in_gate_tail(measured)
+        if verified:
+            measured = self._verify(pending, measured)  # type: ignore[arg-type]
         result: FilterStep = self.filter.correct(measured)
         window, z = pending.window, pending.z
         return TrackEstimate(
@@ -184,7 +193,27 @@ class Tracker:
             seconds=time.perf_counter() - pending.start if seconds is None else seconds,
             z=float("nan") if z is None else z,
             spin=window.spin,
+            verified=verified,
         )
+
+    def _in_gate_tail(self, z: Measurement) -> bool:
+        """Whether a valid measurement, while tracking, lies past the verification quantile."""
+        return self.filter.mode == "tracking" and z.valid and self.filter.mahalanobis2(z) > self._verify_above
+
+    def _verify(self, pending: PendingWindow, z: Measurement) -> Measurement:
+        """``z`` checked by a wide search around the pose the narrow one searched from: invalid
+        (a rejection) where the wide peak lies beyond the narrow search window. One such window
+        costs the filter nothing but an update; ``lost_after`` in a row declare the track lost,
+        and the lost track's own wide search re-acquires it."""
+        assert pending.prior is not None and pending.z is not None  # a measurement was made
+        try:
+            peak = self._wide_peak(pending.online, pending.prior, pending.z, self.filter.search_radius_m())
+        except GeoalignError:  # the wide patch leaves the map: nothing to check against
+            return z
+        offset = se2.relative(pending.prior, peak)
+        if np.all(np.abs(offset[:2]) <= self._edge_xy):
+            return z
+        return Measurement(z.pose, z.sigma, valid=False)
 
     def _height(self, window: TrackWindow, online: np.ndarray, pose: np.ndarray) -> float | None:
         """The window's own height, else the ground it sees against the DSM, carried by the
