@@ -1,4 +1,5 @@
-"""Localizer speed: latency per frame at the demo grid, FFT vs direct correlation, rotated
+"""Localizer speed: latency per frame at the demo grid, FFT vs direct correlation, the FFT
+correlation's hand-written backward vs autograd, rotated
 templates vs the polar yaw representation (ratios).
 
     .venv/bin/python bench/bench_localize.py [--threads 1] [--store PATH]
@@ -21,7 +22,7 @@ import torch
 from geoalign.localize.baseline import NCCBaseline
 from geoalign.localize.config import localizer_preset
 from geoalign.localize.infer import localize
-from geoalign.localize.matching import cost_volume
+from geoalign.localize.matching import correlate_fft, cost_volume, good_fft_size
 from geoalign.localize.model import Localizer
 
 
@@ -81,6 +82,37 @@ def bench_correlation(cfg, device: str, repeats: int) -> None:
             f"  {device} {what:13s} batch {batch}: fft {1000 * t_fft:7.1f} ms, conv {1000 * t_conv:7.1f} ms, "
             f"conv/fft = {t_conv / t_fft:4.2f}"
         )
+
+
+def autograd_fft_correlation(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
+    """The peer of matching.correlate_fft: the same FFT correlation, differentiated by autograd
+    through rfft2(s=...) instead of the hand-written backward."""
+    p, n = aerial.shape[-1], templates.shape[-1]
+    size = good_fft_size(p)
+    fa = torch.fft.rfft2(aerial, s=(size, size))
+    ft = torch.fft.rfft2(templates, s=(size, size))
+    corr = torch.fft.irfft2((fa.unsqueeze(1) * ft.conj()).sum(dim=2), s=(size, size))
+    return corr[..., : p - n + 1, : p - n + 1]
+
+
+def bench_fft_backward(cfg, device: str, repeats: int) -> None:
+    """The training step's correlation (batch, K rotated templates, fwd+bwd): the hand-written
+    backward of correlate_fft against autograd through rfft2, same inputs, same run."""
+    k, n, p, d = cfg.yaw_candidates, cfg.raster_px, cfg.patch_px, cfg.embed_dim
+    ae = torch.randn(cfg.batch, d, p, p, device=device, requires_grad=True)
+    tpl = torch.randn(cfg.batch, k, d, n, n, device=device, requires_grad=True)
+    times = {}
+    for name, corr in (("hand-written", correlate_fft), ("autograd", autograd_fft_correlation)):
+
+        def run(corr=corr) -> None:
+            corr(ae, tpl).sum().backward()
+
+        times[name] = median_time(run, repeats, device == "cuda")
+    hand, auto = times["hand-written"], times["autograd"]
+    print(
+        f"  {device} FFT correlation fwd+bwd batch {cfg.batch}: hand-written backward {1000 * hand:7.1f} ms, "
+        f"autograd {1000 * auto:7.1f} ms, autograd/hand = {auto / hand:4.2f}"
+    )
 
 
 def bench_yaw_representation(device: str, repeats: int) -> None:
@@ -150,6 +182,7 @@ def main() -> None:
     for dev in devices:
         bench_latency(cfg, dev, args.repeats)
         bench_correlation(cfg, dev, args.repeats)
+        bench_fft_backward(cfg, dev, args.repeats)
         bench_yaw_representation(dev, args.repeats)
     if args.store:
         bench_samples(args.store, cfg)

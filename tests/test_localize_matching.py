@@ -15,6 +15,7 @@ from geoalign.localize.baseline import NCCBaseline
 from geoalign.localize.config import LocalizerConfig, localizer_preset
 from geoalign.localize.infer import localize
 from geoalign.localize.matching import (
+    _FFTCorrelation,
     correlate_conv,
     correlate_fft,
     cost_volume,
@@ -61,6 +62,20 @@ def test_cost_volume_convention_and_fft_equals_conv() -> None:
     gb = torch.autograd.grad(g.sum(), a)[0]
     assert torch.allclose(ga, gb, atol=1e-3)
     assert good_fft_size(138) == 144 and good_fft_size(128) == 128
+
+
+def test_fft_correlation_backward_is_the_exact_gradient() -> None:
+    """The hand-written backward of the FFT correlation against finite differences (float64,
+    a patch whose FFT size is padded: 23 -> 24) and against conv2d's autograd, for both inputs."""
+    a = torch.randn(2, 3, 23, 23, dtype=torch.float64, requires_grad=True)
+    t = torch.randn(2, 4, 3, 17, 17, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_FFTCorrelation.apply, (a, t))
+    w = torch.randn(2, 4, 7, 7)
+    a32, t32 = a.detach().float().requires_grad_(), t.detach().float().requires_grad_()
+    fft_grads = torch.autograd.grad((correlate_fft(a32, t32) * w).sum(), (a32, t32))
+    conv_grads = torch.autograd.grad((correlate_conv(a32, t32) * w).sum(), (a32, t32))
+    for f, c in zip(fft_grads, conv_grads):
+        assert torch.allclose(f, c, atol=1e-3)
 
 
 def _scene(seed: int = 0):

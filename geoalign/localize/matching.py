@@ -12,6 +12,7 @@ so C peaks at the vehicle pose in the prior frame: x = (i - s)·grid, y = (j - s
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -44,23 +45,59 @@ def rotate_templates(emb: torch.Tensor, yaws: torch.Tensor) -> torch.Tensor:
     zero = torch.zeros_like(c)
     theta = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], -2)  # (B, K, 2, 3)
     theta = theta.to(emb.dtype).reshape(b * k, 2, 3)
-    grid = F.affine_grid(theta, [b * k, d, h, w], align_corners=False)
-    src = emb.unsqueeze(1).expand(b, k, d, h, w).reshape(b * k, d, h, w)
-    out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return out.view(b, k, d, h, w)
+    # the K sampling grids stacked along the rows: one grid_sample reads each item once, with no
+    # K-fold copy of the embedding to sample from and none to sum its gradient over
+    grid = F.affine_grid(theta, [b * k, 1, h, w], align_corners=False).view(b, k * h, w, 2)
+    out = F.grid_sample(emb, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, D, K·h, w)
+    return out.view(b, d, k, h, w).transpose(1, 2)
+
+
+def _irfft2_cropped(spec: torch.Tensor, size: int, rows: int, cols: int) -> torch.Tensor:
+    """irfft2 of a (size, size) spectrum keeping only the first rows x cols: the inverse along
+    the rows first, cropped before the real inverse along the columns."""
+    half = torch.fft.ifft(spec, dim=-2)[..., :rows, :]
+    return torch.fft.irfft(half, n=size, dim=-1)[..., :cols]
+
+
+class _FFTCorrelation(torch.autograd.Function):
+    """Valid cross-correlation by FFT with a hand-written backward.
+
+    Autograd through rfft2(s=...) builds zero-padded full-size gradients and inverse-transforms
+    all of them; here the backward reuses the forward's spectra and crops each inverse to what
+    its input needs (a demo training step's correlation 1.2x faster, bench/bench_localize.py).
+    With m >= P, circular wrap-around never reaches the valid shifts (0..P-n) or, in the
+    backward, the template's n x n support and the patch's P x P.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
+        p, n = aerial.shape[-1], templates.shape[-1]
+        size, out = good_fft_size(p), p - n + 1
+        fa = torch.fft.rfft2(aerial, s=(size, size))  # (B, D, m, m/2+1)
+        ft = torch.fft.rfft2(templates, s=(size, size))  # (B, K, D, m, m/2+1)
+        spec = torch.einsum("bdxy,bkdxy->bkxy", fa, ft.conj())  # channel sum in the frequency domain
+        ctx.save_for_backward(fa, ft)
+        ctx.sizes = (size, p, n)
+        return _irfft2_cropped(spec, size, out, out)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        fa, ft = ctx.saved_tensors
+        size, p, n = ctx.sizes
+        g = torch.fft.rfft2(grad, s=(size, size))  # (B, K, m, m/2+1)
+        grad_aerial = grad_templates = None
+        if ctx.needs_input_grad[0]:  # d/dA: the gradient convolved with each template, summed over K
+            grad_aerial = _irfft2_cropped(torch.einsum("bkxy,bkdxy->bdxy", g, ft), size, p, p)
+        if ctx.needs_input_grad[1]:  # d/dT: the patch correlated with the gradient
+            grad_templates = _irfft2_cropped(fa.unsqueeze(1) * g.conj().unsqueeze(2), size, n, n)
+        return grad_aerial, grad_templates
 
 
 def correlate_fft(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
-    """Valid cross-correlation by FFT: (B, D, P, P) x (B, K, D, n, n) -> (B, K, P-n+1, P-n+1)."""
-    p, n = aerial.shape[-1], templates.shape[-1]
-    size = good_fft_size(p)  # p >= n + 2s, so circular wrap-around never reaches the valid part
+    """Valid cross-correlation by FFT: (B, D, P, P) x (B, K, D, n, n) -> (B, K, P-n+1, P-n+1),
+    always in float32 (also under autocast)."""
     with torch.autocast(device_type=aerial.device.type, enabled=False):
-        fa = torch.fft.rfft2(aerial.float(), s=(size, size))  # (B, D, m, m/2+1)
-        ft = torch.fft.rfft2(templates.float(), s=(size, size))  # (B, K, D, m, m/2+1)
-        spec = (fa.unsqueeze(1) * ft.conj()).sum(dim=2)  # channel sum in the frequency domain
-        corr = torch.fft.irfft2(spec, s=(size, size))
-    out = p - n + 1
-    return corr[..., :out, :out]
+        return cast(torch.Tensor, _FFTCorrelation.apply(aerial.float(), templates.float()))
 
 
 def correlate_conv(aerial: torch.Tensor, templates: torch.Tensor) -> torch.Tensor:
