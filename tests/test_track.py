@@ -198,7 +198,8 @@ def test_benchmark_tracked_rows(tiny_store, tiny_model, tmp_path) -> None:
 
 def test_a_kidnapped_tracker_is_lost_and_reacquires(tiny_store, tiny_model) -> None:
     """The filter's pose moved 5 m across the road (beyond the model's ±2.4 m search) without
-    telling it: the track is declared lost, searched wide and re-acquired near the truth."""
+    telling it: the verification search contradicts the model's answers there, the track is
+    declared lost, searched wide and re-acquired near the truth."""
     from geoalign.evaluate.metrics import vehicle_frame_errors
     from geoalign.evaluate.truth.labels import truth_labels, truth_se2
     from geoalign.localize.infer import load_localizer
@@ -220,12 +221,17 @@ def test_a_kidnapped_tracker_is_lost_and_reacquires(tiny_store, tiny_model) -> N
             tracker.filter.ekf.pose = se2.compose(tracker.filter.ekf.pose, np.array([0.0, 5.0, 0.0]))
         out.append(tracker.step(w))
     mode = [e.mode for e in out]
-    assert mode[kidnap - 1] == "tracking" and "lost" in mode[kidnap : kidnap + 4]
+    # the model can match the wrong place confidently for a window or two before the tracker's
+    # verification search contradicts it (seen: lost 2 to 4 windows after the kidnap)
+    assert mode[kidnap - 1] == "tracking" and "lost" in mode[kidnap : kidnap + 6]
     back = next(i for i in range(kidnap, len(out)) if out[i].reacquired)
     assert back - kidnap <= 8 and all(m == "tracking" for m in mode[back:])
     truth = truth_se2(tiny_store, labels, "dsm", np.full(len(out), "run_01"), np.array([e.t for e in out]))
     err = vehicle_frame_errors(truth, np.array([e.pose for e in out]))
     assert np.hypot(err[kidnap, 0], err[kidnap, 1]) > 4.0  # the kidnap took
+    # the verification search found it, and stays quiet on a right track (seen: 0 of 40 before)
+    assert any(e.verified and not e.accepted for e in out[kidnap:back])
+    assert sum(e.verified for e in out[:kidnap]) <= 4
     # back near the truth: measured 0.35 m at re-acquisition, within 0.9 m after (the tiny model)
     assert np.hypot(err[back, 0], err[back, 1]) < 1.0 and np.abs(err[back:, :2]).max() < 1.5
 

@@ -9,9 +9,10 @@ metres and degrees off). ``step(window)``:
    window while tracking; while acquiring or lost, first a wide search (the same model on a
    larger aerial patch, whose cost-volume peak is the coarse pose, radius from the covariance),
    then the normal search around that peak;
-4. while tracking, checks an estimate from the gate's tail (``verify_probability``) by a wide
-   search around the same pose: if its peak lies beyond the normal search window, a better match
-   lies where the narrow search could not see, and the estimate is not believed;
+4. while tracking, checks an estimate from the gate's tail (``verify_probability``), and every
+   estimate after a contradicted one, by a wide search around the same pose: if its peak lies
+   beyond the normal search window, a better match lies where the narrow search could not see,
+   and the estimate is not believed (a rejection);
 5. hands the estimate, with the model's sigma (times the model's calibration, if it has one), to
    the ``TrackFilter``: gate, update, loss, re-acquisition.
 
@@ -128,6 +129,7 @@ class Tracker:
         self._edge_xy = (self.mcfg.search_px - self.cfg.edge_cells) * self.mcfg.grid_m
         self.sigma_floor = sigma_floor(self.mcfg, self.cfg)
         self._verify_above = float(chi2.ppf(self.cfg.verify_probability, df=3))
+        self._contradicted = False  # the last verification found a better match elsewhere
         yaws = self.mcfg.yaws_rad()
         self._edge_yaw = float(np.max(np.abs(yaws))) - 0.5 * float(np.diff(yaws).min() if len(yaws) > 1 else 0.0)
 
@@ -172,10 +174,14 @@ class Tracker:
         to a measurement, the filter's gate and update. ``seconds``: the step's compute time when
         the caller measured it (a batch), else from ``begin`` on."""
         measured = None if est is None or pending.prior is None else self._measurement(pending.prior, est)
-        verified = measured is not None and self._in_gate_tail(measured)
+        verified = measured is not None and self._needs_verification(measured)
         if verified:
             measured = self._verify(pending, measured)  # type: ignore[arg-type]
+        if verified:
+            self._contradicted = not measured.valid  # type: ignore[union-attr]
         result: FilterStep = self.filter.correct(measured)
+        if result.mode != "tracking":
+            self._contradicted = False  # a new track starts from its own re-acquisition
         window, z = pending.window, pending.z
         return TrackEstimate(
             t=window.t,
@@ -196,9 +202,17 @@ class Tracker:
             verified=verified,
         )
 
-    def _in_gate_tail(self, z: Measurement) -> bool:
-        """Whether a valid measurement, while tracking, lies past the verification quantile."""
-        return self.filter.mode == "tracking" and z.valid and self.filter.mahalanobis2(z) > self._verify_above
+    def _needs_verification(self, z: Measurement) -> bool:
+        """Whether a valid measurement the gate would take, while tracking, lies past the
+        verification quantile or follows a contradicted one (a track that is off can be matched
+        confidently at its wrong place: one contradiction keeps every window checked until a
+        check agrees)."""
+        if self.filter.mode != "tracking" or not z.valid:
+            return False
+        d2 = self.filter.mahalanobis2(z)
+        if d2 > self.filter.gate:  # the gate rejects it anyway
+            return False
+        return self._contradicted or d2 > self._verify_above
 
     def _verify(self, pending: PendingWindow, z: Measurement) -> Measurement:
         """``z`` checked by a wide search around the pose the narrow one searched from: invalid
