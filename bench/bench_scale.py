@@ -1,7 +1,7 @@
 """Benchmark: how the stages scale (not a test); docs/scale.md and docs/notes/scale.md quote it.
 
     # throughput per stage against worker count, local pool against Ray, on a store with a graph
-    .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40]
+    .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40] [--rounds 1]
     # graph solve time and peak memory, monolithic against partitioned, on synthetic laps
     .venv/bin/python bench/bench_scale.py solve --nodes 10000 [--mono] [--partitioned] [--part-size 10000] \
         [--solve-workers 2] [--cache-nodes 250000] [--marginal-every 0]
@@ -11,7 +11,9 @@
 ``throughput`` times the stages' own loops (``_verify_loops``, ``register_all``,
 ``register_tiles``) on the first ``--loops`` loop candidates, every ``--every``-th node and every
 tile, with single-threaded registrations; a local Ray is started with as many CPUs as workers
-(its start is not timed, the workers' first imports are). ``solve`` runs one solve per process so
+(its start is not timed, the workers' first imports are). ``--rounds R`` runs each executor R
+times per worker count, alternating which goes first, and prints Ray's rate over local's per
+round and its median. ``solve`` runs one solve per process so
 that the peak RSS it prints is that solve's (driver and largest worker).
 """
 
@@ -91,24 +93,37 @@ def throughput(args: argparse.Namespace) -> None:
 
     rows, reference = [], None
     for w in [int(x) for x in args.workers.split(",")]:
-        for kind in ("local", "ray"):
-            if kind == "ray":
-                ray.init(num_cpus=w, include_dashboard=False, configure_logging=False, log_to_driver=False)
-                ex = RayExecutor(workers=w)
-                ex.share(None)  # Ray is up before the clock starts
-            else:
-                ex = open_executor(ExecutorConfig(workers=w))
-            try:
-                r = stages(ex)
-            finally:
-                ex.close()
+        for rnd in range(args.rounds):
+            # ABBA order over rounds: a drift in the machine's load falls on both executors alike
+            for kind in ("local", "ray") if rnd % 2 == 0 else ("ray", "local"):
                 if kind == "ray":
-                    ray.shutdown()
-            T = r.pop("T")
-            same = reference is None or np.array_equal(T, reference)
-            reference = T if reference is None else reference
-            rows.append({"workers": w, "executor": kind, **r, "poses_equal_first_row": same})
-            print(json.dumps(rows[-1]), flush=True)
+                    ray.init(num_cpus=w, include_dashboard=False, configure_logging=False, log_to_driver=False)
+                    ex = RayExecutor(workers=w)
+                    ex.share(None)  # Ray is up before the clock starts
+                else:
+                    ex = open_executor(ExecutorConfig(workers=w))
+                try:
+                    r = stages(ex)
+                finally:
+                    ex.close()
+                    if kind == "ray":
+                        ray.shutdown()
+                T = r.pop("T")
+                same = reference is None or np.array_equal(T, reference)
+                reference = T if reference is None else reference
+                rows.append({"workers": w, "round": rnd, "executor": kind, **r, "poses_equal_first_row": same})
+                print(json.dumps(rows[-1]), flush=True)
+        for stage in ("loops", "nodes", "tiles"):
+            rate = {
+                k: [r[f"{stage}_per_s"] for r in rows if r["workers"] == w and r["executor"] == k]
+                for k in ("local", "ray")
+            }
+            ratios = [b / a for a, b in zip(rate["local"], rate["ray"])]  # round by round
+            print(
+                f"workers {w} {stage}: ray / local per round {', '.join(f'{x:.3f}' for x in ratios)}; "
+                f"median {np.median(ratios):.3f}; of the medians {np.median(rate['ray']) / np.median(rate['local']):.3f}",
+                flush=True,
+            )
     print(json.dumps({"bench": "scale-throughput", "store": str(args.store), "rows": rows}))
 
 
@@ -250,6 +265,7 @@ def main() -> None:
     t.add_argument("--workers", default="1,2")
     t.add_argument("--loops", type=int, default=40)
     t.add_argument("--every", type=int, default=40)
+    t.add_argument("--rounds", type=int, default=1)  # local and Ray each this often, in ABBA order
     for name in ("solve", "solve-one"):
         s = sub.add_parser(name)
         s.add_argument("--nodes", type=int, default=10_000)

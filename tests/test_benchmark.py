@@ -15,6 +15,7 @@ import geoalign.evaluate.benchmark_plan as plan_module
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.benchmark import run_benchmark
 from geoalign.evaluate.benchmark_plan import METHODS, BenchmarkPlan
+from geoalign.parallel import ExecutorConfig
 
 # every label source, one modality: three models and the baseline
 PLAN = BenchmarkPlan(world="tiny", localizer="tiny", methods=METHODS, modalities=("dsm",), steps=2, max_eval_samples=8)
@@ -65,12 +66,15 @@ def test_an_interrupted_benchmark_resumes_at_the_unfinished_model(finished, monk
     assert len(result.models) == 4 and (out / "results" / "vehicle-to-map-dsm.json").is_file()
 
 
-def test_models_side_by_side_give_the_same_results(finished, tmp_path, tiny_store, copy_store):
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_models_side_by_side_give_the_same_results(finished, tmp_path, executor):
+    """Two at a time in the local pool's processes or as tasks on a local Ray (num_cpus=2)."""
     out, serial = finished
     shutil.copytree(
         out / "world", tmp_path / "world", symlinks=True
     )  # with its graph and alignments: reused, not redone
-    parallel = run_benchmark(tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False))
+    where = ExecutorConfig(kind=executor, workers=2)
+    parallel = run_benchmark(tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False, executor=where))
     learned = [m for m in serial.models if m.method != "baseline"]
     assert len(parallel.models) == len(learned) == 3
     for a, b in zip(learned, parallel.models, strict=True):

@@ -78,3 +78,16 @@ def test_localizer_presets_load_from_their_files() -> None:
     assert localizer_preset("tiny", steps=7).steps == 7
     with pytest.raises(GeoalignError, match="unknown localizer preset 'huge'"):
         localizer_preset("huge")
+
+
+def test_tracker_settings_from_a_mapping() -> None:
+    from geoalign.track.config import TrackerConfig
+
+    cfg = TrackerConfig.from_dict({"lost_after": 5, "verify_probability": "9e-1"})
+    assert cfg.lost_after == 5 and cfg.verify_probability == pytest.approx(0.9)
+    with pytest.raises(GeoalignError, match=r"unknown config key\(s\) \['gate'\] in tracker"):
+        TrackerConfig.from_dict({"gate": 3})
+    with pytest.raises(GeoalignError, match="tracker.lost_after: expected a whole number"):
+        TrackerConfig.from_dict({"lost_after": 2.5})
+    with pytest.raises(GeoalignError, match="verify_probability must lie in"):
+        TrackerConfig.from_dict({"verify_probability": 0.999})  # past the gate's 0.997

@@ -14,6 +14,7 @@ the model's digest, so a benchmark interrupted after model 5 starts again at mod
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -38,7 +39,7 @@ from geoalign.evaluate.benchmark_plan import (
 from geoalign.evaluate.benchmark_report import write_report
 from geoalign.io.atomic import atomic_write, atomic_write_text
 from geoalign.io.store import DatasetStore
-from geoalign.parallel import ExecutorConfig
+from geoalign.parallel import ExecutorConfig, Shared, run_ordered, using
 from geoalign.progress import NullProgress, Progress
 from geoalign.sim.world import simulate
 
@@ -195,27 +196,25 @@ def _training_seconds(model_dir: Path) -> float | None:
         return None
 
 
-def _model_job(root: str, out: str, plan: BenchmarkPlan, method: str, modality: str) -> ModelOutcome:
-    """One model in a worker process (spawned: torch and forked OpenMP threads do not mix)."""
-    return train_and_evaluate(DatasetStore.open(root), Path(out), plan, method, modality, NullProgress())
+def _model_task(shared: Shared[tuple[str, str, BenchmarkPlan]], model: tuple[str, str]) -> ModelOutcome:
+    """One model (method, modality) in an executor's worker: a spawned process of the local pool
+    (torch and forked OpenMP threads do not mix) or a Ray task."""
+    root, out, plan = shared.get()
+    return train_and_evaluate(DatasetStore.open(root), Path(out), plan, *model, NullProgress())
 
 
 def train_all(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Progress) -> list[ModelOutcome]:
-    """Every model of the plan, in order; ``plan.jobs`` of them at a time in worker processes."""
+    """Every model of the plan, in order: in this process with ``plan.jobs == 1`` on the local
+    executor, else ``plan.jobs`` at a time on ``plan.executor`` (the local pool, or Ray). Each
+    model resumes from what it finished (its checkpoints and cached results), wherever it ran."""
     todo = plan.models()
-    if plan.jobs == 1 or len(todo) == 1:
+    on_ray = plan.executor.kind == "ray"
+    if not on_ray and (plan.jobs == 1 or len(todo) == 1):
         return [train_and_evaluate(store, out, plan, m, mod, progress) for m, mod in todo]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    pool = ProcessPoolExecutor(min(plan.jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"))
-    with pool, progress.stage(f"models ({plan.jobs} at a time)", len(todo)) as stage:
-        futures = [pool.submit(_model_job, str(store.root), str(out), plan, m, mod) for m, mod in todo]
-        outcomes = []
-        for f in futures:
-            outcomes.append(f.result())
-            stage.advance()
-    return outcomes
+    where = dataclasses.replace(plan.executor, workers=min(plan.jobs, len(todo)))
+    with using(where) as ex, progress.stage(f"models ({where.workers} at a time)", len(todo)) as stage:
+        shared = ex.share((str(store.root), str(out), plan))
+        return run_ordered(ex, _model_task, shared, todo, on_result=lambda _i, _r: stage.advance())
 
 
 def evaluate_baseline(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Progress) -> ModelOutcome:

@@ -25,11 +25,11 @@ class BenchmarkPlan:
     baseline: bool = True
     seed: int = 0
     device: str | None = None
-    jobs: int = 1  # models trained side by side, one process each (one torch thread each on CPU)
+    jobs: int = 1  # models trained side by side, one process or Ray task each (one torch thread each on CPU)
     localizer_overrides: dict[str, Any] = field(default_factory=dict)  # over the localizer preset (--config)
     track: bool = False  # also track every run with each learned model (geoalign.track; tracked rows)
     world_seed: int | None = None  # the simulator's seed (None: the preset's); see seed_folder
-    # where the graph's and the alignments' registrations run (not the models: plan.jobs)
+    # where the graph's and the alignments' registrations run, and the models (``jobs`` at a time)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
 
     def __post_init__(self) -> None:

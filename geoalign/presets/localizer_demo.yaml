@@ -1,4 +1,4 @@
-# The README demo: about 14-16 minutes per model on 2 CPU cores, two models side by side (the
+# The README demo: about 12-15 minutes per model on 2 CPU cores, two models side by side (the
 # defaults' 0.4 m grid). 600 steps at lr 3e-3 reach what 900 at 2e-3 do (docs/notes/localizer.md).
 steps: 600
 lr: 0.003

@@ -68,8 +68,8 @@ class TrackerConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrackerConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise GeoalignError(f"unknown tracker settings: {', '.join(unknown)}")
-        return cls(**d)
+        """Settings from a mapping (a YAML file's): unknown keys and values of the wrong kind are
+        one-line errors naming the key, as for every other config."""
+        from geoalign.config import from_dict
+
+        return from_dict(cls, d, "tracker")
