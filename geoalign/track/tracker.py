@@ -177,8 +177,7 @@ class Tracker:
         verified = measured is not None and self._needs_verification(measured)
         if verified:
             measured = self._verify(pending, measured)  # type: ignore[arg-type]
-        if verified:
-            self._contradicted = not measured.valid  # type: ignore[union-attr]
+            self._contradicted = not measured.valid
         result: FilterStep = self.filter.correct(measured)
         if result.mode != "tracking":
             self._contradicted = False  # a new track starts from its own re-acquisition
