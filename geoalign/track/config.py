@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from geoalign.config import from_dict as config_from_dict
 from geoalign.errors import GeoalignError
 
 
@@ -70,6 +71,4 @@ class TrackerConfig:
     def from_dict(cls, d: dict[str, Any]) -> TrackerConfig:
         """Settings from a mapping (a YAML file's): unknown keys and values of the wrong kind are
         one-line errors naming the key, as for every other config."""
-        from geoalign.config import from_dict
-
-        return from_dict(cls, d, "tracker")
+        return config_from_dict(cls, d, "tracker")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -226,7 +226,7 @@ class Tracker:
         offset = se2.relative(pending.prior, peak)
         if np.all(np.abs(offset[:2]) <= self._edge_xy):
             return z
-        return Measurement(z.pose, z.sigma, valid=False)
+        return replace(z, valid=False)
 
     def _height(self, window: TrackWindow, online: np.ndarray, pose: np.ndarray) -> float | None:
         """The window's own height, else the ground it sees against the DSM, carried by the
