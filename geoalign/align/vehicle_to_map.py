@@ -34,6 +34,7 @@ from geoalign.graph.solver import GraphSolver, graph_solver
 from geoalign.graph.stage import SelfConsistentGraph
 from geoalign.io.store import DatasetStore
 from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, using
+from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
 from geoalign.registration.dsm_target import build_dsm_target, dsm_surface_points
@@ -197,8 +198,10 @@ def reregister_degenerate(
         if todo:
             with using(executor) as ex:
                 shared = ex.share(node_tasks(store, sc, cfg))
-                again = run_ordered(ex, _reregister_task, shared, items, lambda i, u: stage.advance())
-            for i, u in zip(todo, again):
+                parts = run_ordered(
+                    ex, _reregister_chunk, shared, chunks(items, ex.workers), lambda i, us: stage.advance(len(us))
+                )
+            for i, u in zip(todo, [u for part in parts for u in part]):
                 if u.accepted:
                     out[i] = u
                     replaced.append(i)
@@ -437,15 +440,17 @@ def register_all(
     with progress.stage("vehicle-to-map GICP", len(todo)) as stage:
         stage.advance(len(todo) - len(new))
 
-        def finished(i: int, u: NodeResult) -> None:
-            if on_result is not None:
-                on_result(u)
-            stage.advance()
+        def finished(i: int, part: list[NodeResult]) -> None:
+            for u in part:
+                if on_result is not None:
+                    on_result(u)
+            stage.advance(len(part))
 
         if new:
             with using(executor) as ex:
                 shared = ex.share(node_tasks(store, sc, cfg))
-                done.update(zip(new, run_ordered(ex, _register_node_task, shared, new, finished)))
+                parts = run_ordered(ex, _register_node_chunk, shared, chunks(new, ex.workers), finished)
+                done.update(zip(new, [u for part in parts for u in part]))
     return [done[rk] for rk in todo]
 
 
@@ -474,17 +479,19 @@ def _prepared_target(shared: Shared[NodeTasks]) -> PreparedCloud:
     return shared.derived("target", lambda: prepare(tasks.target_points, tasks.cfg.registration, role="target"))
 
 
-def _register_node_task(shared: Shared[NodeTasks], rk: tuple[int, int]) -> NodeResult:
+def _register_node_chunk(shared: Shared[NodeTasks], nodes: list[tuple[int, int]]) -> list[NodeResult]:
+    """Consecutive nodes in one task: with one task per node Ray ran this stage at 0.87 of the
+    local pool's rate, in chunks at 1.04 (docs/notes/scale.md, runs 6 and 7)."""
     tasks = shared.get()
-    return register_node(tasks.store, tasks.sc, rk[0], rk[1], _prepared_target(shared), tasks.cfg)
+    return [register_node(tasks.store, tasks.sc, r, k, _prepared_target(shared), tasks.cfg) for r, k in nodes]
 
 
-def _reregister_task(shared: Shared[NodeTasks], item: tuple[int, int, float, np.ndarray]) -> NodeResult:
-    """One degenerate node again, from ``start``, with the rerun's jump gate."""
-    r, k, range_m, start = item
+def _reregister_chunk(shared: Shared[NodeTasks], items: list[tuple[int, int, float, np.ndarray]]) -> list[NodeResult]:
+    """Degenerate nodes again, each from its ``start``, with the rerun's jump gate."""
     tasks = shared.get()
     reg = dataclasses.replace(tasks.cfg.registration, max_jump_m=tasks.cfg.rerun_max_jump_m)
     target = _prepared_target(shared)
-    return register_from(
-        tasks.store, tasks.sc, r, k, range_m=range_m, start=start, target=target, cfg=tasks.cfg, reg=reg
-    )
+    return [
+        register_from(tasks.store, tasks.sc, r, k, range_m=range_m, start=start, target=target, cfg=tasks.cfg, reg=reg)
+        for r, k, range_m, start in items
+    ]
