@@ -1,7 +1,8 @@
 """Benchmark: how the stages scale (not a test); docs/scale.md and docs/notes/scale.md quote it.
 
     # throughput per stage against worker count, local pool against Ray, on a store with a graph
-    .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40] [--rounds 1]
+    .venv/bin/python bench/bench_scale.py throughput STORE [--workers 1,2] [--loops 40] [--every 40] [--rounds 1] \
+        [--rasters 300] [--stages loops,nodes,tiles,rasters]
     # graph solve time and peak memory, monolithic against partitioned, on synthetic laps
     .venv/bin/python bench/bench_scale.py solve --nodes 10000 [--mono] [--partitioned] [--part-size 10000] \
         [--solve-workers 2] [--cache-nodes 250000] [--marginal-every 0]
@@ -9,8 +10,9 @@
     .venv/bin/python bench/bench_scale.py partition-check STORE [--cell 100]
 
 ``throughput`` times the stages' own loops (``_verify_loops``, ``register_all``,
-``register_tiles``) on the first ``--loops`` loop candidates, every ``--every``-th node and every
-tile, with single-threaded registrations; a local Ray is started with as many CPUs as workers
+``register_tiles``, ``build_sample_set``) on the first ``--loops`` loop candidates, every
+``--every``-th node, every tile and the localizer's online rasters of the first ``--rasters``
+training samples (demo preset, truth labels), with single-threaded registrations; a local Ray is started with as many CPUs as workers
 (its start is not timed, the workers' first imports are). ``--rounds R`` runs each executor R
 times per worker count, alternating which goes first, and prints Ray's rate over local's per
 round and its median. ``solve`` runs one solve per process so
@@ -45,11 +47,14 @@ def throughput(args: argparse.Namespace) -> None:
     from geoalign.align.map_to_vehicle import MapToVehicleConfig, register_tiles, tile_grid_over
     from geoalign.align.vehicle_map import build_vehicle_map
     from geoalign.align.vehicle_to_map import VehicleToMapConfig, register_all
+    from geoalign.evaluate.truth.labels import truth_labels
     from geoalign.graph.config import GraphConfig
     from geoalign.graph.loops import find_candidates
     from geoalign.graph.nodes import run_nodes
     from geoalign.graph.stage import load_self_consistent, read_trajectories
     from geoalign.io.store import DatasetStore
+    from geoalign.localize.config import localizer_preset
+    from geoalign.localize.samples import build_sample_set, select_samples
     from geoalign.parallel import ExecutorConfig, open_executor
     from geoalign.parallel.ray_executor import RayExecutor
     from geoalign.progress import NullProgress
@@ -70,26 +75,35 @@ def throughput(args: argparse.Namespace) -> None:
     dsm, origin = store.read_dsm(), store.origin
     grid = tile_grid_over(dsm, origin, vehicle[:, :2], m2v.tile_m)
     build.find_candidates = lambda *a, **k: candidates  # the first --loops candidates only
+    labels, lcfg = truth_labels(store, "dsm"), localizer_preset("demo")
+    samples = select_samples(store, labels, lcfg, "train")
+    samples = samples.subset(np.arange(len(samples)) < args.rasters)
+    wanted = args.stages.split(",")
 
     def stages(ex):
-        t0 = time.perf_counter()
-        loops = build._verify_loops(store, runs, T_est, gcfg, NullProgress(), None, ex)
-        t1 = time.perf_counter()
-        nodes = register_all(store, sc, v2m, executor=ex)
-        t2 = time.perf_counter()
-        tiles = register_tiles(dsm, origin, vehicle, grid, m2v, executor=ex)
-        t3 = time.perf_counter()
-        return {
-            "loops": len(loops),
-            "loops_per_s": len(loops) / (t1 - t0),
-            "nodes": len(nodes),
-            "nodes_per_s": len(nodes) / (t2 - t1),
-            "tiles": len(tiles),
-            "tiles_registered": sum(t.status != "no data" for t in tiles),
-            "tiles_per_s": len(tiles) / (t3 - t2),
-            "accepted": [sum(lc.accepted for lc in loops), sum(u.accepted for u in nodes)],
-            "T": np.array([u.T_map_vehicle for u in nodes]),
-        }
+        out, T = {}, None
+        if "loops" in wanted:
+            t0 = time.perf_counter()
+            loops = build._verify_loops(store, runs, T_est, gcfg, NullProgress(), None, ex)
+            out.update(loops=len(loops), loops_per_s=len(loops) / (time.perf_counter() - t0))
+            out["loops_accepted"] = sum(lc.accepted for lc in loops)
+        if "nodes" in wanted:
+            t0 = time.perf_counter()
+            nodes = register_all(store, sc, v2m, executor=ex)
+            out.update(nodes=len(nodes), nodes_per_s=len(nodes) / (time.perf_counter() - t0))
+            out["nodes_accepted"] = sum(u.accepted for u in nodes)
+            T = np.array([u.T_map_vehicle for u in nodes])
+        if "tiles" in wanted:
+            t0 = time.perf_counter()
+            tiles = register_tiles(dsm, origin, vehicle, grid, m2v, executor=ex)
+            out.update(tiles=len(tiles), tiles_per_s=len(tiles) / (time.perf_counter() - t0))
+            out["tiles_registered"] = sum(t.status != "no data" for t in tiles)
+        if "rasters" in wanted:
+            t0 = time.perf_counter()
+            built = build_sample_set(store, labels, "dsm", lcfg, "train", index=samples, executor=ex)
+            out.update(rasters=len(built.index), rasters_per_s=len(built.index) / (time.perf_counter() - t0))
+            T = np.asarray(built.online) if T is None else T
+        return {**out, "T": T}
 
     rows, reference = [], None
     for w in [int(x) for x in args.workers.split(",")]:
@@ -113,7 +127,7 @@ def throughput(args: argparse.Namespace) -> None:
                 reference = T if reference is None else reference
                 rows.append({"workers": w, "round": rnd, "executor": kind, **r, "poses_equal_first_row": same})
                 print(json.dumps(rows[-1]), flush=True)
-        for stage in ("loops", "nodes", "tiles"):
+        for stage in wanted:
             rate = {
                 k: [r[f"{stage}_per_s"] for r in rows if r["workers"] == w and r["executor"] == k]
                 for k in ("local", "ray")
@@ -266,6 +280,8 @@ def main() -> None:
     t.add_argument("--loops", type=int, default=40)
     t.add_argument("--every", type=int, default=40)
     t.add_argument("--rounds", type=int, default=1)  # local and Ray each this often, in ABBA order
+    t.add_argument("--rasters", type=int, default=300)  # online rasters: the first this many samples
+    t.add_argument("--stages", default="loops,nodes,tiles,rasters")
     for name in ("solve", "solve-one"):
         s = sub.add_parser(name)
         s.add_argument("--nodes", type=int, default=10_000)

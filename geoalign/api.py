@@ -186,9 +186,11 @@ def train_localizer(
     device: str | None = None,
     force: bool = False,
     progress: Progress | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ):
     """Train a localizer on a label source with ``config`` (default: the ``demo`` preset); returns
-    the ``TrainResult`` (model in ``out`` or ``models/<labels>-<modality>``)."""
+    the ``TrainResult`` (model in ``out`` or ``models/<labels>-<modality>``). ``executor``: where
+    the online rasters are built (default: in this process); the training runs in this process."""
     from geoalign.localize.train import train
 
     s = open_store(store)
@@ -203,6 +205,7 @@ def train_localizer(
         progress or NullProgress(),
         device=device,
         force=force,
+        executor=executor,
     )
 
 

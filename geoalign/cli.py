@@ -312,10 +312,15 @@ def train(
         help="Yaw candidates by 'rotated' templates or the 'polar' representation (default from the preset).",
     ),
     config: Path = typer.Option(None, "--config", help=CONFIG_HELP + " Its localizer section overrides the preset."),
+    executor: str = typer.Option(
+        "local", "--executor", help="Where the online rasters are built: local (a process pool) | ray (docs/scale.md)."
+    ),
+    ray_address: str = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Train the learned localizer on a label source and aerial modality (resumes if interrupted)."""
     from geoalign import api
     from geoalign.configs import read_config_file
+    from geoalign.parallel import ExecutorConfig
     from geoalign.progress import RichProgress
 
     cfg = api.localizer_config(preset=preset, overrides=read_config_file(config).localizer, steps=steps, yaw=yaw)
@@ -330,6 +335,7 @@ def train(
             device=device,
             force=force,
             progress=progress,
+            executor=ExecutorConfig(kind=executor, ray_address=ray_address),
         )
     typer.echo(f"wrote {result.model_path} ({result.steps} steps, {result.seconds:.0f} s)")
 

@@ -1,7 +1,8 @@
 """The executors (geoalign/parallel/): the graph and vehicle-to-map stages on a local Ray cluster
 (num_cpus=2) give the same decisions and bit-identical poses as the local process pool, with
-single-threaded registrations; a worker killed mid-stage costs nothing but time; an interrupted
-stage resumes from its checkpoint to the same answer."""
+single-threaded registrations; the localizer's online rasters are the same wherever they are
+built; a worker killed mid-stage costs nothing but time; an interrupted stage resumes from its
+checkpoint to the same answer."""
 
 from __future__ import annotations
 
@@ -18,7 +19,10 @@ from geoalign.errors import GeoalignError
 from geoalign.graph.build import build_self_consistent_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import load_self_consistent, run_graph_stage
+from geoalign.evaluate.truth.labels import truth_labels
 from geoalign.io.checkpoint import Checkpoint
+from geoalign.localize.config import localizer_preset
+from geoalign.localize.samples import build_sample_set
 from geoalign.parallel import Executor, ExecutorConfig, open_executor, run_ordered
 from geoalign.parallel.ray_executor import RayExecutor
 from geoalign.progress import NullProgress
@@ -205,6 +209,20 @@ def test_results_come_in_item_order_and_a_task_error_is_itself(ray_executor, kin
 
 def _square(shared, item):
     return item * item
+
+
+def test_online_rasters_on_ray_and_the_pool_equal_those_built_in_process(store, ray_executor, tmp_path):
+    labels, cfg = truth_labels(store, "dsm"), localizer_preset("tiny", sample_stride=10)
+    here = build_sample_set(store, labels, "dsm", cfg, "train")
+    assert len(here.index) > 40 and here.usable.any()  # several chunks per worker
+    with open_executor(ExecutorConfig(workers=2)) as pool:
+        on_pool = build_sample_set(store, labels, "dsm", cfg, "train", tmp_path / "cache", executor=pool)
+    on_ray = build_sample_set(store, labels, "dsm", cfg, "train", executor=ray_executor)
+    for other in (on_pool, on_ray):
+        assert np.array_equal(other.index.spin, here.index.spin)
+        assert np.array_equal(other.usable, here.usable)
+        assert np.array_equal(np.asarray(other.online), np.asarray(here.online))
+    assert isinstance(on_pool.online, np.memmap) and not list((tmp_path / "cache").glob("*partial*"))
 
 
 def test_executor_choice_is_checked():

@@ -31,6 +31,8 @@ from geoalign.localize.raster import (
     aerial_patch,
     rasterize,
 )
+from geoalign.parallel import Executor, ExecutorConfig, Shared, using
+from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
 
 VAL_BLOCK_SPINS = 100  # validation takes whole blocks of a run (~100 m), not interleaved spins
@@ -166,8 +168,10 @@ def build_sample_set(
     cache_dir: str | os.PathLike | None = None,
     progress: Progress | None = None,
     index: SampleIndex | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> SampleSet:
-    """Select samples in ``region`` whose aerial patches are usable and build their online rasters."""
+    """Select samples in ``region`` whose aerial patches are usable and build their online rasters,
+    as tasks of ``executor`` (parallel/: in this process by default, a local pool or Ray)."""
     progress = progress or NullProgress()
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
     maps.channels_available(modality)
@@ -185,7 +189,7 @@ def build_sample_set(
             online = np.load(path, mmap_mode="r")
             usable = online[:, 3].reshape(len(index), -1).max(axis=1) > 0
             return SampleSet(index, online, usable, dict(dropped, empty=int((~usable).sum())))
-    online, empty = _build_online(store, labels, cfg, index, path, progress, region)
+    online, empty = _build_online(store, labels, cfg, index, path, progress, region, executor)
     if empty.all():
         raise GeoalignError(f"no {region} sample has LiDAR points in its spins")
     dropped["empty"] = int(empty.sum())
@@ -209,8 +213,11 @@ def _build_online(
     path: Path | None,
     progress: Progress,
     region: str,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """All online rasters of ``index`` (into a memory-mapped file when ``path``), empty flags."""
+    """All online rasters of ``index`` (into a memory-mapped file when ``path``), empty flags. The
+    rasters are built in contiguous chunks (neighbouring samples share spins) as tasks of
+    ``executor``; each chunk is written into ``out`` as it arrives, so the driver holds one at a time."""
     n = cfg.raster_px
     shape = (len(index), 4, n, n)
     tmp = None
@@ -222,16 +229,18 @@ def _build_online(
         out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
     else:
         out = np.zeros(shape, dtype=np.float16)
-    builder = OnlineRasterBuilder(store, labels, cfg)
     empty = np.zeros(len(index), dtype=bool)
     try:
-        with progress.stage(f"online rasters ({region})", total=len(index)) as bar:
-            for i in range(len(index)):
-                try:
-                    out[i] = builder.build(str(index.run[i]), int(index.spin[i]))
-                except GeoalignError:
-                    empty[i] = True
-                bar.advance()
+        with progress.stage(f"online rasters ({region})", total=len(index)) as bar, using(executor) as ex:
+            work = chunks(range(len(index)), ex.workers, most=32)
+            shared = ex.share(RasterTasks(store, labels, cfg, index.run, index.spin))
+            got = 0
+            for c, (rasters, none) in ex.imap(_raster_chunk, shared, work):
+                out[work[c]], empty[work[c]] = rasters, none
+                got += 1
+                bar.advance(len(work[c]))
+            if got != len(work):
+                raise RuntimeError(f"the executor returned {got} of {len(work)} raster chunks")
         if tmp is not None:
             assert path is not None and isinstance(out, np.memmap)  # tmp is set only with path, for open_memmap
             out.flush()
@@ -242,6 +251,32 @@ def _build_online(
         if tmp is not None and tmp.exists():
             tmp.unlink()
         raise
+    return out, empty
+
+
+@dataclass(frozen=True)
+class RasterTasks:
+    """What every raster chunk shares, sent once per worker: the store (the spins are read where
+    the task runs), the label poses, the raster config and the samples' runs and spins."""
+
+    store: DatasetStore
+    labels: LabelSource
+    cfg: LocalizerConfig
+    run: np.ndarray
+    spin: np.ndarray
+
+
+def _raster_chunk(shared: Shared[RasterTasks], rows: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The float16 online rasters of samples ``rows`` and which of them have no points."""
+    t = shared.get()
+    builder = shared.derived("rasters", lambda: OnlineRasterBuilder(t.store, t.labels, t.cfg))
+    n = t.cfg.raster_px
+    out, empty = np.zeros((len(rows), 4, n, n), dtype=np.float16), np.zeros(len(rows), dtype=bool)
+    for j, i in enumerate(rows):
+        try:
+            out[j] = builder.build(str(t.run[i]), int(t.spin[i]))
+        except GeoalignError:
+            empty[j] = True
     return out, empty
 
 

@@ -38,6 +38,7 @@ from geoalign.localize.samples import (
     fixed_keys,
     validation_mask,
 )
+from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 
 ERROR_TO_SIGMA = 1.4826  # the median of |e| is 0.6745 sigma for a Gaussian error (sigma_target "error")
@@ -193,10 +194,17 @@ def checkpoint_compatible(ck: dict[str, Any], cfg: LocalizerConfig, modality: st
 
 
 def _samples(
-    store: DatasetStore, labels: LabelSource, modality: str, cfg: LocalizerConfig, out_dir: Path, progress: Progress
+    store: DatasetStore,
+    labels: LabelSource,
+    modality: str,
+    cfg: LocalizerConfig,
+    out_dir: Path,
+    progress: Progress,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> tuple[SampleSet, np.ndarray, np.ndarray]:
-    """The training-region samples (cached under out_dir/cache) and the train / validation pools."""
-    samples = build_sample_set(store, labels, modality, cfg, "train", out_dir / CACHE, progress)
+    """The training-region samples (cached under out_dir/cache; their rasters built as tasks of
+    ``executor``) and the train / validation pools."""
+    samples = build_sample_set(store, labels, modality, cfg, "train", out_dir / CACHE, progress, executor=executor)
     val = validation_mask(samples.index, cfg.val_fraction)
     train_pool, val_pool = samples.pool(~val), samples.pool(val)
     if not len(train_pool):
@@ -214,12 +222,14 @@ def train(
     device: str | None = None,
     force: bool = False,
     stop_at: int | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> TrainResult:
     """Train a localizer on ``labels`` (training region only) and write it to ``out_dir``.
 
     Resumes from ``out_dir/checkpoint.pt`` when it matches (config, modality, labels); a finished
     run with the same inputs returns at once unless ``force``. ``stop_at`` ends the call after
-    that many steps, as an interruption would (the checkpoint is written first).
+    that many steps, as an interruption would (the checkpoint is written first). The online
+    rasters are built as tasks of ``executor`` (default: in this process); training itself runs here.
     """
     check_modality(modality)
     out_dir, progress, dev = Path(out_dir), progress or NullProgress(), pick_device(device)
@@ -230,7 +240,7 @@ def train(
         if resumed is not None and resumed >= cfg.steps and (out_dir / MODEL).is_file() and (out_dir / META).is_file():
             counts = json.loads((out_dir / META).read_text()).get("samples", {})
             return _result(run, out_dir, counts, 0.0, resumed, dev)  # finished with the same inputs
-        counts = _loop(run, store, labels, modality, out_dir, progress, stop_at)
+        counts = _loop(run, store, labels, modality, out_dir, progress, stop_at, executor)
         if run.step >= cfg.steps:
             _finish(run, out_dir, labels, counts, time.perf_counter() - t0)
             shutil.rmtree(out_dir / CACHE, ignore_errors=True)  # only a resumed run needs it
@@ -245,10 +255,11 @@ def _loop(
     out_dir: Path,
     progress: Progress,
     stop_at: int | None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> dict[str, int]:
     """Train from ``run.step`` to the end (or ``stop_at``), validating and checkpointing."""
     cfg = run.cfg
-    samples, train_pool, val_pool = _samples(store, labels, modality, cfg, out_dir, progress)
+    samples, train_pool, val_pool = _samples(store, labels, modality, cfg, out_dir, progress, executor)
     counts = {
         "train": len(train_pool),
         "validation": len(val_pool),
