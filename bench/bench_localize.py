@@ -148,8 +148,9 @@ def bench_samples(path: str, cfg) -> None:
     from geoalign.evaluate.truth.labels import truth_labels
     from geoalign.io.store import DatasetStore
     from geoalign.localize import se2
+    from geoalign.localize.online import OnlineRasterBuilder
     from geoalign.localize.raster import AerialMaps, aerial_patch
-    from geoalign.localize.samples import OnlineRasterBuilder, select_samples
+    from geoalign.localize.samples import select_samples
 
     store = DatasetStore.open(path)
     labels = truth_labels(store, "rgb+dsm")

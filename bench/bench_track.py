@@ -32,8 +32,8 @@ import torch
 from geoalign import api
 from geoalign.localize import se2
 from geoalign.localize.infer import localize_window
+from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.raster import AerialMaps
-from geoalign.localize.samples import OnlineRasterBuilder
 from geoalign.track.batch import BatchTracker
 from geoalign.track.calibration import read_error_correlation, read_sigma_scale
 from geoalign.track.tracker import Tracker

@@ -281,8 +281,8 @@ def localize_spin(
     ``offset`` (m, m, deg); returns the ``WindowLocalization`` (estimate in the prior frame,
     prior and pose in the local map frame, figure)."""
     from geoalign.localize.infer import localize_window
+    from geoalign.localize.online import OnlineRasterBuilder
     from geoalign.localize.raster import AerialMaps
-    from geoalign.localize.samples import OnlineRasterBuilder
 
     s = open_store(store)
     net, cfg, modality = load_model(model, modality=modality, preset=preset)

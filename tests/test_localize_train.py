@@ -21,9 +21,9 @@ from geoalign.localize.infer import load_localizer, localization_figure
 from geoalign.localize.labels import labels_from_poses_parquet
 from geoalign.localize.matching import localization_loss
 from geoalign.localize.model import Localizer
+from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.samples import (
     LocalizerDataset,
-    OnlineRasterBuilder,
     build_sample_set,
     fixed_keys,
 )

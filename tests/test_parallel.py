@@ -16,14 +16,15 @@ import pytest
 from geoalign.align.vehicle_to_map import VehicleToMapConfig, register_all
 from geoalign.align.vehicle_to_map_stage import align_vehicle_to_map, registrations_checkpoint
 from geoalign.errors import GeoalignError
+from geoalign.evaluate.truth.labels import truth_labels
 from geoalign.graph.build import build_self_consistent_graph
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import load_self_consistent, run_graph_stage
-from geoalign.evaluate.truth.labels import truth_labels
 from geoalign.io.checkpoint import Checkpoint
 from geoalign.localize.config import localizer_preset
 from geoalign.localize.samples import build_sample_set
 from geoalign.parallel import Executor, ExecutorConfig, open_executor, run_ordered
+from geoalign.parallel.executor import chunks
 from geoalign.parallel.ray_executor import RayExecutor
 from geoalign.progress import NullProgress
 
@@ -223,6 +224,18 @@ def test_online_rasters_on_ray_and_the_pool_equal_those_built_in_process(store, 
         assert np.array_equal(other.usable, here.usable)
         assert np.array_equal(np.asarray(other.online), np.asarray(here.online))
     assert isinstance(on_pool.online, np.memmap) and not list((tmp_path / "cache").glob("*partial*"))
+
+
+def test_chunks_cover_the_items_in_order_within_their_bounds():
+    items = list(range(100))
+    for workers, least in [(1, 1), (1, 8), (2, 1), (2, 8), (8, 1), (64, 3)]:
+        cut = chunks(items, workers, most=16, least=least)
+        assert [x for c in cut for x in c] == items
+        assert all(least <= len(c) <= max(16, least) for c in cut[:-1])
+    assert len(chunks(items, 1)) == 100  # in this process: each result on its own
+    assert len(chunks(items, 1, least=8)) == 13
+    assert len(chunks(items, 2)) == 8  # about four per worker
+    assert chunks([], 2) == []
 
 
 def test_executor_choice_is_checked():

@@ -23,8 +23,8 @@ from geoalign.io.atomic import atomic_write_text
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.infer import load_localizer, localization_figure, localize_window
+from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.raster import AerialMaps
-from geoalign.localize.samples import OnlineRasterBuilder
 from geoalign.progress import Progress
 
 # the reference's Table I (proprietary 1600 km, 0.2 m grid), what it states per row.

@@ -21,8 +21,8 @@ from geoalign.figures import pyplot, save_png
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.model import Localizer
+from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.raster import ONLINE_CHANNELS, AerialMaps, AerialPatch, aerial_channels, aerial_patch
-from geoalign.localize.samples import OnlineRasterBuilder
 
 if TYPE_CHECKING:
     from geoalign.localize.baseline import NCCBaseline

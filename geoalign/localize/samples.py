@@ -19,20 +19,13 @@ import torch
 from torch.utils.data import Dataset
 
 from geoalign.errors import GeoalignError
-from geoalign.io.atomic import PARTIAL_MARK, check_writable
-from geoalign.io.spins import SpinReader
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.labels import LabelSource
-from geoalign.localize.raster import (
-    AerialMaps,
-    accumulate_points,
-    aerial_patch,
-    rasterize,
-)
-from geoalign.parallel import Executor, ExecutorConfig, Shared, using
-from geoalign.parallel.executor import chunks
+from geoalign.localize.online import build_online, spin_window
+from geoalign.localize.raster import AerialMaps, aerial_patch
+from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 
 VAL_BLOCK_SPINS = 100  # validation takes whole blocks of a run (~100 m), not interleaved spins
@@ -55,12 +48,6 @@ class SampleIndex:
         return SampleIndex(self.run[mask], self.spin[mask], self.t[mask], self.pose[mask], self.sigma[mask])
 
 
-def _window(t_spins: np.ndarray, k: int, cfg: LocalizerConfig) -> np.ndarray:
-    """Spin indices k-(spins-1)..k that lie within the last window_s seconds (ascending)."""
-    j = np.arange(max(k - cfg.spins + 1, 0), k + 1)
-    return j[t_spins[j] > t_spins[k] - cfg.window_s - 1e-6]
-
-
 def select_samples(store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig, region: str) -> SampleIndex:
     """Every ``sample_stride``-th spin with labels and a full window, in ``region``.
 
@@ -76,7 +63,7 @@ def select_samples(store: DatasetStore, labels: LabelSource, cfg: LocalizerConfi
         k = np.arange(cfg.spins - 1, len(t_spins), cfg.sample_stride)
         if not len(k):
             continue
-        first = np.array([_window(t_spins, int(i), cfg)[0] for i in k])
+        first = np.array([spin_window(t_spins, int(i), cfg)[0] for i in k])
         T, sigma, inside = labels.run(run).at(t_spins[k])
         _, _, inside_first = labels.run(run).at(t_spins[first])
         keep = inside & inside_first
@@ -98,39 +85,6 @@ def validation_mask(index: SampleIndex, fraction: float) -> np.ndarray:
     period = max(round(1 / fraction), 2)
     run_id = np.unique(index.run, return_inverse=True)[1]
     return ((index.spin // VAL_BLOCK_SPINS) + run_id) % period == period // 2
-
-
-class OnlineRasterBuilder:
-    """Online rasters from a store's spins, placed with a label source's poses."""
-
-    def __init__(self, store: DatasetStore, labels: LabelSource, cfg: LocalizerConfig) -> None:
-        self.store, self.labels, self.cfg = store, labels, cfg
-        self._readers: dict[str, SpinReader] = {}
-        self._spins: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
-
-    def _spin(self, run: str, k: int) -> tuple[np.ndarray, np.ndarray]:
-        key = (run, k)
-        if key not in self._spins:
-            if run not in self._readers:
-                self._readers[run] = self.store.spins(run)
-            s = self._readers[run][k]
-            if len(self._spins) > 4 * self.cfg.spins:  # a sliding window: samples come in order
-                self._spins.pop(next(iter(self._spins)))
-            self._spins[key] = (s.xyz, s.intensity)
-        return self._spins[key]
-
-    def build(self, run: str, k: int) -> np.ndarray:
-        """(4, n, n) float32 online raster of spin ``k`` of ``run`` (heights in metres)."""
-        reader = self._readers.get(run) or self.store.spins(run)
-        self._readers[run] = reader
-        t_spins = reader.timestamps
-        window = _window(t_spins, int(k), self.cfg)
-        spins = [self._spin(run, int(j)) for j in window]
-        if sum(len(p) for p, _ in spins) == 0:
-            raise GeoalignError(f"run {run}: spins {window[0]}..{window[-1]} hold no LiDAR points")
-        T, _, _ = self.labels.run(run).at(t_spins[window])
-        xyz, inten = accumulate_points(spins, T, T[-1], self.store.meta.T_vehicle_lidar)
-        return rasterize(xyz, inten, self.cfg)
 
 
 def _usable(maps: AerialMaps, index: SampleIndex, modality: str, cfg: LocalizerConfig, i: int) -> bool:
@@ -189,7 +143,7 @@ def build_sample_set(
             online = np.load(path, mmap_mode="r")
             usable = online[:, 3].reshape(len(index), -1).max(axis=1) > 0
             return SampleSet(index, online, usable, dict(dropped, empty=int((~usable).sum())))
-    online, empty = _build_online(store, labels, cfg, index, path, progress, region, executor)
+    online, empty = build_online(store, labels, cfg, index.run, index.spin, path, progress, region, executor)
     if empty.all():
         raise GeoalignError(f"no {region} sample has LiDAR points in its spins")
     dropped["empty"] = int(empty.sum())
@@ -203,81 +157,6 @@ def _index_digest(index: SampleIndex) -> str:
     h = hashlib.sha256(np.ascontiguousarray(index.spin).tobytes())
     h.update("|".join(index.run.tolist()).encode())
     return h.hexdigest()[:8]
-
-
-def _build_online(
-    store: DatasetStore,
-    labels: LabelSource,
-    cfg: LocalizerConfig,
-    index: SampleIndex,
-    path: Path | None,
-    progress: Progress,
-    region: str,
-    executor: Executor | ExecutorConfig | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """All online rasters of ``index`` (into a memory-mapped file when ``path``), empty flags. The
-    rasters are built in contiguous chunks (neighbouring samples share spins) as tasks of
-    ``executor``; each chunk is written into ``out`` as it arrives, so the driver holds one at a time."""
-    n = cfg.raster_px
-    shape = (len(index), 4, n, n)
-    tmp = None
-    out: np.ndarray
-    if path is not None:
-        check_writable(path.parent)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + PARTIAL_MARK + os.urandom(4).hex() + ".npy")
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
-    else:
-        out = np.zeros(shape, dtype=np.float16)
-    empty = np.zeros(len(index), dtype=bool)
-    try:
-        with progress.stage(f"online rasters ({region})", total=len(index)) as bar, using(executor) as ex:
-            work = chunks(range(len(index)), ex.workers, most=32)
-            shared = ex.share(RasterTasks(store, labels, cfg, index.run, index.spin))
-            got = 0
-            for c, (rasters, none) in ex.imap(_raster_chunk, shared, work):
-                out[work[c]], empty[work[c]] = rasters, none
-                got += 1
-                bar.advance(len(work[c]))
-            if got != len(work):
-                raise RuntimeError(f"the executor returned {got} of {len(work)} raster chunks")
-        if tmp is not None:
-            assert path is not None and isinstance(out, np.memmap)  # tmp is set only with path, for open_memmap
-            out.flush()
-            del out
-            os.replace(tmp, path)
-            out = np.load(path, mmap_mode="r")
-    except BaseException:
-        if tmp is not None and tmp.exists():
-            tmp.unlink()
-        raise
-    return out, empty
-
-
-@dataclass(frozen=True)
-class RasterTasks:
-    """What every raster chunk shares, sent once per worker: the store (the spins are read where
-    the task runs), the label poses, the raster config and the samples' runs and spins."""
-
-    store: DatasetStore
-    labels: LabelSource
-    cfg: LocalizerConfig
-    run: np.ndarray
-    spin: np.ndarray
-
-
-def _raster_chunk(shared: Shared[RasterTasks], rows: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The float16 online rasters of samples ``rows`` and which of them have no points."""
-    t = shared.get()
-    builder = shared.derived("rasters", lambda: OnlineRasterBuilder(t.store, t.labels, t.cfg))
-    n = t.cfg.raster_px
-    out, empty = np.zeros((len(rows), 4, n, n), dtype=np.float16), np.zeros(len(rows), dtype=bool)
-    for j, i in enumerate(rows):
-        try:
-            out[j] = builder.build(str(t.run[i]), int(t.spin[i]))
-        except GeoalignError:
-            empty[j] = True
-    return out, empty
 
 
 def batch_keys(pool: np.ndarray, step: int, batch: int, cfg: LocalizerConfig, seed: int) -> np.ndarray:

@@ -64,12 +64,13 @@ def run_ordered(
     return out
 
 
-def chunks(items: Sequence[I], workers: int, most: int = 16, per_worker: int = 4) -> list[list[I]]:
+def chunks(items: Sequence[I], workers: int, most: int = 16, per_worker: int = 4, least: int = 1) -> list[list[I]]:
     """``items`` cut into contiguous chunks: about ``per_worker`` chunks per worker (so a slow one
     does not hold the stage up) and at most ``most`` items each (so a kill loses little); one item
     each for one worker (in this process a chunk saves nothing, and each result is recorded as it
-    finishes)."""
+    finishes), but never fewer than ``least``: items that take about as long as a task's round trip
+    through Ray (~10 ms) need several per task on any executor."""
     if not items:
         return []
     size = 1 if workers == 1 else max(1, min(most, -(-len(items) // (per_worker * workers))))
-    return [list(items[i : i + size]) for i in range(0, len(items), size)]
+    return [list(items[i : i + max(size, least)]) for i in range(0, len(items), max(size, least))]
