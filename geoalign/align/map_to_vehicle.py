@@ -193,7 +193,9 @@ def register_tiles(
         np.tile(np.eye(4), (len(grid), 1, 1)) if starts is None else starts,
     )
     with progress.stage("map-to-vehicle GICP", len(grid)) as stage, using(executor) as ex:
-        work = chunks(range(len(grid)), ex.workers)  # contiguous: a chunk of empty tiles costs one task
+        # contiguous: a chunk of empty tiles costs one task; 4 at the fewest, so that one Ray worker
+        # is not paid a round trip per empty tile
+        work = chunks(range(len(grid)), ex.workers, least=4)
         done = run_ordered(ex, _tiles_task, ex.share(tasks), work, lambda i, part: stage.advance(len(part)))
     return [t for part in done for t in part]
 
