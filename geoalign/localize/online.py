@@ -21,7 +21,7 @@ from geoalign.localize.config import LocalizerConfig
 from geoalign.localize.labels import LabelSource
 from geoalign.localize.raster import accumulate_points, rasterize
 from geoalign.parallel import Executor, ExecutorConfig, Shared, using
-from geoalign.parallel.executor import chunks
+from geoalign.parallel.executor import chunks, each_result
 from geoalign.progress import Progress
 
 
@@ -102,8 +102,9 @@ def build_online(
     executor: Executor | ExecutorConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The online rasters of spins ``spin`` of runs ``run`` (into a memory-mapped file when
-    ``path``) and which of them have no points. The rasters are built in contiguous chunks (neighbouring samples share spins) as tasks of
-    ``executor``; each chunk is written into ``out`` as it arrives, so the driver holds one at a time."""
+    ``path``) and which of them have no points. The rasters are built in contiguous chunks
+    (neighbouring samples share spins) as tasks of ``executor``; each chunk is written into the
+    output as it arrives, so the driver holds one at a time."""
     n = cfg.raster_px
     shape = (len(run), 4, n, n)
     tmp = None
@@ -121,13 +122,12 @@ def build_online(
             # a raster takes ~25 ms: 32 a task keep Ray's cost per task small (docs/notes/scale.md)
             work = chunks(range(len(run)), ex.workers, most=32, least=32)
             shared = ex.share(RasterTasks(store, labels, cfg, run, spin))
-            got = 0
-            for c, (rasters, none) in ex.imap(raster_chunk, shared, work):
-                out[work[c]], empty[work[c]] = rasters, none
-                got += 1
+
+            def write(c: int, chunk: tuple[np.ndarray, np.ndarray]) -> None:
+                out[work[c]], empty[work[c]] = chunk
                 bar.advance(len(work[c]))
-            if got != len(work):
-                raise RuntimeError(f"the executor returned {got} of {len(work)} raster chunks")
+
+            each_result(ex, raster_chunk, shared, work, write)
         if tmp is not None:
             assert path is not None and isinstance(out, np.memmap)  # tmp is set only with path, for open_memmap
             out.flush()

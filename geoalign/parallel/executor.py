@@ -53,15 +53,33 @@ def run_ordered(
     """Every item's result in item order, whatever order the tasks finish in; ``on_result(index,
     result)`` is called as each one arrives (to checkpoint it or advance a progress bar)."""
     out: list[Any] = [None] * len(items)
-    got = [False] * len(items)
-    for i, r in executor.imap(fn, shared, items):
-        out[i], got[i] = r, True
+
+    def keep(i: int, r: R) -> None:
+        out[i] = r
         if on_result is not None:
             on_result(i, r)
+
+    each_result(executor, fn, shared, items, keep)
+    return out
+
+
+def each_result(
+    executor: Executor,
+    fn: Callable[[Shared[S], I], R],
+    shared: Shared[S],
+    items: Sequence[I],
+    on_result: Callable[[int, R], None],
+) -> None:
+    """``on_result(index, result)`` for every item as its task finishes, nothing kept (a stage that
+    writes each result away, such as the online rasters into their cache); an error if the
+    executor returned fewer results than items."""
+    got = [False] * len(items)
+    for i, r in executor.imap(fn, shared, items):
+        got[i] = True
+        on_result(i, r)
     missing = got.count(False)
     if missing:
         raise RuntimeError(f"the executor returned no result for {missing} of {len(items)} tasks")
-    return out
 
 
 def chunks(items: Sequence[I], workers: int, most: int = 16, per_worker: int = 4, least: int = 1) -> list[list[I]]:
