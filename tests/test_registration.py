@@ -24,10 +24,14 @@ from geoalign.registration import (
     register,
     tangent_error,
 )
+from geoalign.registration.cross_modal import rasterize_highest
 from geoalign.registration.dsm_target import (
     build_dsm_target,
     dsm_points_in_bounds,
     dsm_surface_points,
+    nearest_dsm,
+    point_spacing,
+    registration_dsm,
 )
 
 # The reference transform is a small_gicp result at 0.1 m voxels; other voxel sizes land up to
@@ -365,3 +369,74 @@ def test_dsm_surface_points_crop_and_raw_crop():
     assert len(pts) == 100 and pts[:, 0].max() < 5.0 and pts[:, 1].max() < 5.0
     raw = np.array([[1.0, 1.0, 0.0], [6.0, 1.0, 0.0], [4.9, 4.9, 1.0], [5.0, 1.0, 0.0]])
     np.testing.assert_array_equal(dsm_points_in_bounds(raw, (0.0, 0.0, 5.0, 5.0)), raw[[0, 2]])
+
+
+def _roof_edges_survey(rng: np.random.Generator, density: float) -> tuple[np.ndarray, np.ndarray]:
+    """Airborne-like points (local frame, z noise 0.1 m) over 8 strips 40 m long, each a 10 m roof
+    for x < edge and ground beyond; the edges sit at 8 phases of a 1 m cell. Returns the edges."""
+    edges = 10.0 + np.arange(8) / 8 + 0.03
+    parts = []
+    for i, edge in enumerate(edges):
+        n = rng.poisson(density * 20.0 * 40.0)
+        xy = np.column_stack([rng.uniform(0.0, 20.0, n), rng.uniform(50.0 * i, 50.0 * i + 40.0, n)])
+        z = np.where(xy[:, 0] < edge, 10.0, 0.0) + rng.normal(0.0, 0.1, n)
+        parts.append(np.column_stack([xy, z]))
+    return np.concatenate(parts), edges
+
+
+def _wall_x(raster: Raster, origin: np.ndarray, strip: int) -> float:
+    """Mean x of the wall points of one strip (its middle 30 m, clear of the strip's ends)."""
+    walls = dsm_surface_points(raster, origin)[np.isfinite(raster.data[0]).sum() :]
+    y = walls[:, 1] - 50.0 * strip
+    inner = (y > 5.0) & (y < 35.0) & (walls[:, 0] > 5.0) & (walls[:, 0] < 15.0)
+    return float(walls[inner, 0].mean())
+
+
+def test_nearest_dsm_puts_walls_where_the_edges_are_and_highest_cells_do_not():
+    # 2 points/m² (USGS QL2): the highest return per 1 m cell pushes each roof out (0.13-0.18 m
+    # on average over rng seeds 0-5) and snaps its wall to a cell edge; the nearest point at
+    # 0.5 m leaves the walls unbiased (mean within 0.035 m, RMS 0.04-0.06 m over those seeds)
+    rng = np.random.default_rng(3)
+    points, edges = _roof_edges_survey(rng, 2.0)
+    origin = np.array([500000.0, 4000000.0, 100.0])
+    nearest = nearest_dsm(points, origin, "EPSG:32632", 0.5)
+    highest = rasterize_highest(points, origin, 1.0, "EPSG:32632")
+    err_nearest = np.array([_wall_x(nearest, origin, i) - e for i, e in enumerate(edges)])
+    err_highest = np.array([_wall_x(highest, origin, i) - e for i, e in enumerate(edges)])
+    assert abs(err_nearest.mean()) < 0.05 and np.sqrt(np.mean(err_nearest**2)) < 0.08
+    assert err_highest.mean() > 0.08  # outward: toward the ground side of every edge
+    assert np.sqrt(np.mean(err_highest**2)) > 2 * np.sqrt(np.mean(err_nearest**2))
+
+
+def test_nearest_dsm_keeps_holes_and_heights():
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0.0, 30.0, (1800, 2))  # 2 points/m²
+    xy = xy[np.hypot(xy[:, 0] - 15.0, xy[:, 1] - 15.0) > 5.0]  # a pond of radius 5 m: no returns
+    points = np.column_stack([xy, np.full(len(xy), 2.0)])
+    origin = np.array([1000.0, 2000.0, 50.0])
+    assert point_spacing(points) == pytest.approx(1 / np.sqrt(2.0), rel=0.3)
+    dsm = nearest_dsm(points, origin, "EPSG:32632", 0.5, bounds_local=(0.0, 0.0, 30.0, 30.0))
+    assert dsm.shape == (60, 60) and dsm.resolution == (0.5, 0.5)
+    assert dsm.bounds() == (1000.0, 2000.0, 1030.0, 2030.0)
+    h = dsm.data[0]
+    rows, cols = np.mgrid[0:60, 0:60]
+    x, y = dsm.rowcol_to_xy(rows.astype(float), cols.astype(float))
+    r = np.hypot(x - 1015.0, y - 2015.0)
+    assert np.all(np.isnan(h[r < 3.5]))  # the pond's middle stays a hole
+    inner = (x > 1002) & (x < 1028) & (y > 2002) & (y < 2028) & (r > 6.5)
+    assert np.isnan(h[inner]).mean() < 0.01  # within 1.5 spacings of a point: all but ~0.1 %
+    assert np.all(h[inner][np.isfinite(h[inner])] == 52.0)  # map heights
+    with pytest.raises(GeoalignError):
+        nearest_dsm(np.zeros((0, 3)), origin, "EPSG:32632", 0.5)
+    with pytest.raises(GeoalignError):
+        nearest_dsm(points, origin, "EPSG:32632", 0.0)
+
+
+def test_registration_dsm_grids_points_only_under_a_coarser_dsm():
+    raster, origin = _box_raster()  # 0.5 m pixels
+    points = dsm_surface_points(raster, origin, with_walls=False)
+    assert registration_dsm(raster, points, origin, 0.5) is raster
+    assert registration_dsm(raster, None, origin, 0.25) is raster
+    fine = registration_dsm(raster, points, origin, 0.25, bounds_local=(0.0, 0.0, 20.0, 20.0))
+    assert fine.resolution == (0.25, 0.25) and fine.shape == (80, 80)
+    assert np.nanmax(fine.data[0]) == 10.0 and np.nanmin(fine.data[0]) == 0.0  # the box and the ground, map heights

@@ -44,6 +44,7 @@ from geoalign.io.store import DatasetStore
 from geoalign.io.tables import write_table
 from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import Progress
+from geoalign.registration.dsm_target import registration_dsm
 from geoalign.types import TrajectorySet
 
 SPEC = STAGES["map-to-vehicle"]
@@ -116,7 +117,11 @@ def align_map_to_vehicle(
     dsm, origin = store.read_dsm(), store.origin
     grid = tile_grid_over(dsm, origin, vehicle[:, :2], cfg.tile_m)
     starts = tile_starts(dsm, origin, vehicle, grid.centers(), cfg.coarse, progress)
-    tiles = register_tiles(dsm, origin, vehicle, grid, cfg, progress, executor, starts)
+    # the DSM's registration form: where it is coarser than the voxel, its points gridded finer
+    lo, hi = vehicle[:, :2].min(axis=0) - cfg.tile_m, vehicle[:, :2].max(axis=0) + cfg.tile_m
+    airborne = store.read_dsm_points_local() if store.has_dsm_points else None
+    source = registration_dsm(dsm, airborne, origin, cfg.registration.source_voxel_m, (lo[0], lo[1], hi[0], hi[1]))
+    tiles = register_tiles(source, origin, vehicle, grid, cfg, progress, executor, starts)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)
     return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg)

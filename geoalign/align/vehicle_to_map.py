@@ -37,7 +37,7 @@ from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, usi
 from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
-from geoalign.registration.dsm_target import build_dsm_target, dsm_surface_points
+from geoalign.registration.dsm_target import dsm_surface_points, registration_dsm
 from geoalign.registration.submaps import accumulate_spins
 
 
@@ -106,15 +106,6 @@ class VehicleToMapConfig:
             raise GeoalignError(
                 f"submap_ranges_m must name ranges beyond the 2 m the car's body takes, got {self.submap_ranges_m}"
             )
-
-
-def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
-    """The DSM (with walls) over the drives' extent, prepared once for every node."""
-    xy = np.vstack([T[:, :2, 3] for T in poses])
-    lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
-    return build_dsm_target(
-        store.read_dsm(), store.origin, (lo[0], lo[1], hi[0], hi[1]), cfg.registration, with_walls=cfg.with_walls
-    )
 
 
 def node_submap(
@@ -467,10 +458,15 @@ class NodeTasks:
 
 
 def node_tasks(store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig) -> NodeTasks:
-    """The shared inputs of the node registrations; the target covers what ``dsm_target_for`` does."""
+    """The shared inputs of the node registrations; the target is the DSM (or, where it is coarser
+    than the target voxel, the airborne points gridded finer: ``registration_dsm``) over the
+    drives' extent and ``target_margin_m`` around it."""
     xy = np.vstack([T[:, :2, 3] for T in sc.T])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
-    points = dsm_surface_points(store.read_dsm(), store.origin, (lo[0], lo[1], hi[0], hi[1]), with_walls=cfg.with_walls)
+    bounds = (lo[0], lo[1], hi[0], hi[1])
+    airborne = store.read_dsm_points_local() if store.has_dsm_points else None
+    dsm = registration_dsm(store.read_dsm(), airborne, store.origin, cfg.registration.target_voxel_m, bounds)
+    points = dsm_surface_points(dsm, store.origin, bounds, with_walls=cfg.with_walls)
     return NodeTasks(store, sc, cfg, points)
 
 

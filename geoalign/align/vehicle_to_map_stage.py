@@ -97,13 +97,17 @@ def run_vehicle_to_map_stage(
 
 
 def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig, graph_cfg: GraphConfig) -> dict[str, str]:
-    """The stage's freshness key: the saved graph, the DSM (by content), its config and the graph's."""
+    """The stage's freshness key: the saved graph, the aerial DSM and its points (by content: the
+    target may be gridded from them), its config and the graph's."""
     sc_dir = store.root / STAGES["graph"].relative
     return {
         "self_consistent": digest_files(
             [sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"], store_root=store.root
         ),
-        "aerial": digest_files([store.root / AERIAL_FILES["dsm"]], store_root=store.root),
+        "aerial": digest_files(
+            [store.root / AERIAL_FILES[k] for k in ("dsm", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()],
+            store_root=store.root,
+        ),
         "config": digest_config(dataclasses.asdict(cfg)),
         "graph_config": digest_config(digest_fields(graph_cfg)),  # its noise models shape the solve
     }

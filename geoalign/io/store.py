@@ -163,6 +163,11 @@ class DatasetStore:
             raise GeoalignError(f"this store has no orthophoto ({AERIAL_FILES['rgb']})")
         return read_raster(path)
 
+    @property
+    def has_dsm_points(self) -> bool:
+        """Whether the store holds the airborne points its DSM came from (``aerial/dsm.laz``)."""
+        return (self.root / AERIAL_FILES["dsm_points"]).is_file()
+
     def read_dsm_points_local(self) -> np.ndarray:
         """Aerial DSM points (N,3) in the local frame."""
         path = self.root / AERIAL_FILES["dsm_points"]

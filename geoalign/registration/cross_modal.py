@@ -41,7 +41,7 @@ from geoalign.registration.cross_modal_io import (
     read_dsm,
     working_crs,
 )
-from geoalign.registration.dsm_target import dsm_surface_points
+from geoalign.registration.dsm_target import dsm_surface_points, point_spacing
 from geoalign.registration.gicp import PreparedCloud, RegistrationResult, prepare, register
 
 # s of Σ = s·H⁻¹ for this path: the median (x, y, yaw) NEES matched to χ²₃'s over 24 known
@@ -125,16 +125,6 @@ class Target:
     ground: np.ndarray  # (M,3) local, the target's terrain
     dsm: Raster  # map coordinates: the coarse search and the vertical offset read it
     spacing_m: float
-
-
-def point_spacing(xyz: np.ndarray, cell_m: float = 1.0) -> float:
-    """Horizontal point spacing (m): 1/√density, the density being the median count of points per
-    occupied ``cell_m`` cell (robust to a car scan's dense near field and sparse far field)."""
-    if len(xyz) == 0:
-        return float("inf")
-    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
-    _, counts = np.unique(ij, axis=0, return_counts=True)
-    return float(cell_m / np.sqrt(np.median(counts)))
 
 
 def ground_mask(xyz: np.ndarray, window_m: float, tol_m: float, cell_m: float = 1.0) -> np.ndarray:

@@ -5,11 +5,19 @@ Registering one to the other then pulls the walls onto roof edges. So the target
 every height step between neighbouring pixels, placed on the boundary between them: the walls have
 counterparts. ``dsm_points_in_bounds`` crops the raw airborne points so both targets can be
 compared (bench/bench_registration.py).
+
+Those walls sit on pixel edges, so a coarse DSM puts them up to half a pixel off, and a DSM of
+the highest return per cell pushes roofs out by up to a cell. Where the airborne points are at
+hand and the DSM is coarser than the registration's voxel, ``registration_dsm`` grids the points
+again at the voxel, each cell taking its nearest point's height (``nearest_dsm``): a wall then falls
+midway between a roof point and a ground point, and its error averages out along the wall.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from affine import Affine
+from scipy.spatial import cKDTree
 
 from geoalign.errors import GeoalignError
 from geoalign.io.raster import Raster
@@ -80,6 +88,79 @@ def dsm_points_in_bounds(points_local: np.ndarray, bounds: Bounds) -> np.ndarray
     xmin, ymin, xmax, ymax = bounds
     keep = (p[:, 0] >= xmin) & (p[:, 0] < xmax) & (p[:, 1] >= ymin) & (p[:, 1] < ymax)
     return p[keep]
+
+
+def point_spacing(xyz: np.ndarray, cell_m: float = 1.0) -> float:
+    """Horizontal point spacing (m): 1/√density, the density being the median count of points per
+    occupied ``cell_m`` cell (robust to a car scan's dense near field and sparse far field, and to
+    an airborne survey's no-return areas)."""
+    if len(xyz) == 0:
+        return float("inf")
+    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    _, counts = np.unique(ij, axis=0, return_counts=True)
+    return float(cell_m / np.sqrt(np.median(counts)))
+
+
+def nearest_dsm(
+    points_local: np.ndarray,
+    origin: np.ndarray,
+    crs: str,
+    cell_m: float,
+    bounds_local: Bounds | None = None,
+    max_distance_m: float | None = None,
+) -> Raster:
+    """A north-up DSM (map coordinates) over ``bounds_local`` (default: the points' extent) whose
+    every cell takes the height of the point nearest its centre; NaN where none is within
+    ``max_distance_m`` (default 1.5 point spacings: a cell of a gap-free survey lacks one with
+    probability e^(-1.5²π) < 0.1 %, so what stays NaN is a real hole: water, a dark roof)."""
+    p = np.asarray(points_local, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise GeoalignError(f"nearest_dsm needs (N, 3) points, got shape {p.shape}")
+    if not cell_m > 0:
+        raise GeoalignError(f"cell_m must be > 0, got {cell_m}")
+    if max_distance_m is None:
+        max_distance_m = 1.5 * point_spacing(p)
+    if bounds_local is None:
+        bounds_local = (*p[:, :2].min(axis=0), *(p[:, :2].max(axis=0) + cell_m))
+    xmin, ymin, xmax, ymax = bounds_local
+    x0, y1 = np.floor(xmin / cell_m) * cell_m, np.ceil(ymax / cell_m) * cell_m
+    w, h = int(np.ceil((xmax - x0) / cell_m)), int(np.ceil((y1 - ymin) / cell_m))
+    if w <= 0 or h <= 0:
+        raise GeoalignError(f"empty bounds {bounds_local}")
+    near = (p[:, 0] >= x0 - max_distance_m) & (p[:, 0] <= x0 + w * cell_m + max_distance_m)
+    near &= (p[:, 1] >= y1 - h * cell_m - max_distance_m) & (p[:, 1] <= y1 + max_distance_m)
+    z = np.full((h, w), np.nan, dtype=np.float32)
+    kept = p[near]
+    if len(kept):
+        tree = cKDTree(kept[:, :2])
+        cx = x0 + (np.arange(w) + 0.5) * cell_m
+        rows = max(1, (1 << 20) // w)  # a million cells at a time
+        for r0 in range(0, h, rows):
+            gx, gy = np.meshgrid(cx, y1 - (np.arange(r0, min(h, r0 + rows)) + 0.5) * cell_m)
+            dist, idx = tree.query(np.column_stack([gx.ravel(), gy.ravel()]), distance_upper_bound=max_distance_m)
+            found = np.isfinite(dist)
+            part = np.full(len(dist), np.nan)
+            part[found] = kept[idx[found], 2] + origin[2]
+            z[r0 : r0 + gx.shape[0]] = part.reshape(gx.shape)
+    transform = Affine(cell_m, 0.0, x0 + origin[0], 0.0, -cell_m, y1 + origin[1])
+    return Raster(z[None], transform, crs, float("nan"), ("dsm",))
+
+
+def registration_dsm(
+    dsm: Raster,
+    points_local: np.ndarray | None,
+    origin: np.ndarray,
+    voxel_m: float,
+    bounds_local: Bounds | None = None,
+) -> Raster:
+    """The DSM to register against: ``dsm`` itself, unless its pixels are coarser than the target
+    ``voxel_m`` and the airborne points are given: then those points gridded by ``nearest_dsm`` at
+    the voxel over ``bounds_local``. (A 1 m highest-return DSM of 2 points/m² against the same
+    points gridded so at 0.5 m: each node registered from its true pose ends 0.22 m against 0.13 m
+    from it, median; docs/notes/vehicle-to-map.md.)"""
+    if points_local is None or len(points_local) == 0 or max(dsm.resolution) <= voxel_m:
+        return dsm
+    return nearest_dsm(points_local, origin, dsm.crs, voxel_m, bounds_local)
 
 
 def build_dsm_target(
