@@ -26,11 +26,13 @@ from geoalign.registration import (
 )
 from geoalign.registration.cross_modal import rasterize_highest
 from geoalign.registration.dsm_target import (
+    POINTS_COVARIANCE_ANCHORS,
     build_dsm_target,
     dsm_points_in_bounds,
     dsm_surface_points,
     nearest_dsm,
     point_spacing,
+    points_covariance_factor,
     registration_dsm,
 )
 
@@ -435,8 +437,21 @@ def test_nearest_dsm_keeps_holes_and_heights():
 def test_registration_dsm_grids_points_only_under_a_coarser_dsm():
     raster, origin = _box_raster()  # 0.5 m pixels
     points = dsm_surface_points(raster, origin, with_walls=False)
-    assert registration_dsm(raster, points, origin, 0.5) is raster
-    assert registration_dsm(raster, None, origin, 0.25) is raster
-    fine = registration_dsm(raster, points, origin, 0.25, bounds_local=(0.0, 0.0, 20.0, 20.0))
+    as_is = registration_dsm(raster, points, origin, 0.5)
+    assert as_is.raster is raster and not as_is.from_points and as_is.covariance_factor == 1.0
+    assert registration_dsm(raster, None, origin, 0.25).raster is raster
+    gridded = registration_dsm(raster, points, origin, 0.25, bounds_local=(0.0, 0.0, 20.0, 20.0))
+    assert gridded.from_points and gridded.point_spacing_m == pytest.approx(0.5)
+    assert gridded.covariance_factor == pytest.approx(POINTS_COVARIANCE_ANCHORS[0][1])
+    fine = gridded.raster
     assert fine.resolution == (0.25, 0.25) and fine.shape == (80, 80)
     assert np.nanmax(fine.data[0]) == 10.0 and np.nanmin(fine.data[0]) == 0.0  # the box and the ground, map heights
+
+
+def test_points_covariance_factor_passes_its_anchors_and_grows_with_the_spacing():
+    for spacing, factor in POINTS_COVARIANCE_ANCHORS:
+        assert points_covariance_factor(spacing) == pytest.approx(factor)
+    spacings = np.linspace(0.2, 2.0, 50)
+    factors = np.array([points_covariance_factor(s) for s in spacings])
+    assert np.all(np.diff(factors) >= 0) and factors.min() == 1.0  # never more confident than the exact DSM
+    assert points_covariance_factor(1.42) == pytest.approx(4 * POINTS_COVARIANCE_ANCHORS[1][1], rel=0.01)

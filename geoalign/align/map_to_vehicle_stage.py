@@ -120,7 +120,9 @@ def align_map_to_vehicle(
     # the DSM's registration form: where it is coarser than the voxel, its points gridded finer
     lo, hi = vehicle[:, :2].min(axis=0) - cfg.tile_m, vehicle[:, :2].max(axis=0) + cfg.tile_m
     airborne = store.read_dsm_points_local() if store.has_dsm_points else None
-    source = registration_dsm(dsm, airborne, origin, cfg.registration.source_voxel_m, (lo[0], lo[1], hi[0], hi[1]))
+    source = registration_dsm(
+        dsm, airborne, origin, cfg.registration.source_voxel_m, (lo[0], lo[1], hi[0], hi[1])
+    ).raster
     tiles = register_tiles(source, origin, vehicle, grid, cfg, progress, executor, starts)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)

@@ -37,7 +37,7 @@ from geoalign.parallel import Executor, ExecutorConfig, Shared, run_ordered, usi
 from geoalign.parallel.executor import chunks
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration import PreparedCloud, RegistrationConfig, prepare, register
-from geoalign.registration.dsm_target import dsm_surface_points, registration_dsm
+from geoalign.registration.dsm_target import RegistrationDsm, dsm_surface_points, registration_dsm
 from geoalign.registration.submaps import accumulate_spins
 
 
@@ -176,6 +176,7 @@ def reregister_degenerate(
     cfg: VehicleToMapConfig,
     progress: Progress | None = None,
     executor: Executor | ExecutorConfig | None = None,
+    target: tuple[np.ndarray, RegistrationDsm] | None = None,
 ) -> tuple[list[NodeResult], list[int]]:
     """``results`` with every accepted degenerate registration run again, same submap, from the
     map-consistent pose in ``poses`` (pruned ones too: the final solve prunes again), and the
@@ -188,7 +189,7 @@ def reregister_degenerate(
     with (progress or NullProgress()).stage("vehicle-to-map GICP again at degenerate nodes", len(todo)) as stage:
         if todo:
             with using(executor) as ex:
-                shared = ex.share(node_tasks(store, sc, cfg))
+                shared = ex.share(node_tasks(store, sc, cfg, target))
                 parts = run_ordered(
                     ex, _reregister_chunk, shared, chunks(items, ex.workers), lambda i, us: stage.advance(len(us))
                 )
@@ -207,6 +208,7 @@ def with_degenerate_reregistered(
     cfg: VehicleToMapConfig,
     progress: Progress | None = None,
     executor: Executor | ExecutorConfig | None = None,
+    target: tuple[np.ndarray, RegistrationDsm] | None = None,
 ) -> tuple[list[NodeResult], list[int]]:
     """``results`` as the final graph takes them, and the indices registered again: with
     ``cfg.reregister_degenerate``, the degenerate nodes registered again from a first
@@ -214,7 +216,7 @@ def with_degenerate_reregistered(
     if not cfg.reregister_degenerate:
         return results, []
     first, _, _ = map_consistent_graph(sc, results, graph_cfg, cfg, with_sigmas=False, executor=executor)
-    return reregister_degenerate(store, sc, results, first, cfg, progress, executor)
+    return reregister_degenerate(store, sc, results, first, cfg, progress, executor, target)
 
 
 def map_consistent_base(
@@ -419,11 +421,13 @@ def register_all(
     progress: Progress | None = None,
     on_result: Callable[[NodeResult], None] | None = None,
     executor: Executor | ExecutorConfig | None = None,
+    target: tuple[np.ndarray, RegistrationDsm] | None = None,
 ) -> list[NodeResult]:
     """GICP of every ``every``-th node's submap against the DSM; ``done`` results are reused
     (an interrupted run resumes). The registrations are tasks of ``executor`` (parallel/: in this
     process by default, a local process pool or Ray); ``on_result`` sees each new one as it
-    finishes, and the list comes back in node order whatever order they finish in."""
+    finishes, and the list comes back in node order whatever order they finish in. ``target``:
+    ``dsm_target``'s result where the caller has it (default: built here)."""
     progress = progress or NullProgress()
     done = dict(done or {})
     todo = registration_nodes(sc, cfg)
@@ -439,7 +443,7 @@ def register_all(
 
         if new:
             with using(executor) as ex:
-                shared = ex.share(node_tasks(store, sc, cfg))
+                shared = ex.share(node_tasks(store, sc, cfg, target))
                 parts = run_ordered(ex, _register_node_chunk, shared, chunks(new, ex.workers), finished)
                 done.update(zip(new, [u for part in parts for u in part]))
     return [done[rk] for rk in todo]
@@ -457,17 +461,33 @@ class NodeTasks:
     target_points: np.ndarray
 
 
-def node_tasks(store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig) -> NodeTasks:
-    """The shared inputs of the node registrations; the target is the DSM (or, where it is coarser
-    than the target voxel, the airborne points gridded finer: ``registration_dsm``) over the
-    drives' extent and ``target_margin_m`` around it."""
+def dsm_target(
+    store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig
+) -> tuple[np.ndarray, RegistrationDsm]:
+    """The target's points (local frame: the DSM surface, with walls unless ``cfg.with_walls`` is
+    off) over the drives' extent and ``target_margin_m`` around it, and the DSM they come from:
+    the store's, or where it is coarser than the target voxel, its airborne points gridded finer
+    (``registration_dsm``)."""
     xy = np.vstack([T[:, :2, 3] for T in sc.T])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
     bounds = (lo[0], lo[1], hi[0], hi[1])
     airborne = store.read_dsm_points_local() if store.has_dsm_points else None
     dsm = registration_dsm(store.read_dsm(), airborne, store.origin, cfg.registration.target_voxel_m, bounds)
-    points = dsm_surface_points(dsm, store.origin, bounds, with_walls=cfg.with_walls)
-    return NodeTasks(store, sc, cfg, points)
+    return dsm_surface_points(dsm.raster, store.origin, bounds, with_walls=cfg.with_walls), dsm
+
+
+def node_tasks(
+    store: DatasetStore,
+    sc: SelfConsistentGraph,
+    cfg: VehicleToMapConfig,
+    target: tuple[np.ndarray, RegistrationDsm] | None = None,
+) -> NodeTasks:
+    """The shared inputs of the node registrations: ``target`` (default: ``dsm_target``'s), and
+    ``cfg`` with the covariance scale that target's DSM asks for."""
+    points, dsm = target if target is not None else dsm_target(store, sc, cfg)
+    reg = cfg.registration
+    reg = dataclasses.replace(reg, covariance_scale=reg.covariance_scale * dsm.covariance_factor)
+    return NodeTasks(store, sc, dataclasses.replace(cfg, registration=reg), points)
 
 
 def _prepared_target(shared: Shared[NodeTasks]) -> PreparedCloud:

@@ -20,6 +20,7 @@ from geoalign.align.node_result import NodeResult
 from geoalign.align.vehicle_to_map import (
     VehicleToMapConfig,
     correction,
+    dsm_target,
     map_consistent_graph,
     node_submap,
     register_all,
@@ -38,6 +39,7 @@ from geoalign.io.store import DatasetStore
 from geoalign.io.tables import write_table
 from geoalign.parallel import Executor, ExecutorConfig, using
 from geoalign.progress import Progress
+from geoalign.registration.dsm_target import RegistrationDsm
 from geoalign.types import TrajectorySet
 
 SPEC = STAGES["vehicle-to-map"]
@@ -57,6 +59,7 @@ class VehicleToMapResult:
     again: list[int]  # indices into ``results`` registered a second time
     cfg: VehicleToMapConfig
     coarse: CoarseStart | None = None  # where the registrations started (align/coarse_start.py)
+    target: RegistrationDsm | None = None  # the DSM registered against (registration/dsm_target.py)
 
     def trajectories(self) -> TrajectorySet:
         runs = self.sc.runs
@@ -138,12 +141,22 @@ def align_vehicle_to_map(
     checkpoint = registrations_checkpoint(work, inputs or {}) if work is not None else None
     done = checkpoint.load() if checkpoint is not None else {}
     record = checkpoint.record if checkpoint is not None else None
+    target = dsm_target(store, start.sc, cfg)  # built once for both passes
     with using(executor) as ex:  # one pool (or Ray) for both passes
-        first_pass = register_all(store, start.sc, cfg, done=done, progress=progress, on_result=record, executor=ex)  # type: ignore[arg-type]
-        results, again = with_degenerate_reregistered(store, start.sc, first_pass, graph_cfg, cfg, progress, ex)
+        first_pass = register_all(
+            store,
+            start.sc,
+            cfg,
+            done=done,  # type: ignore[arg-type]
+            progress=progress,
+            on_result=record,
+            executor=ex,
+            target=target,
+        )
+        results, again = with_degenerate_reregistered(store, start.sc, first_pass, graph_cfg, cfg, progress, ex, target)
         # a graph above GraphConfig.partition_above_nodes solves its partitions on the same executor
         poses, sigmas, pruned = map_consistent_graph(start.sc, results, graph_cfg, cfg, executor=ex)
-    return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start)
+    return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start, target[1])
 
 
 def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
@@ -206,4 +219,15 @@ def v2m_report(result: VehicleToMapResult) -> dict[str, Any]:
         "pruned": len(result.pruned),
         "degenerate": sum(1 for u in first if u.degenerate),
         **(result.coarse.report() if result.coarse is not None else {}),
+        **(target_report(result.target) if result.target is not None else {}),
+    }
+
+
+def target_report(dsm: RegistrationDsm) -> dict[str, Any]:
+    """What the registrations ran against: the DSM as it is, or its airborne points gridded finer."""
+    return {
+        "target": "airborne points, nearest per cell" if dsm.from_points else "DSM",
+        "target_cell_m": float(max(dsm.raster.resolution)),
+        "target_point_spacing_m": dsm.point_spacing_m,
+        "target_covariance_factor": dsm.covariance_factor,
     }

@@ -15,6 +15,8 @@ midway between a roof point and a ground point, and its error averages out along
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from affine import Affine
 from scipy.spatial import cKDTree
@@ -146,21 +148,58 @@ def nearest_dsm(
     return Raster(z[None], transform, crs, float("nan"), ("dsm",))
 
 
+# The covariance scale s of RegistrationConfig is calibrated on the simulator's exact 0.5 m DSM. A
+# DSM gridded from airborne points by ``nearest_dsm`` places its walls less well, the sparser the
+# points, and GICP's Hessian does not see it. These anchors are the factor s must be multiplied by
+# for the mean (x, y, yaw) NEES of non-degenerate nodes registered from their true pose to match
+# χ²₃, on tiny seed 0 (4 points/m²) and tiny seed 7 with the hard variant's airborne data (2
+# points/m², dark roofs, no-return patches): s = 190.6 and 616 against 148.5 on the exact DSM
+# (docs/notes/vehicle-to-map.md, "The covariance of a target gridded from points").
+POINTS_COVARIANCE_ANCHORS = ((0.50, 1.28), (0.71, 4.15))  # (point spacing m, factor on s)
+
+
+def points_covariance_factor(spacing_m: float) -> float:
+    """The factor on the covariance scale for a target gridded from points ``spacing_m`` apart:
+    log-log interpolated between ``POINTS_COVARIANCE_ANCHORS``; beyond them it grows with the
+    spacing squared (a wall's placement error is a fraction of the spacing); never below 1."""
+    (s0, f0), (s1, f1) = POINTS_COVARIANCE_ANCHORS
+    if spacing_m <= s0:
+        f = f0 * (spacing_m / s0) ** 2
+    elif spacing_m >= s1:
+        f = f1 * (spacing_m / s1) ** 2
+    else:
+        f = f0 * (spacing_m / s0) ** (np.log(f1 / f0) / np.log(s1 / s0))
+    return float(max(1.0, f))
+
+
+@dataclass(frozen=True)
+class RegistrationDsm:
+    """The DSM the registrations run against and what it is made of."""
+
+    raster: Raster
+    from_points: bool  # gridded from the airborne points (``nearest_dsm``), not the DSM as it is
+    point_spacing_m: float | None  # of those points, where it is
+    covariance_factor: float  # multiply RegistrationConfig.covariance_scale by this against it
+
+
 def registration_dsm(
     dsm: Raster,
     points_local: np.ndarray | None,
     origin: np.ndarray,
     voxel_m: float,
     bounds_local: Bounds | None = None,
-) -> Raster:
+) -> RegistrationDsm:
     """The DSM to register against: ``dsm`` itself, unless its pixels are coarser than the target
     ``voxel_m`` and the airborne points are given: then those points gridded by ``nearest_dsm`` at
-    the voxel over ``bounds_local``. (A 1 m highest-return DSM of 2 points/m² against the same
-    points gridded so at 0.5 m: each node registered from its true pose ends 0.22 m against 0.13 m
-    from it, median; docs/notes/vehicle-to-map.md.)"""
+    the voxel over ``bounds_local``, with the covariance factor their spacing needs. (A 1 m
+    highest-return DSM of 2 points/m² against the same points gridded so at 0.5 m: each node
+    registered from its true pose ends 0.22 m against 0.13 m from it, median;
+    docs/notes/vehicle-to-map.md.)"""
     if points_local is None or len(points_local) == 0 or max(dsm.resolution) <= voxel_m:
-        return dsm
-    return nearest_dsm(points_local, origin, dsm.crs, voxel_m, bounds_local)
+        return RegistrationDsm(dsm, False, None, 1.0)
+    spacing = point_spacing(points_local)
+    raster = nearest_dsm(points_local, origin, dsm.crs, voxel_m, bounds_local, max_distance_m=1.5 * spacing)
+    return RegistrationDsm(raster, True, spacing, points_covariance_factor(spacing))
 
 
 def build_dsm_target(
