@@ -462,18 +462,25 @@ class NodeTasks:
 
 
 def dsm_target(
-    store: DatasetStore, sc: SelfConsistentGraph, cfg: VehicleToMapConfig
+    store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig
 ) -> tuple[np.ndarray, RegistrationDsm]:
     """The target's points (local frame: the DSM surface, with walls unless ``cfg.with_walls`` is
-    off) over the drives' extent and ``target_margin_m`` around it, and the DSM they come from:
-    the store's, or where it is coarser than the target voxel, its airborne points gridded finer
-    (``registration_dsm``)."""
-    xy = np.vstack([T[:, :2, 3] for T in sc.T])
+    off) over the extent of the drives' ``poses`` (per run (K,4,4)) and ``target_margin_m``
+    around it, and the DSM they come from: the store's, or where it is coarser than the target
+    voxel, its airborne points gridded finer (``registration_dsm``)."""
+    xy = np.vstack([T[:, :2, 3] for T in poses])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
     bounds = (lo[0], lo[1], hi[0], hi[1])
     airborne = store.read_dsm_points_local() if store.has_dsm_points else None
     dsm = registration_dsm(store.read_dsm(), airborne, store.origin, cfg.registration.target_voxel_m, bounds)
     return dsm_surface_points(dsm.raster, store.origin, bounds, with_walls=cfg.with_walls), dsm
+
+
+def dsm_target_for(store: DatasetStore, poses: list[np.ndarray], cfg: VehicleToMapConfig) -> PreparedCloud:
+    """``dsm_target``'s points prepared as a target, for scripts that register nodes one at a time
+    (``register_node``). The stage also scales the covariance for a target gridded from points
+    (``node_tasks``); a script that needs those sigmas takes the factor from ``dsm_target``."""
+    return prepare(dsm_target(store, poses, cfg)[0], cfg.registration, role="target")
 
 
 def node_tasks(
@@ -484,7 +491,7 @@ def node_tasks(
 ) -> NodeTasks:
     """The shared inputs of the node registrations: ``target`` (default: ``dsm_target``'s), and
     ``cfg`` with the covariance scale that target's DSM asks for."""
-    points, dsm = target if target is not None else dsm_target(store, sc, cfg)
+    points, dsm = target if target is not None else dsm_target(store, sc.T, cfg)
     reg = cfg.registration
     reg = dataclasses.replace(reg, covariance_scale=reg.covariance_scale * dsm.covariance_factor)
     return NodeTasks(store, sc, dataclasses.replace(cfg, registration=reg), points)

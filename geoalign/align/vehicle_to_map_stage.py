@@ -141,7 +141,7 @@ def align_vehicle_to_map(
     checkpoint = registrations_checkpoint(work, inputs or {}) if work is not None else None
     done = checkpoint.load() if checkpoint is not None else {}
     record = checkpoint.record if checkpoint is not None else None
-    target = dsm_target(store, start.sc, cfg)  # built once for both passes
+    target = dsm_target(store, start.sc.T, cfg)  # built once for both passes
     with using(executor) as ex:  # one pool (or Ray) for both passes
         first_pass = register_all(
             store,
