@@ -245,3 +245,36 @@ def test_a_graph_three_metres_off_the_map_still_aligns_from_the_coarse_start(ali
     assert shifted["coarse_accepted"] > shifted["coarse_searched"] / 2
     assert abs(shifted["coarse_offset_median_m"] - 3.0) < 1.0  # the shift plus the map's own offset
     assert shifted["map_consistent_rms_m"] < 0.08 and shifted["accepted"] > 0.8 * shifted["registered"]
+
+
+def test_a_dsm_coarser_than_the_voxel_is_replaced_by_its_points_gridded_at_the_voxel(aligned, tmp_path, copy_store):
+    from affine import Affine
+
+    from geoalign.io.raster import Raster, write_raster
+    from geoalign.registration.dsm_target import points_covariance_factor
+
+    store, report = aligned
+    assert report["target"] == "DSM" and report["target_covariance_factor"] == 1.0  # 0.5 m: as it is
+    poses = load_self_consistent(store, GRAPH).T
+    points, dsm = v2m.dsm_target(store, poses, CFG)
+    assert not dsm.from_points and dsm.raster.resolution == (0.5, 0.5)
+    # the same world with its DSM max-pooled to 1 m: the points (4 per m²) are gridded instead
+    coarse = copy_store(store, tmp_path / "coarse")
+    fine = store.read_dsm()
+    h, w = (s // 2 * 2 for s in fine.shape)
+    pooled = fine.data[0, :h, :w].reshape(h // 2, 2, w // 2, 2).max(axis=(1, 3))
+    t = fine.transform
+    write_raster(
+        coarse.root / "aerial" / "dsm.tif",
+        Raster(pooled[None], Affine(1.0, 0, t.c, 0, -1.0, t.f), fine.crs, float("nan")),
+    )
+    gridded_points, gridded = v2m.dsm_target(coarse, poses, CFG)
+    assert gridded.from_points and gridded.raster.resolution == (0.5, 0.5)
+    assert gridded.point_spacing_m == pytest.approx(0.5, rel=0.1)
+    assert gridded.covariance_factor == points_covariance_factor(gridded.point_spacing_m) >= 1.0
+    # the same surface as the exact 0.5 m DSM wherever both have it (a point 0.1 m noisy in height)
+    x, y = gridded.raster.rowcol_to_xy(*np.nonzero(np.isfinite(gridded.raster.data[0])))
+    diff = np.abs(fine.sample(x, y, order=0) - gridded.raster.sample(x, y, order=0))
+    assert np.nanmedian(diff) < 0.2
+    tasks = v2m.node_tasks(coarse, load_self_consistent(store, GRAPH), CFG, (gridded_points, gridded))
+    assert tasks.cfg.registration.covariance_scale == CFG.registration.covariance_scale * gridded.covariance_factor
