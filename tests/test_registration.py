@@ -437,10 +437,18 @@ def test_nearest_dsm_keeps_holes_and_heights():
 def test_registration_dsm_grids_points_only_under_a_coarser_dsm():
     raster, origin = _box_raster()  # 0.5 m pixels
     points = dsm_surface_points(raster, origin, with_walls=False)
-    as_is = registration_dsm(raster, points, origin, 0.5)
+    reads: list[int] = []
+
+    def read_points() -> np.ndarray:
+        reads.append(1)
+        return points
+
+    as_is = registration_dsm(raster, read_points, origin, 0.5)
     assert as_is.raster is raster and not as_is.from_points and as_is.covariance_factor == 1.0
+    assert not reads  # a DSM as fine as the voxel: the points are not even read
     assert registration_dsm(raster, None, origin, 0.25).raster is raster
-    gridded = registration_dsm(raster, points, origin, 0.25, bounds_local=(0.0, 0.0, 20.0, 20.0))
+    gridded = registration_dsm(raster, read_points, origin, 0.25, bounds_local=(0.0, 0.0, 20.0, 20.0))
+    assert reads == [1]
     assert gridded.from_points and gridded.point_spacing_m == pytest.approx(0.5)
     assert gridded.covariance_factor == pytest.approx(POINTS_COVARIANCE_ANCHORS[0][1])
     fine = gridded.raster

@@ -119,7 +119,7 @@ def align_map_to_vehicle(
     starts = tile_starts(dsm, origin, vehicle, grid.centers(), cfg.coarse, progress)
     # the DSM's registration form: where it is coarser than the voxel, its points gridded finer
     lo, hi = vehicle[:, :2].min(axis=0) - cfg.tile_m, vehicle[:, :2].max(axis=0) + cfg.tile_m
-    airborne = store.read_dsm_points_local() if store.has_dsm_points else None
+    airborne = store.read_dsm_points_local if store.has_dsm_points else None  # read only if needed
     source = registration_dsm(
         dsm, airborne, origin, cfg.registration.source_voxel_m, (lo[0], lo[1], hi[0], hi[1])
     ).raster

@@ -471,7 +471,7 @@ def dsm_target(
     xy = np.vstack([T[:, :2, 3] for T in poses])
     lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
     bounds = (lo[0], lo[1], hi[0], hi[1])
-    airborne = store.read_dsm_points_local() if store.has_dsm_points else None
+    airborne = store.read_dsm_points_local if store.has_dsm_points else None  # read only if needed
     dsm = registration_dsm(store.read_dsm(), airborne, store.origin, cfg.registration.target_voxel_m, bounds)
     return dsm_surface_points(dsm.raster, store.origin, bounds, with_walls=cfg.with_walls), dsm
 

@@ -15,6 +15,7 @@ midway between a roof point and a ground point, and its error averages out along
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,18 +185,20 @@ class RegistrationDsm:
 
 def registration_dsm(
     dsm: Raster,
-    points_local: np.ndarray | None,
+    read_points: Callable[[], np.ndarray] | None,
     origin: np.ndarray,
     voxel_m: float,
     bounds_local: Bounds | None = None,
 ) -> RegistrationDsm:
     """The DSM to register against: ``dsm`` itself, unless its pixels are coarser than the target
-    ``voxel_m`` and the airborne points are given: then those points gridded by ``nearest_dsm`` at
-    the voxel over ``bounds_local``, with the covariance factor their spacing needs. (A 1 m
+    ``voxel_m`` and there are airborne points (``read_points()``: local frame, called only then):
+    then those points gridded by ``nearest_dsm`` at the voxel over ``bounds_local``, with the
+    covariance factor their spacing needs. (A 1 m
     highest-return DSM of 2 points/m² against the same points gridded so at 0.5 m: each node
     registered from its true pose ends 0.22 m against 0.13 m from it, median;
     docs/notes/vehicle-to-map.md.)"""
-    if points_local is None or len(points_local) == 0 or max(dsm.resolution) <= voxel_m:
+    points_local = read_points() if read_points is not None and max(dsm.resolution) > voxel_m else None
+    if points_local is None or len(points_local) == 0:
         return RegistrationDsm(dsm, False, None, 1.0)
     spacing = point_spacing(points_local)
     raster = nearest_dsm(points_local, origin, dsm.crs, voxel_m, bounds_local, max_distance_m=1.5 * spacing)
