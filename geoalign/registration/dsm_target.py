@@ -193,10 +193,9 @@ def registration_dsm(
     """The DSM to register against: ``dsm`` itself, unless its pixels are coarser than the target
     ``voxel_m`` and there are airborne points (``read_points()``: local frame, called only then):
     then those points gridded by ``nearest_dsm`` at the voxel over ``bounds_local``, with the
-    covariance factor their spacing needs. (A 1 m
-    highest-return DSM of 2 points/m² against the same points gridded so at 0.5 m: each node
-    registered from its true pose ends 0.22 m against 0.13 m from it, median;
-    docs/notes/vehicle-to-map.md.)"""
+    covariance factor their spacing needs. (A 1 m highest-return DSM of 2 points/m² against the
+    same points gridded so at 0.5 m: each node registered from its true pose ends 0.22 m against
+    0.13 m from it, median; docs/notes/vehicle-to-map.md.)"""
     points_local = read_points() if read_points is not None and max(dsm.resolution) > voxel_m else None
     if points_local is None or len(points_local) == 0:
         return RegistrationDsm(dsm, False, None, 1.0)
