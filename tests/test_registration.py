@@ -24,7 +24,7 @@ from geoalign.registration import (
     register,
     tangent_error,
 )
-from geoalign.registration.cross_modal import rasterize_highest
+from geoalign.registration.cross_modal import CrossModalConfig, rasterize_highest, target_from_points
 from geoalign.registration.dsm_target import (
     POINTS_COVARIANCE_ANCHORS,
     build_dsm_target,
@@ -408,6 +408,26 @@ def test_nearest_dsm_puts_walls_where_the_edges_are_and_highest_cells_do_not():
     assert abs(err_nearest.mean()) < 0.05 and np.sqrt(np.mean(err_nearest**2)) < 0.08
     assert err_highest.mean() > 0.08  # outward: toward the ground side of every edge
     assert np.sqrt(np.mean(err_highest**2)) > 2 * np.sqrt(np.mean(err_nearest**2))
+
+
+def test_sparse_airborne_points_target_for_a_walled_source_has_its_walls_on_the_edges():
+    # geoalign register's target from 2 points/m² for a source that sees walls: a DSM gridded by
+    # the nearest point at 0.5 m, so its walls sit on the roof edges (the highest point per 1.4 m
+    # cell, twice the spacing, which it used to be, put them 0.41-0.48 m out over rng seeds 0, 1, 5)
+    rng = np.random.default_rng(5)
+    points, edges = _roof_edges_survey(rng, 2.0)
+    origin = np.array([500000.0, 4000000.0, 100.0])
+    target = target_from_points(points, origin, "EPSG:32632", CrossModalConfig(), with_walls=True)
+    assert target.form == "dsm" and target.spacing_m == 0.5
+    walls = target.points[(target.points[:, 2] > 1.0) & (target.points[:, 2] < 9.0)]  # roof 10 m, ground 0
+    err = []
+    for i, edge in enumerate(edges):
+        y = walls[:, 1] - 50.0 * i
+        err.append(walls[(y > 5.0) & (y < 35.0), 0].mean() - edge)
+    assert abs(np.mean(err)) < 0.05 and np.sqrt(np.mean(np.square(err))) < 0.08
+    # without walls wanted (an airborne-like source) the points stay as they are
+    plain = target_from_points(points, origin, "EPSG:32632", CrossModalConfig(), with_walls=False)
+    assert plain.form == "points" and len(plain.points) == len(points)
 
 
 def test_nearest_dsm_keeps_holes_and_heights():

@@ -6,7 +6,8 @@ side (walls against roofs), so:
 
 1. the target form and the voxel sizes come from the data's own density (``point_spacing``):
    dense airborne points (≤ ``dense_spacing_m``) are a target as they are, sparser ones are
-   rasterized into a DSM that gets walls (``dsm_target.py``), like a DSM GeoTIFF;
+   gridded into a DSM (each ``sparse_cell_m`` cell the height of its nearest point) that gets
+   walls (``dsm_target.py``), like a DSM GeoTIFF;
 2. the vertical offset comes first, from the ground: the median height difference of the
    source's ground to the DSM under it (vertical datums and geoids differ by metres);
 3. the coarse search (``coarse.py``) finds x, y, yaw within ±5 m / ±3° of the start;
@@ -41,7 +42,7 @@ from geoalign.registration.cross_modal_io import (
     read_dsm,
     working_crs,
 )
-from geoalign.registration.dsm_target import dsm_surface_points, point_spacing
+from geoalign.registration.dsm_target import dsm_surface_points, nearest_dsm, point_spacing
 from geoalign.registration.gicp import PreparedCloud, RegistrationResult, prepare, register
 
 # s of Σ = s·H⁻¹ for this path: the median (x, y, yaw) NEES matched to χ²₃'s over 24 known
@@ -56,6 +57,7 @@ class CrossModalConfig:
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     covariance_scale: float = CROSS_MODAL_COVARIANCE_SCALE
     dense_spacing_m: float = 0.35  # airborne points this dense are a target as they are, even for a car
+    sparse_cell_m: float = 0.5  # sparser ones are gridded at this cell (the nearest point's height)
     min_voxel_m: float = 0.2  # voxels: twice each cloud's own spacing, within these bounds
     max_voxel_m: float = 0.5
     correspondence_m: tuple[float, ...] = (2.0, 1.0, 0.5)  # GICP stages on the whole cloud
@@ -179,12 +181,15 @@ def target_from_points(
         ground = points_local[classes == 2]  # ASPRS ground, where the survey classified it
     else:
         ground = points_local[ground_mask(points_local, cfg.ground_window_m, cfg.ground_tol_m)]
-    cell = max(0.5, 2 * spacing)
     dsm = rasterize_highest(points_local, origin, cfg.coarse.cell_m, crs)
     if spacing <= cfg.dense_spacing_m or not with_walls:
         return Target("points", points_local, ground, dsm, spacing)
-    sparse = rasterize_highest(points_local, origin, cell, crs)
-    return Target("dsm", dsm_surface_points(sparse, origin, with_walls=with_walls), ground, dsm, spacing)
+    # each cell the height of its nearest point: the highest point per cell pushes every roof out
+    # by up to a cell, and its walls with it (a car's submaps against 4 points/m²: 0.38 m median
+    # error with 1 m cells of the highest point, 0.08 m like this; docs/notes/registration.md)
+    gridded = nearest_dsm(points_local, origin, crs, cfg.sparse_cell_m, max_distance_m=1.5 * spacing)
+    surface = dsm_surface_points(gridded, origin, with_walls=with_walls)
+    return Target("dsm", surface, ground, dsm, cfg.sparse_cell_m)  # spacing: one pixel, as a DSM's
 
 
 def target_from_dsm(
