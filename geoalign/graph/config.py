@@ -58,7 +58,9 @@ class LoopConfig:
 
     enabled: bool = True
     candidate_every_m: float = 8.0  # one candidate node per this much driving
-    radius_m: float = 10.0  # current-estimate distance to look for a partner (submaps see ~60 m)
+    # current-estimate distance to look for a partner (submaps see ~60 m): 20 m reaches runs that
+    # pass on parallel lanes or streets 10-20 m apart, which 10 m left untied (docs/notes/map-to-vehicle-seeds.md)
+    radius_m: float = 20.0
     max_heading_diff_deg: float = 180.0  # a 360-degree LiDAR matches passes in both directions
     min_separation_s: float = 30.0  # same-run partners must be this far apart in time
     submap_half_window_s: float = 0.3  # spins within +-this of the node form its submap
