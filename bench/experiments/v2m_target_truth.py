@@ -1,16 +1,17 @@
 """How good a DSM target is, apart from the graph: every registration node of a simulated store
 registered from its *true* map pose (a submap built on the true poses, the plane gate open), so
 that what is left is the target's own error. Prints the median and RMS horizontal error at
-non-degenerate nodes, and the covariance scale s that makes their mean (x, y, yaw) NEES match χ²₃
-(registered with s = 1 and no floors), beside the pipeline's s = 150.
+non-degenerate nodes (and the median and P90 over all nodes), and the covariance scale s that
+makes their mean (x, y, yaw) NEES match χ²₃ (registered with s = 1 and no floors), beside the
+pipeline's s = 150.
 
-    .venv/bin/python bench/experiments/v2m_target_truth.py STORE [--as-is]
+    .venv/bin/python bench/experiments/v2m_target_truth.py STORE [--as-is | --raw-points]
 
 The target is the one vehicle-to-map builds (``dsm_target``: the store's DSM, or where that is
 coarser than the 0.5 m voxel, its airborne points gridded at 0.5 m by ``nearest_dsm``); ``--as-is``
-registers against the store's DSM as it is. The calibration of
-``registration/dsm_target.py``'s ``POINTS_COVARIANCE_ANCHORS`` came from this script
-(docs/notes/vehicle-to-map.md).
+registers against the store's DSM as it is, ``--raw-points`` against its airborne points as they
+are. The calibration of ``registration/dsm_target.py``'s ``POINTS_COVARIANCE_ANCHORS`` came from
+this script (docs/notes/vehicle-to-map.md).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from geoalign.graph.stage import load_self_consistent
 from geoalign.io.store import DatasetStore
 from geoalign.parallel import ExecutorConfig
 from geoalign.registration import tangent_error
-from geoalign.registration.dsm_target import RegistrationDsm, dsm_surface_points
+from geoalign.registration.dsm_target import RegistrationDsm, dsm_points_in_bounds, dsm_surface_points
 from geoalign.sim.truth import SimTruth
 from geoalign.types import TrajectorySet
 
@@ -42,6 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store", type=Path)
     ap.add_argument("--as-is", action="store_true", help="the store's DSM as it is, never its points")
+    ap.add_argument("--raw-points", action="store_true", help="the store's airborne points as they are (no DSM)")
     args = ap.parse_args()
     store = DatasetStore.open(args.store)
     base = VehicleToMapConfig()
@@ -58,11 +60,16 @@ def main() -> None:
         raster = store.read_dsm()
         points = dsm_surface_points(raster, store.origin, (*points[:, :2].min(0), *points[:, :2].max(0)))
         dsm = RegistrationDsm(raster, False, None, 1.0)
+    if args.raw_points:
+        lo, hi = points[:, :2].min(0), points[:, :2].max(0)
+        points = dsm_points_in_bounds(store.read_dsm_points_local(), (lo[0], lo[1], hi[0], hi[1]))
     # s = 1 here, whatever factor the target would ask for: the scale is what is being measured
     flat = (points, dataclasses.replace(dsm, covariance_factor=1.0))
     results = register_all(store, sc, cfg, executor=ExecutorConfig(), target=flat)
-    err, nees = [], []
+    err, nees, every = [], [], []
     for u in results:
+        g = tangent_error(u.T_map_vehicle, sc.T[u.run][u.node])
+        every.append(float(np.hypot(g[3], g[4])))
         if u.degenerate:
             continue
         e = tangent_error(u.T_map_vehicle, sc.T[u.run][u.node])
@@ -72,7 +79,7 @@ def main() -> None:
     e, q = np.array(err), np.array(nees)
     row = {
         "store": str(args.store),
-        "target": "points" if dsm.from_points else "dsm",
+        "target": "raw points" if args.raw_points else "points" if dsm.from_points else "dsm",
         "cell_m": float(max(dsm.raster.resolution)),
         "point_spacing_m": dsm.point_spacing_m,
         "nodes": len(results),
@@ -80,6 +87,8 @@ def main() -> None:
         "error_median_m": round(float(np.median(e)), 3),
         "error_rms_m": round(float(np.sqrt(np.mean(e**2))), 3),
         "s_for_mean_nees": round(float(q.mean() / 3.0), 1),
+        "all_nodes_error_median_m": round(float(np.median(every)), 3),
+        "all_nodes_error_p90_m": round(float(np.quantile(every, 0.9)), 3),
     }
     print(json.dumps(row), flush=True)
 
