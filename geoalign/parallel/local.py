@@ -94,8 +94,10 @@ class ProcessPoolTaskExecutor(Executor):
                     deaths += 1
                     if deaths > self.restarts:
                         raise GeoalignError(
-                            f"a worker process died {deaths} times (killed or out of memory); "
-                            "rerun to resume from the finished tasks"
+                            f"a worker process died {deaths} times (killed, out of memory, or unable to "
+                            "start: a script read from standard input, or one without an "
+                            "`if __name__ == '__main__':` guard, cannot start spawned workers; run it from "
+                            "a file with the guard, or with one worker); rerun to resume from the finished tasks"
                         ) from None
                     todo.extend(sorted(running.values(), reverse=True))  # resubmitted, item order kept
                     running.clear()
