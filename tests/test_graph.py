@@ -186,6 +186,50 @@ def test_odometry_scale_is_recovered_from_a_track():
     assert np.sqrt(np.mean(np.sum((placed[:, :2] - track[:, :2]) ** 2, axis=1))) < 0.1
 
 
+def test_a_constant_yaw_rate_bias_is_measured_and_taken_out_of_the_odometry():
+    from geoalign.geometry import pose_from_xyz_rpy
+    from geoalign.graph.nodes import RunNodes, fitted_yaw_rate_bias, yaw_rate_corrected
+
+    # a true 90 s drive at 10 m/s that turns left and right, and its odometry: every increment
+    # measured exactly but the heading integrated with a gyro bias of 0.03 deg/s (2.7 deg by the end)
+    t = np.linspace(0.0, 90.0, 901)
+    true_yaw = 0.6 * np.sin(t / 15.0)
+    xy = np.cumsum(10.0 * 0.1 * np.column_stack([np.cos(true_yaw), np.sin(true_yaw)]), axis=0)
+    T_true = pose_from_xyz_rpy(np.column_stack([xy, np.zeros(len(t))]), np.column_stack([0 * t, 0 * t, true_yaw]))
+    bias = np.deg2rad(0.03)
+    steps = np.linalg.inv(T_true[:-1]) @ T_true[1:]
+    T_odom = [np.eye(4)]
+    c, s_ = np.cos(bias * 0.1), np.sin(bias * 0.1)
+    turn = np.eye(4)
+    turn[:2, :2] = [[c, -s_], [s_, c]]
+    for step in steps:
+        T_odom.append(T_odom[-1] @ step @ turn)
+    T_odom = np.array(T_odom)  # in the odometry's frame: starts at the identity
+    # the solved trajectory it is fitted to is off by a constant heading and noisy (0.05 deg)
+    rng = np.random.default_rng(3)
+    noisy = pose_from_xyz_rpy(
+        T_true[:, :3, 3],
+        np.column_stack([0 * t, 0 * t, true_yaw + 0.01 + np.deg2rad(0.05) * rng.standard_normal(len(t))]),
+    )
+    fitted = fitted_yaw_rate_bias(t, T_odom, noisy)
+    # noise / sqrt(n) / time spread: 8.7e-4 rad / sqrt(901) / 26 s ~ 1.1e-6 rad/s; 1e-5 is ~9 sigma, the bias 5e-4
+    assert fitted == pytest.approx(bias, abs=1e-5)
+    run = RunNodes(
+        "r", np.arange(len(t)), t, T_odom, np.full((len(t), 3), np.nan), np.full((len(t), 3), np.nan), T_odom
+    )
+    fixed = yaw_rate_corrected(run, fitted)
+    assert fixed.yaw_rate_bias_rps == fitted and fixed.scale == 1.0
+    # the corrected odometry is the true drive again, placed at its start: positions 90 s later within
+    # a few cm (the raw odometry ends metres off) and the heading within the fit's error times 90 s
+    placed = T_true[0] @ fixed.T_odom
+    raw = T_true[0] @ T_odom
+    end_error = np.linalg.norm(placed[-1, :2, 3] - T_true[-1, :2, 3])
+    assert end_error < 0.05 < 1.0 < np.linalg.norm(raw[-1, :2, 3] - T_true[-1, :2, 3])
+    heading = np.arctan2(placed[:, 1, 0], placed[:, 0, 0]) - true_yaw
+    assert np.max(np.abs(heading)) < 2e-4
+    assert fitted_yaw_rate_bias(t, fixed.T_odom, noisy) == pytest.approx(0.0, abs=1e-5)  # nothing left to take out
+
+
 @pytest.fixture(scope="module")
 def drawn_odometry_scales(tiny_store, tmp_path_factory) -> dict[str, float]:
     """The per-run scale factor 1 + N(0, scale_error_sigma) the simulator drew for each run of the

@@ -57,13 +57,13 @@ def registrations(store: DatasetStore) -> VehicleToMapResult:
 def row(store: DatasetStore, res: VehicleToMapResult, results, cfg, runs_of=None) -> str:
     """One solve; ``runs_of(sc)`` replaces the stage's odometry scale (None: the stage's own)."""
     sc = res.coarse.sc if res.coarse is not None else res.sc
-    default = v2m.registration_scaled_runs
+    default = v2m.registration_fitted_runs
     if runs_of is not None:
-        v2m.registration_scaled_runs = lambda sc_, *_rest: runs_of(sc_)
+        v2m.registration_fitted_runs = lambda sc_, *_rest: runs_of(sc_)
     try:
         poses, sig, _ = v2m.map_consistent_graph(sc, results, GRAPH, cfg)
     finally:
-        v2m.registration_scaled_runs = default
+        v2m.registration_fitted_runs = default
     rep = v2m_truth_report(store, sc.runs, sc.T, poses, results, cfg.tau_s, sig)
     g = lambda k: rep.get(k, float("nan"))  # noqa: E731
     return (

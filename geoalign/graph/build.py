@@ -22,7 +22,7 @@ import numpy as np
 from geoalign.graph.config import GraphConfig, LoopConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
-from geoalign.graph.nodes import RunNodes, fitted_scale, rescaled, run_nodes
+from geoalign.graph.nodes import RunNodes, refined_odometry, run_nodes
 from geoalign.graph.solve import pose_matrices, robust_two_stage
 from geoalign.graph.solver import GraphSolver, graph_solver
 from geoalign.io.checkpoint import Checkpoint
@@ -134,7 +134,7 @@ def _build(store: DatasetStore, cfg: GraphConfig, progress: Progress, checkpoint
         # independent increments can only absorb as loose along-track noise: fit it, then trust
         # the odometry along-track as much as its random walk deserves
         T_now = _split(estimate, runs)
-        runs = [rescaled(run, fitted_scale(run.T_odom, T)) for run, T in zip(runs, T_now)]
+        runs = [refined_odometry(run, T, cfg.fit_yaw_rate_bias) for run, T in zip(runs, T_now)]
         graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
         estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     timings["final_solve_s"] = time.perf_counter() - t2

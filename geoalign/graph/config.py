@@ -94,6 +94,10 @@ class GraphConfig:
     # After the loop solve: fit each run's odometry scale to the solved trajectory (GNSS and every
     # loop hold it), rescale, and solve again with odometry_scaled; repeated this many times (0: off)
     scale_refinements: int = 3  # the fit converges in ~3 (each solve moves the scale ~1/3 less)
+    # in the same refinements, fit each run's constant yaw-rate bias (a gyro's) and take it out of
+    # the odometry: its random-walk noise cannot follow a heading trend. Off until the alignments
+    # and benchmarks downstream are measured with it (docs/notes/vehicle-to-map.md, the gyro's bias)
+    fit_yaw_rate_bias: bool = False
     odometry_scaled: OdometryNoise = field(default_factory=scaled_odometry_noise)
     gnss: GnssNoise = field(default_factory=GnssNoise)
     loops: LoopConfig = field(default_factory=LoopConfig)
@@ -131,12 +135,16 @@ class GraphConfig:
 # digest while at their defaults, so that stores built before they existed stay current (the
 # default solve is the one those stores were built with, bit for bit).
 SOLVER_FIELDS = ("partition_above_nodes", "partition_cell_m")
+# Settings added later whose default builds the graph the stores made before them hold: left out
+# of the digest while at their defaults for the same reason.
+LATER_FIELDS = ("fit_yaw_rate_bias",)
 
 
 def digest_fields(cfg: GraphConfig) -> dict:
-    """``dataclasses.asdict(cfg)`` without the solver settings that are at their defaults: what a
-    stage that depends on a graph config digests."""
-    defaults = {f.name: f.default for f in dataclasses.fields(GraphConfig) if f.name in SOLVER_FIELDS}
+    """``dataclasses.asdict(cfg)`` without the solver settings and later additions that are at
+    their defaults: what a stage that depends on a graph config digests."""
+    left_out = SOLVER_FIELDS + LATER_FIELDS
+    defaults = {f.name: f.default for f in dataclasses.fields(GraphConfig) if f.name in left_out}
     out = dataclasses.asdict(cfg)
     for name, default in defaults.items():
         if out[name] == default:

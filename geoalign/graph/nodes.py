@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoalign.errors import GeoalignError
-from geoalign.geometry import body_increments, interpolate_poses
+from geoalign.geometry import body_increments, interpolate_poses, invert, yaw_of
 from geoalign.graph.config import GraphConfig
 from geoalign.io.store import DatasetStore
 
@@ -23,6 +23,7 @@ class RunNodes:
     gnss_sigma: np.ndarray  # (K,3) reported sigma, NaN where none
     T_init: np.ndarray  # (K,4,4) initial T_local_vehicle: odometry placed onto the GNSS track
     scale: float = 1.0  # applied to the odometry's translations (T_odom is already scaled)
+    yaw_rate_bias_rps: float = 0.0  # taken out of the odometry's heading (T_odom is already corrected)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -105,6 +106,44 @@ def fitted_scale(T_odom: np.ndarray, T_solved: np.ndarray) -> float:
 def rescaled(run: RunNodes, factor: float) -> RunNodes:
     """``run`` with its odometry's translations multiplied by ``factor`` (scale accumulates)."""
     return dataclasses.replace(run, T_odom=scale_odometry(run.T_odom, factor), scale=run.scale * factor)
+
+
+def fitted_yaw_rate_bias(t: np.ndarray, T_odom: np.ndarray, T_solved: np.ndarray) -> float:
+    """The constant yaw-rate bias (rad/s) that best explains how the odometry's heading drifts
+    from the solved trajectory's: the slope over time of their heading difference (least squares
+    with an offset, so neither end's noise decides it). A gyro's bias is constant over a run to
+    first order, while the graph's odometry noise is a random walk that averages it away."""
+    t = np.asarray(t, dtype=np.float64)
+    if len(t) < 3 or t[-1] - t[0] <= 0:
+        return 0.0
+    drift = np.unwrap(yaw_of(T_odom)) - np.unwrap(yaw_of(T_solved))
+    A = np.column_stack([np.ones_like(t), t - t[0]])
+    return float(np.linalg.lstsq(A, drift - drift[0], rcond=None)[0][1])
+
+
+def yaw_rate_corrected(run: RunNodes, bias_rps: float) -> RunNodes:
+    """``run`` with a constant yaw-rate bias taken out of its odometry: each increment's rotation
+    turned back by bias·dt about the vehicle's z axis and the poses integrated again, so the
+    positions follow the corrected heading (the correction accumulates in ``yaw_rate_bias_rps``)."""
+    T = np.asarray(run.T_odom, dtype=np.float64)
+    steps = invert(T[:-1]) @ T[1:]
+    angle = -bias_rps * np.diff(run.t)
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.tile(np.eye(4), (len(steps), 1, 1))
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, -s, s, c
+    out = np.empty_like(T)
+    out[0] = T[0]
+    for k, step in enumerate(steps @ turn):
+        out[k + 1] = out[k] @ step
+    return dataclasses.replace(run, T_odom=out, yaw_rate_bias_rps=run.yaw_rate_bias_rps + bias_rps)
+
+
+def refined_odometry(run: RunNodes, T_solved: np.ndarray, yaw_rate: bool, scale: bool = True) -> RunNodes:
+    """``run``'s odometry fitted to a solved trajectory: with ``yaw_rate`` its constant yaw-rate
+    bias taken out first, then with ``scale`` its scale fitted."""
+    if yaw_rate:
+        run = yaw_rate_corrected(run, fitted_yaw_rate_bias(run.t, run.T_odom, T_solved))
+    return rescaled(run, fitted_scale(run.T_odom, T_solved)) if scale else run
 
 
 def scale_odometry(T_odom: np.ndarray, scale: float) -> np.ndarray:

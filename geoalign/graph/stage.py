@@ -130,6 +130,8 @@ def graph_report(result: GraphResult) -> dict[str, Any]:
         "median_sigma_xy_m": float(np.median(np.concatenate([s[:, 3:5] for s in result.sigma]))),
         **gnss_residuals(result),
         "odometry_scale": {r.run: r.scale for r in result.runs},  # fitted (1.0 when not refined)
+        # taken out of the odometry (0 unless GraphConfig.fit_yaw_rate_bias)
+        "odometry_yaw_rate_bias_dps": {r.run: float(np.rad2deg(r.yaw_rate_bias_rps)) for r in result.runs},
         "timings_s": result.timings,
     }
 
