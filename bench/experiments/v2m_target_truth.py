@@ -68,13 +68,12 @@ def main() -> None:
     results = register_all(store, sc, cfg, executor=ExecutorConfig(), target=flat)
     err, nees, every = [], [], []
     for u in results:
-        g = tangent_error(u.T_map_vehicle, sc.T[u.run][u.node])
-        every.append(float(np.hypot(g[3], g[4])))
+        e = tangent_error(u.T_map_vehicle, sc.T[u.run][u.node])
+        every.append(float(np.hypot(e[3], e[4])))
         if u.degenerate:
             continue
-        e = tangent_error(u.T_map_vehicle, sc.T[u.run][u.node])
         P = u.covariance[np.ix_(XY_YAW, XY_YAW)]
-        err.append(float(np.hypot(e[3], e[4])))
+        err.append(every[-1])
         nees.append(float(e[XY_YAW] @ np.linalg.solve(P, e[XY_YAW])))
     e, q = np.array(err), np.array(nees)
     row = {

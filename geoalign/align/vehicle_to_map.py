@@ -290,7 +290,10 @@ def registration_fitted_runs(
     _, values, _, _ = field_solution(sc, use, dataclasses.replace(graph_cfg, odometry=odometry), cfg, runs, executor)
     return [
         refined_odometry(
-            run, pose_matrices(values, [node_key(r, k) for k in range(len(run))]), yaw is not None, along is not None
+            run,
+            pose_matrices(values, [node_key(r, k) for k in range(len(run))]),
+            yaw_rate=yaw is not None,
+            scale=along is not None,
         )
         for r, run in enumerate(runs)
     ]

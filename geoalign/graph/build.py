@@ -134,7 +134,7 @@ def _build(store: DatasetStore, cfg: GraphConfig, progress: Progress, checkpoint
         # independent increments can only absorb as loose along-track noise: fit it, then trust
         # the odometry along-track as much as its random walk deserves
         T_now = _split(estimate, runs)
-        runs = [refined_odometry(run, T, cfg.fit_yaw_rate_bias) for run, T in zip(runs, T_now)]
+        runs = [refined_odometry(run, T, yaw_rate=cfg.fit_yaw_rate_bias) for run, T in zip(runs, T_now)]
         graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
         estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     timings["final_solve_s"] = time.perf_counter() - t2

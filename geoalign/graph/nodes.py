@@ -118,7 +118,7 @@ def fitted_yaw_rate_bias(t: np.ndarray, T_odom: np.ndarray, T_solved: np.ndarray
         return 0.0
     drift = np.unwrap(yaw_of(T_odom)) - np.unwrap(yaw_of(T_solved))
     A = np.column_stack([np.ones_like(t), t - t[0]])
-    return float(np.linalg.lstsq(A, drift - drift[0], rcond=None)[0][1])
+    return float(np.linalg.lstsq(A, drift, rcond=None)[0][1])
 
 
 def yaw_rate_corrected(run: RunNodes, bias_rps: float) -> RunNodes:
@@ -138,7 +138,7 @@ def yaw_rate_corrected(run: RunNodes, bias_rps: float) -> RunNodes:
     return dataclasses.replace(run, T_odom=out, yaw_rate_bias_rps=run.yaw_rate_bias_rps + bias_rps)
 
 
-def refined_odometry(run: RunNodes, T_solved: np.ndarray, yaw_rate: bool, scale: bool = True) -> RunNodes:
+def refined_odometry(run: RunNodes, T_solved: np.ndarray, *, yaw_rate: bool, scale: bool = True) -> RunNodes:
     """``run``'s odometry fitted to a solved trajectory: with ``yaw_rate`` its constant yaw-rate
     bias taken out first, then with ``scale`` its scale fitted."""
     if yaw_rate:
