@@ -14,7 +14,7 @@ from geoalign.align.coarse_start import (
     vote,
 )
 from geoalign.align.node_result import NodeResult
-from geoalign.align.vehicle_to_map import shared_stretches
+from geoalign.align.vehicle_to_map import correlated_stretches, shared_stretches
 
 
 def _search(x: float, y: float, d: tuple[float, float], dyaw: float = 0.0, accepted: bool = True) -> NodeSearch:
@@ -80,3 +80,13 @@ def test_consecutive_degenerate_registrations_share_one_stretchs_information():
     results = [_result(r, k, d) for r, k, d in flags]
     scales = [u.covariance[0, 0] for u in shared_stretches(results[::-1])[::-1]]  # order does not matter
     assert scales == [1.0, 3.0, 3.0, 3.0, 1.0, 1.0, 1.0]  # a run boundary ends a stretch
+
+
+def test_a_stretchs_correlated_errors_inflate_each_member_by_the_variance_of_their_mean():
+    flags = [(0, 0, False), (0, 10, True), (0, 20, True), (0, 30, True), (0, 40, True), (0, 50, False), (1, 0, True)]
+    results = [_result(r, k, d) for r, k, d in flags]
+    # four members of pairwise correlation 0.3: var(mean) = (1 + 3 * 0.3) / 4 of one, not 1 / 4
+    scales = [u.covariance[0, 0] for u in correlated_stretches(results, 0.3)]
+    np.testing.assert_allclose(scales, [1.0, 1.9, 1.9, 1.9, 1.9, 1.0, 1.0])
+    assert [u.covariance[0, 0] for u in correlated_stretches(results, 0.0)] == [1.0] * 7
+    assert all(u.covariance[0, 0] == 1.0 for u in results)  # the inputs are left as they were

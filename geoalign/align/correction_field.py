@@ -24,6 +24,7 @@ graph/partition_marginals.py).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -166,11 +167,7 @@ def measurement(
 ) -> FieldMeasurement:
     """A registration (estimate, body-frame covariance, feature centre ``c``) as a field
     measurement; the field is interpolated where ``T_sc`` places the centre."""
-    cov_c = covariance_at(covariance, c)
     R = T_map_vehicle[:3, :3]
-    J = np.zeros((4, 6))  # body [rx ry rz tx ty tz] -> map [x y z] of the centre and yaw
-    J[:3, 3:] = R
-    J[3, 2] = 1.0
     q = (T_sc[:3, :3] @ c + T_sc[:3, 3])[:2]
     return FieldMeasurement(
         pose_key,
@@ -178,8 +175,16 @@ def measurement(
         c,
         R @ c + T_map_vehicle[:3, 3],
         float(yaw_of(T_map_vehicle[None])[0]),
-        J @ cov_c @ J.T,
+        measurement_covariance(T_map_vehicle, covariance, c),
     )
+
+
+def measurement_covariance(T_map_vehicle: np.ndarray, covariance: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(4,4) [x, y, z, yaw] map-frame covariance of the centre ``c`` from a body-frame pose covariance."""
+    J = np.zeros((4, 6))  # body [rx ry rz tx ty tz] -> map [x y z] of the centre and yaw
+    J[:3, 3:] = T_map_vehicle[:3, :3]
+    J[3, 2] = 1.0
+    return J @ covariance_at(covariance, c) @ J.T
 
 
 def _yaw_gradient(R: np.ndarray) -> np.ndarray:
@@ -247,11 +252,14 @@ def solve_with_field(
     margin_m: float,
     solver: Callable[..., gtsam.Values] = optimize_python_factors,
     partitions: GraphSolver | None = None,
+    marginal_unaries: list | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FieldGrid, list[int]]:
     """``base`` (world-frame poses: odometry, GNSS, loops) plus the field and the accepted
     registrations ``unaries`` (vehicle_to_map.NodeResult) as field measurements, solved robustly
     (Huber, prune, Cauchy) with ``solver`` (bench/bench_field_solve.py compares gtsam's LM), or by
     partitions where ``partitions`` (the graph stage's choice, graph/solver.py) says so.
+    ``marginal_unaries``: the same registrations, one for one, with the covariances the returned
+    graph gives them for marginals (default ``unaries``): the estimate is not changed by them.
     Returns (final graph, a ``FieldGraph``; values; grid; pruned indices into the accepted)."""
     grid = FieldGrid.covering(np.vstack([T[:, :2, 3] for T in T_sc]), margin_m + cfg.spacing_m, cfg.spacing_m)
     graph = gtsam.NonlinearFactorGraph(base)
@@ -262,6 +270,16 @@ def solve_with_field(
         measurement(node_key(u.run, u.node), u.T_map_vehicle, u.covariance, u.feature_centre, T_sc[u.run][u.node], grid)
         for u in use
     ]
+    if marginal_unaries is not None and len(marginal_unaries) != len(unaries):
+        raise ValueError(f"{len(marginal_unaries)} marginal unaries for {len(unaries)} unaries")
+    meas_for_marginals = (
+        meas
+        if marginal_unaries is None
+        else [
+            dataclasses.replace(m, covariance=measurement_covariance(u.T_map_vehicle, u.covariance, u.feature_centre))
+            for m, u in zip(meas, [u for u in marginal_unaries if u.accepted])
+        ]
+    )
     values = gtsam.Values(initial)
     # start the field at the median correction: its level is ~1 m, hundreds of registration sigmas
     start = (
@@ -289,6 +307,11 @@ def solve_with_field(
     values, pruned, final = robust_two_stage(
         graph, values, len(meas), factor, residual2, prune_chi2, max_iterations, stack_mb, solver
     )
+    if marginal_unaries is not None:  # the kept measurements again, with their marginal covariances
+        final = gtsam.NonlinearFactorGraph(graph)
+        dropped = set(pruned)
+        for i in (i for i in range(len(meas)) if i not in dropped):
+            final.add(recipes.make(Recipe(measurement_factor, (meas_for_marginals[i], "cauchy", kernel_k[1]))))
     return FieldGraph(final, recipes), values, grid, pruned
 
 

@@ -82,6 +82,13 @@ class VehicleToMapConfig:
     # tiny seeds 0-10 median 0.051 -> 0.043 m, worst 0.098 -> 0.081; demo 0.070 -> 0.043; error /
     # sigma at degenerate nodes in the band on 4 of 9 seeds either way; docs/notes/vehicle-to-map.md)
     degenerate_stretches_shared: bool = False
+    # ... but their sigmas must say so: the marginals come from the graph with each degenerate
+    # registration's covariance x (1 + (N - 1) rho), N its stretch's length, the variance of the
+    # mean of N errors of pairwise correlation rho against independent ones; the estimate keeps the
+    # covariances as they are. 0 treats them as independent (overconfident there: tiny seed 3's
+    # error / sigma at degenerate nodes 1.96). rho measured 0.33 along / 0.24 across on tiny seeds
+    # 0-9's 13 stretches against the truth (bench/experiments/v2m_stretch_sigmas.py)
+    degenerate_error_correlation: float = 0.3
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
     # the odometry's scale, measured by the registrations (field unaries): one solve with the
     # odometry this loose along-track (fraction of distance: 5x the 1 % scale error), each run's scale fitted to its
@@ -107,6 +114,10 @@ class VehicleToMapConfig:
         if self.scale_pass_along_track_per_m is not None and not self.scale_pass_along_track_per_m > 0:
             raise GeoalignError(
                 f"scale_pass_along_track_per_m must be > 0 or null, got {self.scale_pass_along_track_per_m}"
+            )
+        if not 0.0 <= self.degenerate_error_correlation <= 1.0:
+            raise GeoalignError(
+                f"degenerate_error_correlation must be in [0, 1], got {self.degenerate_error_correlation}"
             )
         if self.unaries not in ("field", "pose"):
             raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
@@ -311,7 +322,9 @@ def map_consistent_graph(
     solved from the self-consistent poses: as measurements of the correction field where their
     features are (``unaries="field"``) or as pose priors at the node (``"pose"``); above
     ``graph_cfg.partition_above_nodes`` by partitions, as tasks of ``executor``. Returns (poses
-    per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node))."""
+    per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node)). The
+    field's sigmas take the errors of a degenerate stretch as correlated
+    (``cfg.degenerate_error_correlation``); the pose priors' as independent."""
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(sc.T)]
     use = [u for u in unaries if u.accepted]
     solver = graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor)
@@ -345,10 +358,13 @@ def field_solution(
     of ``executor``): (final graph, values, field grid, pruned indices into the accepted)."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg, runs)
     use = [u for u in unaries if u.accepted]
+    if cfg.degenerate_stretches_shared:
+        use = shared_stretches(use)
+    rho = 0.0 if cfg.degenerate_stretches_shared else cfg.degenerate_error_correlation
     return solve_with_field(
         graph,
         initial,
-        shared_stretches(use) if cfg.degenerate_stretches_shared else use,
+        use,
         sc.T,
         cfg.correction,
         (cfg.huber_k, cfg.cauchy_k),
@@ -357,6 +373,7 @@ def field_solution(
         graph_cfg.stack_mb,
         max(cfg.submap_ranges_m),
         partitions=graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor),
+        marginal_unaries=correlated_stretches(use, rho) if rho > 0 else None,
     )
 
 
@@ -365,14 +382,23 @@ def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
     of its stretch (consecutive degenerate registrations of one run): along a feature-poor road
     they err alike, so N of them carry the information of about one, not N (tiny seed 3: 17 on
     the arterial, error 0.4 m against a marginal sigma of 0.06 m when taken as independent)."""
+    return correlated_stretches(results, 1.0)
+
+
+def correlated_stretches(results: list[NodeResult], rho: float) -> list[NodeResult]:
+    """``results`` with the covariance of every degenerate registration multiplied by
+    1 + (N - 1)·``rho``, N the length of its stretch (consecutive degenerate registrations of one
+    run): the variance of the mean of N errors of pairwise correlation ``rho``, relative to N
+    independent ones (``rho`` 1: N of them carry one registration's information)."""
     out = list(results)
     order = sorted(range(len(results)), key=lambda i: (results[i].run, results[i].node))
     # maximal blocks of one run with the same flag, in driving order
     for (_, degenerate), block in groupby(order, key=lambda i: (results[i].run, results[i].degenerate)):
         stretch = list(block)
         if degenerate:
+            factor = 1.0 + (len(stretch) - 1) * rho
             for j in stretch:
-                out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * len(stretch))
+                out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * factor)
     return out
 
 
