@@ -459,7 +459,9 @@ def track(
             f"RMS lat {r['rms_lateral_m']:.3f} m, lon {r['rms_longitudinal_m']:.3f} m, yaw {r['rms_yaw_deg']:.3f} deg; "
             f"P99 lat {r['p99_lateral_m']:.3f} m, lon {r['p99_longitudinal_m']:.3f} m, yaw {r['p99_yaw_deg']:.3f} deg"
         )
-        typer.echo(f"NEES filtered {r['nees_filtered']:.2f}, raw {r['nees_raw']:.2f} (dof 3)")
+        held = r.get("nees_filtered_held_out")
+        on_held = f"; held-out frames {held:.2f}" if held is not None else ""
+        typer.echo(f"NEES filtered {r['nees_filtered']:.2f}, raw {r['nees_raw']:.2f} (dof 3){on_held}")
     typer.echo(f"{r['frames']} frames, lost {100 * r['lost_fraction']:.1f}%, {r['losses']} losses, {r['hz']:.1f} Hz")
     typer.echo(f"wrote {result.out_dir}")
 

@@ -154,6 +154,11 @@ def test_tracking_a_tiny_run_from_a_3m_prior(tiny_store, tiny_model, tmp_path) -
     assert r["rms_yaw_deg"] < 0.5 * offset[2]
     assert r["lost_fraction"] < 0.1 and r["acquire_s"] <= 2.0 and r["hz"] > 0
     assert 0.3 < r["nees_raw"] < 10 and 0.3 < r["nees_filtered"] < 30  # finite, the right order
+    # the same over the held-out frames only, when the run enters the held-out region
+    held = res.held_out & ~res.log.lost
+    assert (r["nees_filtered_held_out"] is None) == (not held.any())
+    if held.any():
+        assert 0.1 < r["nees_filtered_held_out"] < 100
     cal = json.loads((tiny_model / "calibration.json").read_text())  # stored beside the model
     assert r["sigma_scale"] == pytest.approx(cal["sigma_scale"])
     assert 2.0 < cal["nees_after"] < 4.0 and cal["samples"] >= 10 and len(cal["model_digest"]) == 16

@@ -286,15 +286,39 @@ def track_all(store: DatasetStore, out: Path, plan: BenchmarkPlan, progress: Pro
                 progress=progress,
             )
             parts.append(res.held_out_errors())
-            keys = ("lost_fraction", "losses", "nees_filtered", "nees_raw", "hz")
+            keys = (
+                "lost_fraction",
+                "losses",
+                "nees_filtered",
+                "nees_filtered_held_out",
+                "held_out_frames",
+                "nees_raw",
+                "hz",
+            )
             reports[run] = {k: res.report.get(k) for k in keys}
         errors = np.concatenate(parts)
         path = out / "tracks" / f"{name}.npz"
         with atomic_write(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, errors=errors)
-        info = {"tracked": True, "start_offset": list(TRACK_START_OFFSET), "runs": reports}
+        info = {
+            "tracked": True,
+            "start_offset": list(TRACK_START_OFFSET),
+            "runs": reports,
+            "nees_filtered_held_out": pooled_held_out_nees(reports),
+        }
         outcomes.append(ModelOutcome(method, modality, localization_metrics(errors), info, None, path))
     return outcomes
+
+
+def pooled_held_out_nees(reports: dict[str, dict[str, Any]]) -> float:
+    """The filtered NEES over every run's held-out frames (each run's mean weighted by its count)."""
+    parts = [
+        (r["nees_filtered_held_out"], r["held_out_frames"])
+        for r in reports.values()
+        if r.get("held_out_frames") and r.get("nees_filtered_held_out") is not None
+    ]
+    frames = sum(n for _, n in parts)
+    return float(sum(v * n for v, n in parts) / frames) if frames else float("nan")
 
 
 def run_benchmark(

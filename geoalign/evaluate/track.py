@@ -143,6 +143,11 @@ def track_report(
     raw_z2_uncal = np.sum((raw_err[has_raw] / (log.measurement_sigma[has_raw] / sigma_scale)) ** 2, axis=1)
     filt_nees = nees(err[tracking], log.cov[tracking]) if tracking.any() else np.array([np.nan])
     none = np.array([np.nan])
+    if held_out is not None:  # where the model never trained: the consistency that counts
+        ho = held_out & tracking
+        report["nees_filtered_held_out"] = float(np.mean(nees(err[ho], log.cov[ho]))) if ho.any() else float("nan")
+        ho_raw = held_out[has_raw]
+        report["nees_raw_held_out"] = float(np.mean(raw_z2[ho_raw])) if ho_raw.any() else float("nan")
     report.update(
         {
             "nees_filtered": float(np.mean(filt_nees)),
