@@ -14,7 +14,7 @@ from geoalign.align.coarse_start import (
     vote,
 )
 from geoalign.align.node_result import NodeResult
-from geoalign.align.vehicle_to_map import correlated_stretches, shared_stretches
+from geoalign.align.vehicle_to_map import correlated_along_track, shared_stretches
 
 
 def _search(x: float, y: float, d: tuple[float, float], dyaw: float = 0.0, accepted: bool = True) -> NodeSearch:
@@ -82,11 +82,15 @@ def test_consecutive_degenerate_registrations_share_one_stretchs_information():
     assert scales == [1.0, 3.0, 3.0, 3.0, 1.0, 1.0, 1.0]  # a run boundary ends a stretch
 
 
-def test_a_stretchs_correlated_errors_inflate_each_member_by_the_variance_of_their_mean():
+def test_a_stretchs_correlated_errors_widen_each_members_along_track_variance_by_its_overlapping_neighbours():
     flags = [(0, 0, False), (0, 10, True), (0, 20, True), (0, 30, True), (0, 40, True), (0, 50, False), (1, 0, True)]
     results = [_result(r, k, d) for r, k, d in flags]
-    # four members of pairwise correlation 0.3: var(mean) = (1 + 3 * 0.3) / 4 of one, not 1 / 4
-    scales = [u.covariance[0, 0] for u in correlated_stretches(results, 0.3)]
-    np.testing.assert_allclose(scales, [1.0, 1.9, 1.9, 1.9, 1.9, 1.0, 1.0])
-    assert [u.covariance[0, 0] for u in correlated_stretches(results, 0.0)] == [1.0] * 7
-    assert all(u.covariance[0, 0] == 1.0 for u in results)  # the inputs are left as they were
+    T_sc = [np.tile(np.eye(4), (60, 1, 1)), np.tile(np.eye(4), (1, 1, 1))]
+    T_sc[0][:, 0, 3] = 3.0 * np.arange(60)  # nodes 3 m apart: the members lie 30 m apart
+    out = correlated_along_track(results, T_sc, 0.7, 120.0)
+    # weights 1 - d / 120 to the others: 0.75, 0.5, 0.25 at the ends, 0.75 + 0.75 + 0.5 inside
+    np.testing.assert_allclose([u.covariance[3, 3] for u in out], [1.0, 2.05, 2.4, 2.4, 2.05, 1.0, 1.0])
+    for u in out:  # only the along-track variance: across the road and in yaw they stay
+        np.testing.assert_array_equal(np.delete(np.diag(u.covariance), 3), np.ones(5))
+        assert np.count_nonzero(u.covariance - np.diag(np.diag(u.covariance))) == 0
+    assert all(np.array_equal(u.covariance, np.eye(6)) for u in results)  # the inputs are left as they were

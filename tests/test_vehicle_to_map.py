@@ -208,25 +208,27 @@ def test_each_runs_gyro_bias_is_measured_by_the_registrations_and_taken_out(firs
 def test_a_degenerate_stretchs_sigmas_widen_for_its_correlated_errors_and_its_poses_stay(first_pass):
     store, report, sc, results = first_pass
     out = {}
-    for rho in (0.0, 0.3):
+    for rho in (0.0, CFG.degenerate_error_correlation):
         cfg = dataclasses.replace(CFG, degenerate_error_correlation=rho)
         out[rho] = v2m.map_consistent_graph(sc, results, GRAPH, cfg)
-    (poses_0, sigmas_0, pruned_0), (poses, sigmas, pruned) = out[0.0], out[0.3]
+    (poses_0, sigmas_0, pruned_0), (poses, sigmas, pruned) = out[0.0], out[CFG.degenerate_error_correlation]
     assert pruned == pruned_0
     for a, b in zip(poses, poses_0):
         np.testing.assert_array_equal(a, b)  # the estimate is the registrations' as they are
     flagged = v2m.degenerate_nodes(sc.runs, results, CFG.tau_s)
     assert np.concatenate(flagged).sum() > 10
-    ratio = np.concatenate([s[:, 3:5].max(axis=1) / s0[:, 3:5].max(axis=1) for s, s0 in zip(sigmas, sigmas_0)])
+    ratio = np.concatenate([s[:, 3] / s0[:, 3] for s, s0 in zip(sigmas, sigmas_0)])  # along the car
     deg = np.concatenate(flagged)
-    # the stretches' members (6 to 16 of them here) now carry 1 / (1 + (N - 1) 0.3) of their
-    # weight; the field, the odometry and the other run still hold those places, so their
-    # marginal sigmas widen by less (here 3-18 %, median 11 %)...
+    # the stretches' members (6 to 16 of them here) carry less along-track weight, by their
+    # overlapping neighbours; the field, the odometry and the other run still hold those places,
+    # so their marginal sigmas widen by less (here median 13 %, at most 23 %)...
     assert np.median(ratio[deg]) > 1.05 and ratio[deg].max() > 1.12
     # ... and far from them the sigmas stay
     far = ~np.concatenate([near_flagged(T[:, :3, 3], f, 100.0) | f for T, f in zip(sc.T, flagged)])
     assert far.sum() > 100 and np.median(ratio[far]) < 1.02
-    assert np.all(ratio > 0.999)  # less information never narrows a marginal
+    # less information does not narrow a marginal (but for the Cauchy kernel's weights, which a
+    # wider covariance moves: here 0.14 % at most)
+    assert np.all(ratio > 0.995)
 
 
 def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_less_of_their_start(first_pass):

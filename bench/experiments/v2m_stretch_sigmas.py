@@ -11,11 +11,12 @@ STORE/.v2m_stage_result.pkl. Per store:
    N and, per axis (along, lateral of the car), the mean of the registrations' error / sigma
    against the truth;
 2. error / sigma RMS of the map-consistent poses at degenerate nodes, near them and elsewhere,
-   with the stretch's errors taken as independent (``degenerate_error_correlation`` 0), at the
-   default and fully correlated (1); the poses are the same in all three (asserted).
+   with the stretch's errors taken as independent (``degenerate_error_correlation`` 0) and at
+   the default; the poses are the same in both (asserted).
 
-Then over all stores: the pairwise correlation rho the stretches' means imply,
-E[mean²] = E[z²] (1 + (N - 1) rho) / N, and the unweighted RMS over stores of each column.
+Then over all stores: the correlation rho0 at one place that the stretches imply under the
+stage's model, E[z_i z_j] = rho0 E[z²] max(0, 1 − d_ij / reach) (d_ij between the members' nodes,
+reach twice the submap range), per axis, and the RMS over stores of each column.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import pickle
 import sys
-from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -56,30 +56,30 @@ def stage_result(store: DatasetStore, graph_cfg: GraphConfig) -> VehicleToMapRes
     return result
 
 
-def stretch_errors(store: DatasetStore, result: VehicleToMapResult) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """Per degenerate stretch: (N, mean z (2,), mean z² (2,)), z the registration's along /
-    lateral error over its own sigma."""
+def stretch_errors(store: DatasetStore, result: VehicleToMapResult) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per degenerate stretch: (z (N,2), the registrations' along / lateral error over their own
+    sigma; w (N,N), the model's weights max(0, 1 − d / reach), zero on the diagonal)."""
     truth = SimTruth.of(store)
     T_map = [truth.map_poses_at(run.run, run.t) for run in result.sc.runs]
     use = [u for u in result.first_pass if u.accepted]
-    order = sorted(range(len(use)), key=lambda i: (use[i].run, use[i].node))
+    reach = 2 * max(result.cfg.submap_ranges_m)
     out = []
-    for (_, degenerate), block in groupby(order, key=lambda i: (use[i].run, use[i].degenerate)):
-        if not degenerate:
-            continue
+    for stretch in v2m.degenerate_stretches(use):
         z = []
-        for u in (use[i] for i in block):
+        for u in (use[i] for i in stretch):
             T = T_map[u.run][u.node]
             e = T[:3, :3].T @ (u.T_map_vehicle[:3, 3] - T[:3, 3])
             z.append(e[:2] / np.sqrt(np.diag(u.covariance)[3:5]))
-        z_arr = np.array(z)
-        out.append((len(z_arr), z_arr.mean(axis=0), (z_arr**2).mean(axis=0)))
+        xy = np.array([result.sc.T[use[i].run][use[i].node][:2, 3] for i in stretch])
+        w = np.clip(1.0 - np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) / reach, 0.0, None)
+        np.fill_diagonal(w, 0.0)
+        out.append((np.array(z), w))
     return out
 
 
 def main(roots: list[Path]) -> None:
     graph_cfg = GraphConfig()
-    rhos = (0.0, v2m.VehicleToMapConfig().degenerate_error_correlation, 1.0)
+    rhos = (0.0, v2m.VehicleToMapConfig().degenerate_error_correlation)
     stretches, table = [], {rho: [] for rho in rhos}
     for root in roots:
         store = DatasetStore.open(root)
@@ -87,8 +87,9 @@ def main(roots: list[Path]) -> None:
         mine = stretch_errors(store, result)
         stretches += mine
         print(f"{root.name}: {len(mine)} degenerate stretch(es)")
-        for n, mean, _ in mine:
-            print(f"  N {n:3d}  mean error / sigma along {mean[0]:+.2f}  lateral {mean[1]:+.2f}")
+        for z, _ in mine:
+            mean = z.mean(axis=0)
+            print(f"  N {len(z):3d}  mean error / sigma along {mean[0]:+.2f}  lateral {mean[1]:+.2f}")
         sc = result.coarse.sc if result.coarse is not None else result.sc
         poses_0 = None
         for rho in rhos:
@@ -100,22 +101,22 @@ def main(roots: list[Path]) -> None:
             row = [rep.get(key, float("nan")) for _, key in KINDS]
             table[rho].append(row)
             print(
-                f"  rho {rho:.1f}: error / sigma "
+                f"  rho0 {rho:.2f}: error / sigma "
                 + ", ".join(f"{name} {v:.2f}" for (name, _), v in zip(KINDS, row))
                 + f"  (RMS {rep['map_consistent_rms_m']:.4f} m)",
                 flush=True,
             )
-    big = [(n, m, q) for n, m, q in stretches if n >= 3]
+    big = [(z, w) for z, w in stretches if len(z) >= 3]
     if big:
-        n = np.array([b[0] for b in big], dtype=float)
-        m = np.array([b[1] for b in big])
-        q = np.array([b[2] for b in big])
-        rho_est = ((m**2 * n[:, None] / q - 1) / (n[:, None] - 1)).mean(axis=0)
+        # sum over stretches of (sum z)^2 - sum z^2 = the off-diagonal sum, against its expectation
+        num = sum(z.sum(axis=0) ** 2 - (z**2).sum(axis=0) for z, _ in big)
+        den = sum(w.sum() * (z**2).mean(axis=0) for z, w in big)
+        rho0 = num / den
+        sq = np.array([(z**2).mean(axis=0) for z, _ in big])
         print(
-            f"{len(big)} stretches of N >= 3 (median N {np.median(n):.0f}): E[z^2] along / lateral "
-            f"{q[:, 0].mean():.2f} / {q[:, 1].mean():.2f}, E[mean^2] {np.mean(m[:, 0] ** 2):.2f} / "
-            f"{np.mean(m[:, 1] ** 2):.2f} (independent: {np.mean(q[:, 0] / n):.2f} / {np.mean(q[:, 1] / n):.2f}), "
-            f"rho {rho_est[0]:.2f} / {rho_est[1]:.2f}"
+            f"{len(big)} stretches of N >= 3 (median N {np.median([len(z) for z, _ in big]):.0f}): "
+            f"E[z^2] along / lateral {sq[:, 0].mean():.2f} / {sq[:, 1].mean():.2f}; "
+            f"rho0 along / lateral {rho0[0]:.2f} / {rho0[1]:.2f}"
         )
     for rho in rhos:
         a = np.array(table[rho])
@@ -123,7 +124,7 @@ def main(roots: list[Path]) -> None:
         inside = [int(np.sum((a[:, j] >= 0.7) & (a[:, j] <= 1.5))) for j in range(a.shape[1])]
         counts = [int(np.sum(np.isfinite(a[:, j]))) for j in range(a.shape[1])]
         print(
-            f"rho {rho:.1f}: RMS over stores "
+            f"rho0 {rho:.2f}: RMS over stores "
             + ", ".join(
                 f"{name} {p:.2f} (in 0.7-1.5 on {i} of {c})"
                 for (name, _), p, i, c in zip(KINDS, pooled, inside, counts)

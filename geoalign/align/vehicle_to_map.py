@@ -83,12 +83,13 @@ class VehicleToMapConfig:
     # sigma at degenerate nodes in the band on 4 of 9 seeds either way; docs/notes/vehicle-to-map.md)
     degenerate_stretches_shared: bool = False
     # ... but their sigmas must say so: the marginals come from the graph with each degenerate
-    # registration's covariance x (1 + (N - 1) rho), N its stretch's length, the variance of the
-    # mean of N errors of pairwise correlation rho against independent ones; the estimate keeps the
-    # covariances as they are. 0 treats them as independent (overconfident there: tiny seed 3's
-    # error / sigma at degenerate nodes 1.96). rho measured 0.33 along / 0.24 across on tiny seeds
-    # 0-9's 13 stretches against the truth (bench/experiments/v2m_stretch_sigmas.py)
-    degenerate_error_correlation: float = 0.3
+    # registration's along-track variance x (1 + rho0 sum_j w_ij), j the other members of its
+    # stretch, w = max(0, 1 - d / (2 x the submap range)) (two submaps share features while they
+    # overlap); the estimate keeps the covariances as they are. rho0: the along-track correlation
+    # of two registrations at one place, 0.71 on tiny seeds 0-9 and 0.77 on two demo worlds
+    # against the truth (across the road it is not consistent: 0.57 and -0.1, so it is left out);
+    # 0 takes them as independent (bench/experiments/v2m_stretch_sigmas.py, docs/notes)
+    degenerate_error_correlation: float = 0.7
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
     # the odometry's scale, measured by the registrations (field unaries): one solve with the
     # odometry this loose along-track (fraction of distance: 5x the 1 % scale error), each run's scale fitted to its
@@ -361,6 +362,7 @@ def field_solution(
     if cfg.degenerate_stretches_shared:
         use = shared_stretches(use)
     rho = 0.0 if cfg.degenerate_stretches_shared else cfg.degenerate_error_correlation
+    reach_m = 2 * max(cfg.submap_ranges_m)
     return solve_with_field(
         graph,
         initial,
@@ -373,7 +375,7 @@ def field_solution(
         graph_cfg.stack_mb,
         max(cfg.submap_ranges_m),
         partitions=graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor),
-        marginal_unaries=correlated_stretches(use, rho) if rho > 0 else None,
+        marginal_unaries=correlated_along_track(use, sc.T, rho, reach_m) if rho > 0 else None,
     )
 
 
@@ -382,24 +384,42 @@ def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
     of its stretch (consecutive degenerate registrations of one run): along a feature-poor road
     they err alike, so N of them carry the information of about one, not N (tiny seed 3: 17 on
     the arterial, error 0.4 m against a marginal sigma of 0.06 m when taken as independent)."""
-    return correlated_stretches(results, 1.0)
-
-
-def correlated_stretches(results: list[NodeResult], rho: float) -> list[NodeResult]:
-    """``results`` with the covariance of every degenerate registration multiplied by
-    1 + (N - 1)·``rho``, N the length of its stretch (consecutive degenerate registrations of one
-    run): the variance of the mean of N errors of pairwise correlation ``rho``, relative to N
-    independent ones (``rho`` 1: N of them carry one registration's information)."""
     out = list(results)
-    order = sorted(range(len(results)), key=lambda i: (results[i].run, results[i].node))
-    # maximal blocks of one run with the same flag, in driving order
-    for (_, degenerate), block in groupby(order, key=lambda i: (results[i].run, results[i].degenerate)):
-        stretch = list(block)
-        if degenerate:
-            factor = 1.0 + (len(stretch) - 1) * rho
-            for j in stretch:
-                out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * factor)
+    for stretch in degenerate_stretches(results):
+        for j in stretch:
+            out[j] = dataclasses.replace(results[j], covariance=results[j].covariance * len(stretch))
     return out
+
+
+def correlated_along_track(
+    results: list[NodeResult], T_sc: list[np.ndarray], rho0: float, reach_m: float
+) -> list[NodeResult]:
+    """``results`` with the along-track variance (body x) of every degenerate registration
+    multiplied by 1 + ``rho0``·Σ_j max(0, 1 − d_ij / ``reach_m``) over the other members j of its
+    stretch, d_ij the distance between their nodes (``T_sc``): the variance of the mean of errors
+    correlated ``rho0`` at one place and less the less their submaps overlap, relative to
+    independent ones."""
+    out = list(results)
+    for stretch in degenerate_stretches(results):
+        xy = np.array([T_sc[results[i].run][results[i].node][:2, 3] for i in stretch])
+        w = np.clip(1.0 - np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) / reach_m, 0.0, None)
+        np.fill_diagonal(w, 0.0)
+        for i, factor in zip(stretch, 1.0 + rho0 * w.sum(axis=1)):
+            s = np.ones(6)
+            s[3] = np.sqrt(factor)  # [rx ry rz tx ty tz]: tx, along the car
+            out[i] = dataclasses.replace(results[i], covariance=results[i].covariance * np.outer(s, s))
+    return out
+
+
+def degenerate_stretches(results: list[NodeResult]) -> list[list[int]]:
+    """Indices into ``results`` of each stretch: maximal runs of consecutive degenerate
+    registrations of one run, in driving order."""
+    order = sorted(range(len(results)), key=lambda i: (results[i].run, results[i].node))
+    return [
+        list(block)
+        for (_, degenerate), block in groupby(order, key=lambda i: (results[i].run, results[i].degenerate))
+        if degenerate
+    ]
 
 
 def _solve_with_pose_priors(
