@@ -42,7 +42,7 @@ def main(root: Path, out: Path) -> None:
     store, sc = x.store, x.sc
     runs, T_sc = sc.runs, sc.T
     results, _ = with_degenerate_reregistered(store, sc, x.results, gcfg, cfg)
-    _, values, grid, _ = field_solution(sc, results, gcfg, cfg)
+    _, values, grid, _ = field_solution(sc, results, gcfg, cfg, marginals=False)
     truth = SimTruth.of(store)
 
     drive = np.vstack([T[:, :2, 3] for T in T_sc])

@@ -272,14 +272,6 @@ def solve_with_field(
     ]
     if marginal_unaries is not None and len(marginal_unaries) != len(unaries):
         raise ValueError(f"{len(marginal_unaries)} marginal unaries for {len(unaries)} unaries")
-    meas_for_marginals = (
-        meas
-        if marginal_unaries is None
-        else [
-            dataclasses.replace(m, covariance=measurement_covariance(u.T_map_vehicle, u.covariance, u.feature_centre))
-            for m, u in zip(meas, [u for u in marginal_unaries if u.accepted])
-        ]
-    )
     values = gtsam.Values(initial)
     # start the field at the median correction: its level is ~1 m, hundreds of registration sigmas
     start = (
@@ -310,8 +302,13 @@ def solve_with_field(
     if marginal_unaries is not None:  # the kept measurements again, with their marginal covariances
         final = gtsam.NonlinearFactorGraph(graph)
         dropped = set(pruned)
+        widened = [u for u in marginal_unaries if u.accepted]
         for i in (i for i in range(len(meas)) if i not in dropped):
-            final.add(recipes.make(Recipe(measurement_factor, (meas_for_marginals[i], "cauchy", kernel_k[1]))))
+            u = widened[i]
+            m = dataclasses.replace(
+                meas[i], covariance=measurement_covariance(u.T_map_vehicle, u.covariance, u.feature_centre)
+            )
+            final.add(recipes.make(Recipe(measurement_factor, (m, "cauchy", kernel_k[1]))))
     return FieldGraph(final, recipes), values, grid, pruned
 
 

@@ -299,7 +299,8 @@ def registration_fitted_runs(
         odometry = dataclasses.replace(odometry, translation_per_m=along)
     if yaw is not None:
         odometry = dataclasses.replace(odometry, yaw_deg_per_s=yaw)
-    _, values, _, _ = field_solution(sc, use, dataclasses.replace(graph_cfg, odometry=odometry), cfg, runs, executor)
+    loose = dataclasses.replace(graph_cfg, odometry=odometry)
+    _, values, _, _ = field_solution(sc, use, loose, cfg, runs, executor, marginals=False)
     return [
         refined_odometry(
             run,
@@ -353,15 +354,18 @@ def field_solution(
     cfg: VehicleToMapConfig,
     runs: list[RunNodes] | None = None,
     executor: Executor | ExecutorConfig | None = None,
+    marginals: bool = True,
 ):
     """The base graph (of ``runs``, see map_consistent_base) plus the accepted registrations as
     field measurements, solved (by partitions above ``graph_cfg.partition_above_nodes``, as tasks
-    of ``executor``): (final graph, values, field grid, pruned indices into the accepted)."""
+    of ``executor``): (final graph, values, field grid, pruned indices into the accepted). The
+    final graph is for marginals; without ``marginals`` (only the values are wanted) it carries
+    the solve's own covariances, not the degenerate stretches' widened ones."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg, runs)
     use = [u for u in unaries if u.accepted]
     if cfg.degenerate_stretches_shared:
         use = shared_stretches(use)
-    rho = 0.0 if cfg.degenerate_stretches_shared else cfg.degenerate_error_correlation
+    rho = cfg.degenerate_error_correlation if marginals and not cfg.degenerate_stretches_shared else 0.0
     reach_m = 2 * max(cfg.submap_ranges_m)
     return solve_with_field(
         graph,
