@@ -37,22 +37,45 @@ from geoalign.sim.world import _SpinCapture, simulate
 # existed) wrote it; dataset.yaml is compared without its provenance config, which now lists the
 # new knobs at their defaults. (Digests of the same code differ across library builds, e.g. another
 # Embree or numpy: regenerate them then with the code before the knobs, as tests/test_sim_world.py
-# checks determinism within one build.)
+# checks determinism within one build.) Parquet tables are digested by their content (columns,
+# types, values, schema metadata), not their bytes: the file records the writer's pyarrow version
+# (26.0.1 -> 27.0.0 changed every file's bytes and no value). Their digests were taken with
+# pyarrow 26.0.1, whose files were byte-identical to 72f5d6d's.
 REFERENCE_DIGESTS = {
     "aerial/dsm.laz": "fbde0d8e1af31112",
     "aerial/dsm.tif": "aee7a4160ff95474",
     "aerial/rgb.tif": "5e554e355073d149",
-    "runs/run_00/gnss.parquet": "2c79af42cb9d02f9",
-    "runs/run_00/odometry.parquet": "80ddbdfaaa79bb2e",
-    "runs/run_00/spins/index.parquet": "685f384f1554740f",
+    "runs/run_00/gnss.parquet": "3cbeeae83452983f",
+    "runs/run_00/odometry.parquet": "df4f189bf4b737c3",
+    "runs/run_00/spins/index.parquet": "eae6eac727cb335e",
     "runs/run_00/spins/points.bin": "f089e6f95d9a3de9",
     "truth/misregistration_dsm.tif": "0838b731d509676f",
     "truth/misregistration_rgb.tif": "0bad346100172fc7",
-    "truth/objects.parquet": "13e101bda5ca8d05",
-    "truth/runs/run_00/poses.parquet": "4b20bdb131e6c161",
+    "truth/objects.parquet": "d927b5c201cad6d3",
+    "truth/runs/run_00/poses.parquet": "c63193421055c309",
     "truth/scene_aerial.npz": "c09ad1bc35bbdc99",
     "truth/scene_drive.npz": "2e79ea9b7013914b",
 }
+
+
+def file_digest(path: Path) -> str:
+    """16 hex digits of the file's bytes, or of a Parquet table's content."""
+    h = hashlib.sha256()
+    if path.suffix != ".parquet":
+        h.update(path.read_bytes())
+        return h.hexdigest()[:16]
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    for name in table.column_names:
+        h.update(f"{name}:{table.schema.field(name).type}".encode())
+        h.update(repr(table.column(name).to_pylist()).encode())
+    meta = table.schema.metadata or {}
+    for key in sorted(meta):
+        h.update(key + b"=" + meta[key])
+    return h.hexdigest()[:16]
+
+
 REFERENCE_META_DIGEST = "0fc09e8cfdc07614"  # dataset.yaml less provenance.config
 
 
@@ -105,7 +128,7 @@ def sample_raster(r: Raster, origin: np.ndarray, xy_local: np.ndarray) -> np.nda
 
 def test_default_world_is_byte_identical(default_store):
     root = default_store.root
-    got = {k: hashlib.sha256((root / k).read_bytes()).hexdigest()[:16] for k in REFERENCE_DIGESTS}
+    got = {k: file_digest(root / k) for k in REFERENCE_DIGESTS}
     assert got == REFERENCE_DIGESTS
     assert not (root / "truth" / "traffic.parquet").exists()
     assert not list((root / "truth").glob("*_seams.json"))
