@@ -57,7 +57,9 @@ class LocalizerConfig:
     sigma_floor_yaw_steps: float = 0.5  # ... and this many yaw steps
     # what sigma_hat is: "labels" (the label's sigma, floored: the reference's loss) or "error"
     # (the model's own error, 1.4826 |mu - mu_hat| without gradient, floored: sigma then learns
-    # where the model is wrong; the L1 optimum is the error's Gaussian-equivalent sigma)
+    # where the model is wrong; the L1 optimum is the error's Gaussian-equivalent sigma). The
+    # demo preset uses "error" (better on three demo worlds, docs/tracking.md); on the tiny
+    # preset it trained a worse mean (600 steps: 0.80 m against 0.62 m, prior 0.83 m)
     sigma_target: str = "labels"
     # --- training ------------------------------------------------------------------------------
     lr: float = 2e-3

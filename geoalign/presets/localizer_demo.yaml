@@ -4,3 +4,6 @@ steps: 600
 lr: 0.003
 val_every: 100
 checkpoint_every: 100
+# sigma learns the model's own error, not the labels' (floored) sigma: on three demo worlds a
+# smaller horizontal RMS and yaw error per window and a better track (docs/tracking.md)
+sigma_target: error
