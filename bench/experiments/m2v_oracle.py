@@ -40,30 +40,20 @@ from geoalign.align.map_to_vehicle import (  # noqa: E402
 )
 from geoalign.align.map_to_vehicle_stage import MapToVehicleResult, align_map_to_vehicle  # noqa: E402
 from geoalign.evaluate.truth.map_to_vehicle import TruthPairs, truth_errors, truth_pose_pairs  # noqa: E402
+from geoalign.graph.nodes import rigid_2d_fit  # noqa: E402
 from geoalign.io.store import DatasetStore  # noqa: E402
 from geoalign.progress import RichProgress  # noqa: E402
 
 TIGHT_SIGMA_M, TIGHT_SIGMA_DEG = 0.02, 0.05
 
 
-def rigid_fit_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The 4x4 rigid transform (rotation about z, x-y translation) with b ≈ K a, least squares."""
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    H = (a - ca).T @ (b - cb)
-    theta = np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-    K = np.eye(4)
-    K[:2, :2], K[:2, 3] = R, cb - R @ ca
-    return K
-
-
 def oracle_tiles(grid: TileGrid, tiles: list[TileResult], truth: TruthPairs, everywhere: bool) -> list[TileResult]:
     """``tiles`` with each tile holding >= 3 graph nodes measuring its oracle (tile-centred):
     accepted tiles only, with their own covariance; or, ``everywhere``, every such tile with a
     tight one."""
-    sc = np.concatenate([T_sc[:, :2, 3] for T_sc, _ in truth["dsm"]])
-    shown = np.concatenate([T_map[:, :2, 3] for _, T_map in truth["dsm"]])  # true poses as the DSM shows them
-    tile_of = grid.index_of(sc)
+    sc = np.concatenate([T_sc[:, :3, 3] for T_sc, _ in truth["dsm"]])
+    shown = np.concatenate([T_map[:, :3, 3] for _, T_map in truth["dsm"]])  # true poses as the DSM shows them
+    tile_of = grid.index_of(sc[:, :2])
     tight = np.diag([np.deg2rad(TIGHT_SIGMA_DEG) ** 2] * 3 + [TIGHT_SIGMA_M**2] * 3)
     out = []
     for t in tiles:
@@ -71,7 +61,8 @@ def oracle_tiles(grid: TileGrid, tiles: list[TileResult], truth: TruthPairs, eve
         if inside.sum() < 3 or not (everywhere or t.status == "accepted"):
             out.append(t)
             continue
-        K = rigid_fit_2d(shown[inside] - t.center[:2], sc[inside] - t.center[:2])
+        K = rigid_2d_fit(shown[inside] - t.center, sc[inside] - t.center)
+        K[2, 3] = 0.0  # yaw, x and y only: the residual is horizontal
         if everywhere:
             out.append(dataclasses.replace(t, K_center=K, covariance=tight, status="accepted", degenerate=False))
         else:

@@ -71,9 +71,7 @@ def stretch_errors(store: DatasetStore, result: VehicleToMapResult) -> list[tupl
             e = T[:3, :3].T @ (u.T_map_vehicle[:3, 3] - T[:3, 3])
             z.append(e[:2] / np.sqrt(np.diag(u.covariance)[3:5]))
         xy = np.array([result.sc.T[use[i].run][use[i].node][:2, 3] for i in stretch])
-        w = np.clip(1.0 - np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) / reach, 0.0, None)
-        np.fill_diagonal(w, 0.0)
-        out.append((np.array(z), w))
+        out.append((np.array(z), v2m.overlap_weights(xy, reach)))
     return out
 
 

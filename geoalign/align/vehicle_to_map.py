@@ -405,14 +405,21 @@ def correlated_along_track(
     independent ones."""
     out = list(results)
     for stretch in degenerate_stretches(results):
-        xy = np.array([T_sc[results[i].run][results[i].node][:2, 3] for i in stretch])
-        w = np.clip(1.0 - np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) / reach_m, 0.0, None)
-        np.fill_diagonal(w, 0.0)
+        w = overlap_weights(np.array([T_sc[results[i].run][results[i].node][:2, 3] for i in stretch]), reach_m)
         for i, factor in zip(stretch, 1.0 + rho0 * w.sum(axis=1)):
             s = np.ones(6)
             s[3] = np.sqrt(factor)  # [rx ry rz tx ty tz]: tx, along the car
             out[i] = dataclasses.replace(results[i], covariance=results[i].covariance * np.outer(s, s))
     return out
+
+
+def overlap_weights(xy: np.ndarray, reach_m: float) -> np.ndarray:
+    """(N,N) max(0, 1 − d_ij / ``reach_m``) between the nodes at ``xy`` (N,2), zero on the diagonal:
+    how much two registrations' submaps overlap, the share of their errors they have in common."""
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    w = np.clip(1.0 - d / reach_m, 0.0, None)
+    np.fill_diagonal(w, 0.0)
+    return w
 
 
 def degenerate_stretches(results: list[NodeResult]) -> list[list[int]]:
