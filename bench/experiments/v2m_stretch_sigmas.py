@@ -78,7 +78,8 @@ def stretch_errors(store: DatasetStore, result: VehicleToMapResult) -> list[tupl
 def main(roots: list[Path]) -> None:
     graph_cfg = GraphConfig()
     rhos = (0.0, v2m.VehicleToMapConfig().degenerate_error_correlation)
-    stretches, table = [], {rho: [] for rho in rhos}
+    stretches: list[tuple[np.ndarray, np.ndarray]] = []
+    table: dict[float, list[list[float]]] = {rho: [] for rho in rhos}
     for root in roots:
         store = DatasetStore.open(root)
         result = stage_result(store, graph_cfg)
@@ -107,8 +108,8 @@ def main(roots: list[Path]) -> None:
     big = [(z, w) for z, w in stretches if len(z) >= 3]
     if big:
         # sum over stretches of (sum z)^2 - sum z^2 = the off-diagonal sum, against its expectation
-        num = sum(z.sum(axis=0) ** 2 - (z**2).sum(axis=0) for z, _ in big)
-        den = sum(w.sum() * (z**2).mean(axis=0) for z, w in big)
+        num = np.sum([z.sum(axis=0) ** 2 - (z**2).sum(axis=0) for z, _ in big], axis=0)
+        den = np.sum([w.sum() * (z**2).mean(axis=0) for z, w in big], axis=0)
         rho0 = num / den
         sq = np.array([(z**2).mean(axis=0) for z, _ in big])
         print(
