@@ -43,7 +43,8 @@ def test_vehicle_to_map_killed_at_a_random_point_resumes_to_the_same_answer(tiny
     store = copy_store(tiny_store, tmp_path / "s")
     quick = tmp_path / "quick.yaml"  # a coarse graph and few registrations: the test is about resuming
     quick.write_text(
-        "graph: {node_every: 4}\nvehicle_to_map: {every: 8, submap_ranges_m: [30.0], reregister_degenerate: false}\n"
+        "graph: {node_every: 4}\nvehicle_to_map: {every: 8, submap_ranges_m: [30.0], reregister_degenerate: false,"
+        " coarse: {every: 4}}\n"
     )
     run_ok([*CLI, "graph", str(store.root), "--config", str(quick)])
     align = [*CLI, "align", str(store.root), "--method", "vehicle-to-map", "--config", str(quick)]
@@ -191,7 +192,9 @@ def test_map_to_vehicle_killed_at_a_random_point_then_repeated_gives_the_uninter
 ):
     store = copy_store(tiny_store, tmp_path / "s")
     run_ok([*CLI, "graph", str(store.root), *QUICK_GRAPH])
-    align = [*CLI, "align", str(store.root), "--method", "map-to-vehicle"]
+    quick = tmp_path / "quick.yaml"  # each tile over itself, fewer coarse searches: the test is about the writes
+    quick.write_text("map_to_vehicle: {window_tiles: 1.0, coarse: {every: 3}}\n")
+    align = [*CLI, "align", str(store.root), "--method", "map-to-vehicle", "--config", str(quick)]
     took = timed_run(align)
     field = (store.root / "aligned" / "map_to_vehicle" / "warp_field.tif").read_bytes()
     kill_at_random_point([*align, "--force"], took)
