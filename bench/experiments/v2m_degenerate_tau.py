@@ -3,37 +3,39 @@ longer submaps: the spins in [t_k, t_k + tau] for tau 1 s (the stage's), 2 s, 3 
 degenerate nodes only. Everything before step 5 is the stored stage result's.
 
 Run: ``python bench/experiments/v2m_degenerate_tau.py --taus 1,2,3 STORE [STORE ...]``, each STORE a
-simulated world after ``bench/bench_seeds.py`` with ``STORE/.v2m_stage_result.pkl`` (a pickled
-``VehicleToMapResult`` of ``align_vehicle_to_map`` on it). Prints per store and tau the
-map-consistent RMS against the truth, at degenerate nodes, and error/sigma there / near / elsewhere.
+simulated world with its self-consistent graph (e.g. from ``bench/bench_seeds.py``); the stage runs
+once per store and is cached as in v2m_stretch_sigmas.py (``STORE/.v2m_stage_result.pkl``). Prints
+per store and tau the map-consistent RMS against the truth, at degenerate nodes, and error/sigma
+there / near / elsewhere.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import pickle
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import geoalign.align.vehicle_to_map as v2m
-from geoalign.align.vehicle_to_map_stage import VehicleToMapResult
-from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report
-from geoalign.graph.config import GraphConfig
-from geoalign.io.store import DatasetStore
-from geoalign.parallel import ExecutorConfig, using
+from v2m_stretch_sigmas import stage_result  # noqa: E402
+
+import geoalign.align.vehicle_to_map as v2m  # noqa: E402
+from geoalign.align.vehicle_to_map_stage import VehicleToMapResult  # noqa: E402
+from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report  # noqa: E402
+from geoalign.graph.config import GraphConfig  # noqa: E402
+from geoalign.io.store import DatasetStore  # noqa: E402
+from geoalign.parallel import ExecutorConfig, using  # noqa: E402
 
 
 def row(store: DatasetStore, res: VehicleToMapResult, tau_s: float, graph_cfg: GraphConfig) -> str:
     sc = res.coarse.sc if res.coarse is not None else res.sc
-    cfg = dataclasses.replace(res.cfg, tau_s=tau_s)
+    cfg = dataclasses.replace(res.cfg, tau_s=tau_s)  # only the submaps read tau_s, not the graph
     with using(ExecutorConfig()) as ex:
         target = v2m.dsm_target(store, sc.T, res.cfg)
-        first, _, _ = v2m.map_consistent_graph(sc, res.first_pass, graph_cfg, res.cfg, with_sigmas=False, executor=ex)
-        results, again = v2m.reregister_degenerate(store, sc, res.first_pass, first, cfg, None, ex, target)
-        poses, sigmas, _ = v2m.map_consistent_graph(sc, results, graph_cfg, res.cfg, executor=ex)
+        results, again = v2m.with_degenerate_reregistered(store, sc, res.first_pass, graph_cfg, cfg, None, ex, target)
+        poses, sigmas, _ = v2m.map_consistent_graph(sc, results, graph_cfg, cfg, executor=ex)
     # degenerate = as the first pass found them (the stage's tau), so every tau is judged on the same nodes
     rep = v2m_truth_report(store, res.sc.runs, res.sc.T, poses, res.first_pass, res.cfg.tau_s, sigmas)
     keys = ("at_degenerate", "near_degenerate", "elsewhere")
@@ -51,11 +53,12 @@ def main() -> None:
     parser.add_argument("--taus", default="1,2,3")
     args = parser.parse_args()
     taus = [float(t) for t in args.taus.split(",")]
+    graph_cfg = GraphConfig()
     for root in args.stores:
         store = DatasetStore.open(root)
-        res = pickle.loads((Path(root) / ".v2m_stage_result.pkl").read_bytes())
+        res = stage_result(store, graph_cfg)
         for tau in taus:
-            print(Path(root).name, row(store, res, tau, GraphConfig()), flush=True)
+            print(Path(root).name, row(store, res, tau, graph_cfg), flush=True)
 
 
 if __name__ == "__main__":
