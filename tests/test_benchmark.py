@@ -9,9 +9,11 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import STAGED_GRAPH
 
 import geoalign.api as api
 import geoalign.evaluate.benchmark_plan as plan_module
+from geoalign.configs import StageConfigs
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.benchmark import run_benchmark
 from geoalign.evaluate.benchmark_plan import METHODS, BenchmarkPlan
@@ -19,14 +21,25 @@ from geoalign.parallel import ExecutorConfig
 
 # every label source, one modality: three models and the baseline
 PLAN = BenchmarkPlan(world="tiny", localizer="tiny", methods=METHODS, modalities=("dsm",), steps=2, max_eval_samples=8)
+CONFIGS = StageConfigs(graph=STAGED_GRAPH)
 MODELS = [("none", "dsm"), ("map-to-vehicle", "dsm"), ("vehicle-to-map", "dsm"), ("baseline", "dsm")]
 
 
 @pytest.fixture(scope="module")
-def finished(tiny_store, tmp_path_factory, copy_store):
+def finished(tiny_staged, tmp_path_factory, copy_store):
+    """The benchmark on a copy of the staged store: its graph and alignments are current, so only
+    the models are trained (the stages' own tests run them)."""
     out = tmp_path_factory.mktemp("bench")
-    copy_store(tiny_store, out / "world")
-    return out, run_benchmark(out, PLAN)
+    world = copy_store(tiny_staged, out / "world", stages=True).root
+    stages = [
+        world / "graphs" / "self_consistent",
+        world / "aligned" / "vehicle_to_map",
+        world / "aligned" / "map_to_vehicle",
+    ]
+    written = [(s / "report.json").stat().st_mtime_ns for s in stages]
+    result = run_benchmark(out, PLAN, configs=CONFIGS)
+    assert [(s / "report.json").stat().st_mtime_ns for s in stages] == written  # current stages are not redone
+    return out, result
 
 
 def test_tables_and_figures_are_written(finished):
@@ -61,7 +74,7 @@ def test_an_interrupted_benchmark_resumes_at_the_unfinished_model(finished, monk
         return real(**kwargs)
 
     monkeypatch.setattr(api, "evaluate_localizer", counting)
-    result = run_benchmark(out, PLAN)
+    result = run_benchmark(out, PLAN, configs=CONFIGS)
     assert [c.split("/")[-1] for c in calls] == ["vehicle-to-map-dsm"]  # the others and the baseline were reused
     assert len(result.models) == 4 and (out / "results" / "vehicle-to-map-dsm.json").is_file()
 
@@ -74,7 +87,9 @@ def test_models_side_by_side_give_the_same_results(finished, tmp_path, executor)
         out / "world", tmp_path / "world", symlinks=True
     )  # with its graph and alignments: reused, not redone
     where = ExecutorConfig(kind=executor, workers=2)
-    parallel = run_benchmark(tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False, executor=where))
+    parallel = run_benchmark(
+        tmp_path, dataclasses.replace(PLAN, jobs=2, baseline=False, executor=where), configs=CONFIGS
+    )
     learned = [m for m in serial.models if m.method != "baseline"]
     assert len(parallel.models) == len(learned) == 3
     for a, b in zip(learned, parallel.models, strict=True):

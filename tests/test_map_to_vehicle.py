@@ -25,8 +25,7 @@ from geoalign.align.warp import warp_raster
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.evaluate.truth import truth_judge
-from geoalign.graph.config import GraphConfig
-from geoalign.graph.stage import read_trajectories, run_graph_stage
+from geoalign.graph.stage import read_trajectories
 from geoalign.io.raster import Raster, read_raster
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
@@ -145,9 +144,9 @@ def test_a_bare_tile_is_registered_over_its_window():
 
 
 @pytest.fixture(scope="module")
-def staged(tiny_store, tmp_path_factory, copy_store):
-    store = copy_store(tiny_store, tmp_path_factory.mktemp("m2v") / "world")
-    run_graph_stage(store, GraphConfig(node_every=2), NullProgress())
+def staged(tiny_staged, tmp_path_factory, copy_store):
+    """The stage as the shared staged store ran it (found current here: its report as written)."""
+    store = copy_store(tiny_staged, tmp_path_factory.mktemp("m2v") / "world", stages=True)
     return store, run_map_to_vehicle_stage(
         store, CFG, NullProgress(), judge=truth_judge("map-to-vehicle", store)
     ).report

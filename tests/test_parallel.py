@@ -83,18 +83,14 @@ def reference(store, graphs):
     return register_all(store, load_self_consistent(store, GRAPH), V2M, executor=ExecutorConfig(workers=2))
 
 
-def test_vehicle_to_map_on_ray_is_bit_identical_to_the_local_pool(store, graphs, ray_executor, reference):
-    sc = load_self_consistent(store, GRAPH)
-    on_ray = register_all(store, sc, V2M, executor=ray_executor)
-    assert [u.accepted for u in on_ray] == [u.accepted for u in reference]
-    assert [u.range_m for u in on_ray] == [u.range_m for u in reference]  # the ladder's choices
-    assert np.array_equal([u.T_map_vehicle for u in on_ray], [u.T_map_vehicle for u in reference])
-    assert sum(u.accepted for u in reference) >= 0.7 * len(reference)
-    # the whole stage's computation (registrations, degenerate reruns, the map-consistent solve)
+def test_vehicle_to_map_on_ray_is_bit_identical_to_the_local_pool(store, graphs, ray_executor):
+    # the whole stage's computation (coarse start, registrations, degenerate reruns, the solve)
     with_ray = align_vehicle_to_map(store, GRAPH, V2M, NullProgress(), executor=ray_executor)
     local = align_vehicle_to_map(store, GRAPH, V2M, NullProgress(), executor=ExecutorConfig(workers=2))
     assert [u.accepted for u in with_ray.first_pass] == [u.accepted for u in local.first_pass]
-    assert [u.range_m for u in with_ray.first_pass] == [u.range_m for u in local.first_pass]
+    assert [u.range_m for u in with_ray.first_pass] == [u.range_m for u in local.first_pass]  # the ladder's
+    assert np.array_equal([u.T_map_vehicle for u in with_ray.first_pass], [u.T_map_vehicle for u in local.first_pass])
+    assert sum(u.accepted for u in local.first_pass) >= 0.7 * len(local.first_pass)
     assert with_ray.again == local.again and with_ray.pruned == local.pruned
     for a, b in zip(with_ray.poses, local.poses):
         assert np.array_equal(a, b)

@@ -39,14 +39,21 @@ def run_ok(args: list[str]) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
 
 
-def test_vehicle_to_map_killed_at_a_random_point_resumes_to_the_same_answer(tiny_store, tmp_path, copy_store):
-    store = copy_store(tiny_store, tmp_path / "s")
-    quick = tmp_path / "quick.yaml"  # a coarse graph and few registrations: the test is about resuming
+@pytest.fixture(scope="module")
+def graphed(tiny_store, tmp_path_factory, copy_store) -> DatasetStore:
+    """The tiny world with a coarse graph (``QUICK_GRAPH``) for the alignments' kill tests to copy."""
+    store = copy_store(tiny_store, tmp_path_factory.mktemp("graphed") / "s")
+    run_ok([*CLI, "graph", str(store.root), *QUICK_GRAPH])
+    return store
+
+
+def test_vehicle_to_map_killed_at_a_random_point_resumes_to_the_same_answer(graphed, tmp_path, copy_store):
+    store = copy_store(graphed, tmp_path / "s", stages=True)
+    quick = tmp_path / "quick.yaml"  # the coarse graph and few registrations: the test is about resuming
     quick.write_text(
         "graph: {node_every: 4}\nvehicle_to_map: {every: 8, submap_ranges_m: [30.0], reregister_degenerate: false,"
         " coarse: {every: 4}}\n"
     )
-    run_ok([*CLI, "graph", str(store.root), "--config", str(quick)])
     align = [*CLI, "align", str(store.root), "--method", "vehicle-to-map", "--config", str(quick)]
     work = store.root / "aligned" / ".vehicle_to_map.work"
     extra = float(np.random.default_rng().uniform(0.0, 2.0))  # a different point of the stage each run
@@ -141,7 +148,7 @@ def test_a_killed_writers_temporary_store_is_swept_and_a_live_ones_kept(tmp_path
 
 def test_two_graph_runs_at_once_one_computes_the_other_is_told(tiny_store, tmp_path, copy_store):
     store = copy_store(tiny_store, tmp_path / "s")
-    args = [*CLI, "graph", str(store.root), *QUICK_GRAPH]
+    args = [*CLI, "graph", str(store.root), "--node-every", "25", "--no-loops"]  # a graph of seconds: it is the race
     procs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     results = [(p.wait(), *p.communicate()) for p in procs]
     codes = sorted(rc for rc, _, _ in results)
@@ -188,10 +195,9 @@ def test_a_drive_import_killed_at_a_random_point_then_repeated_gives_the_uninter
 
 
 def test_map_to_vehicle_killed_at_a_random_point_then_repeated_gives_the_uninterrupted_answer(
-    tiny_store, tmp_path, copy_store
+    graphed, tmp_path, copy_store
 ):
-    store = copy_store(tiny_store, tmp_path / "s")
-    run_ok([*CLI, "graph", str(store.root), *QUICK_GRAPH])
+    store = copy_store(graphed, tmp_path / "s", stages=True)
     quick = tmp_path / "quick.yaml"  # each tile over itself, fewer coarse searches: the test is about the writes
     quick.write_text("map_to_vehicle: {window_tiles: 1.0, coarse: {every: 3}}\n")
     align = [*CLI, "align", str(store.root), "--method", "map-to-vehicle", "--config", str(quick)]

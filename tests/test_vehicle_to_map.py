@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import STAGED_GRAPH
 
 import geoalign.align.vehicle_to_map as v2m
 from geoalign.align.coarse_start import coarse_start
@@ -14,19 +15,18 @@ from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.truth import truth_judge
 from geoalign.evaluate.truth.vehicle_to_map import near_flagged, v2m_truth_report
-from geoalign.graph.config import GraphConfig
-from geoalign.graph.stage import load_self_consistent, read_trajectories, run_graph_stage
+from geoalign.graph.stage import load_self_consistent, read_trajectories
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
 
-GRAPH = GraphConfig(node_every=2)
-CFG = VehicleToMapConfig(every=10)
+GRAPH = STAGED_GRAPH
+CFG = VehicleToMapConfig()  # the staged store's
 
 
 @pytest.fixture(scope="module")
-def aligned(tiny_store, tmp_path_factory, copy_store):
-    store = copy_store(tiny_store, tmp_path_factory.mktemp("v2m") / "world")
-    run_graph_stage(store, GRAPH, NullProgress())
+def aligned(tiny_staged, tmp_path_factory, copy_store):
+    """The stage as the shared staged store ran it (found current here: its report as written)."""
+    store = copy_store(tiny_staged, tmp_path_factory.mktemp("v2m") / "world", stages=True)
     return store, run_vehicle_to_map_stage(
         store, GRAPH, CFG, NullProgress(), judge=truth_judge("vehicle-to-map", store)
     ).report

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -174,12 +175,13 @@ def stage_meta(config: Any, inputs: dict[str, str], timings: dict[str, float]) -
 
 
 def _lib_versions() -> dict[str, str]:
+    """The installed versions, from the packages' metadata: importing them to ask would cost a stage
+    that never uses torch 3 s (and gtsam and small_gicp carry no ``__version__``)."""
     out = {}
     for name in ("numpy", "gtsam", "small_gicp", "torch", "rasterio"):
         try:
-            mod = __import__(name)
-            out[name] = str(getattr(mod, "__version__", "?"))
-        except ImportError:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
             continue
     return out
 
