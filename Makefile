@@ -21,7 +21,7 @@ demo: setup
 	$(VENV)/bin/geoalign demo --out $(DEMO_OUT)
 
 test: setup lint
-	$(PY) -m pytest -n 2 --dist loadfile tests
+	$(PY) -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests
 
 # ruff (lint + format check) and mypy on the package; part of `make test`
 lint: setup

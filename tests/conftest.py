@@ -19,6 +19,28 @@ from geoalign.sim.world import simulate
 # the graph of the tests that align: every 2nd spin a node, the stages' other settings their defaults
 STAGED_GRAPH = GraphConfig(node_every=2)
 
+# The slowest test files, slowest first (about 100-250 s each on 2 cores). `make test` hands files
+# to its two workers in collection order (--no-loadscope-reorder): the long ones start first and
+# the many quick ones fill in behind, so that neither worker waits long on the other's last file.
+SLOW_FILES_FIRST = [
+    "test_vehicle_to_map.py",  # the first to ask builds the staged store (tiny_staged)
+    "test_parallel.py",
+    "test_reliability_kills.py",
+    "test_graph.py",
+    "test_map_to_vehicle.py",
+    "test_reliability.py",
+    "test_benchmark.py",
+    "test_benchmark_seed.py",
+    "test_localize_train.py",
+    "test_track.py",
+]
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
 REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
