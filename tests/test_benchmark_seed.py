@@ -10,11 +10,14 @@ import pytest
 from typer.testing import CliRunner
 
 import geoalign.api as api
+from geoalign.configs import StageConfigs
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.benchmark import run_benchmark, world_seed
 from geoalign.evaluate.benchmark_plan import BenchmarkPlan, seed_folder
+from geoalign.graph.config import GraphConfig
 from geoalign.parallel import ExecutorConfig
 
+QUICK = StageConfigs(graph=GraphConfig(node_every=4))  # a coarse graph: the test is about where things run
 PLAN = BenchmarkPlan(
     world="tiny", localizer="tiny", methods=("none",), modalities=("dsm",), steps=2, max_eval_samples=4, baseline=False
 )
@@ -41,7 +44,7 @@ def test_a_seeded_benchmark_runs_in_its_seed_folder_on_the_given_executor(
         return real(**kwargs)
 
     monkeypatch.setattr(api, "build_graph", recording)
-    result = run_benchmark(tmp_path, dataclasses.replace(PLAN, world_seed=seed, executor=pool))
+    result = run_benchmark(tmp_path, dataclasses.replace(PLAN, world_seed=seed, executor=pool), configs=QUICK)
     assert result.out == tmp_path / f"tiny-seed{seed}" and result.world_seed == seed
     assert seen == [pool]  # the graph's registrations ran where the plan said
     assert f"World `tiny` (seed {seed})" in (result.out / "benchmark.md").read_text()

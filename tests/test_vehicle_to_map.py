@@ -92,7 +92,8 @@ def test_outputs_and_sigmas(aligned):
 
 def test_an_interrupted_run_resumes_where_it_stopped(aligned, monkeypatch):
     store, report = aligned
-    cfg = dataclasses.replace(CFG, every=18)  # ~36 registrations: one chunk of 25 is flushed before the stop
+    # ~36 registrations: one chunk of 25 is flushed before the stop; no step 5 (it is not resumed)
+    cfg = dataclasses.replace(CFG, every=18, reregister_degenerate=False)
     calls = {"n": 0}
     real = v2m.register_node
 
