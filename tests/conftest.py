@@ -57,11 +57,11 @@ def one_torch_thread():
 
 
 @pytest.fixture(scope="session")
-def run_tmp(tmp_path_factory, worker_id: str) -> Path:
+def run_tmp(tmp_path_factory, request) -> Path:
     """A folder every test process of this run sees: xdist's workers each have their own base
     folder, side by side in one parent."""
     base = tmp_path_factory.getbasetemp()
-    return base if worker_id == "master" else base.parent
+    return base.parent if hasattr(request.config, "workerinput") else base  # an xdist worker, or not
 
 
 def built_once(folder: Path, build: Callable[[Path], None]) -> Path:
