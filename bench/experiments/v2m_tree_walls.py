@@ -10,7 +10,8 @@ STORE must hold `graphs/self_consistent/` (default graph config) and simulator t
 
 - Default: the stage's computation (default config: coarse start, both passes, the solve) twice,
   with the target as it is and with the target's wall points within ``--margin`` m of a tree's
-  crown footprint removed (``--car-side``: instead, the curtain kept and the car's points under
+  crown footprint removed (``--keep-above M``: only those more than M m under the crown's
+  widest circle; ``--car-side``: instead, the curtain kept and the car's points under
   each crown's widest circle left out, in this process); the truth report's RMS and error /
   sigma at each kind of node.
 - ``--stretch RUN K0 K1``: every registration node of RUN with K0 <= node <= K1 registered from
@@ -85,9 +86,11 @@ def in_crowns(xy: np.ndarray, kd: cKDTree, radius: np.ndarray, margin_m: float) 
     return d < radius[j] + margin_m
 
 
-def without_crown_walls(store: DatasetStore, margin_m: float):
-    """``dsm_target`` with the wall points within ``margin_m`` of a crown's footprint left out."""
-    kd, radius = crowns(store)
+def without_crown_walls(store: DatasetStore, margin_m: float, keep_above_m: float | None = None):
+    """``dsm_target`` with the wall points within ``margin_m`` of a crown's footprint left out;
+    with ``keep_above_m``, only those lower than that under the crown's widest circle (the
+    curtain's top kept: the crown's side)."""
+    kd, radius, equator = crowns_with_equator(store)
     real = v2m.dsm_target
 
     def target(store_, poses, cfg):
@@ -95,7 +98,12 @@ def without_crown_walls(store: DatasetStore, margin_m: float):
         xy = np.vstack([T[:, :2, 3] for T in poses])
         lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
         n_surface = len(dsm_surface_points(dsm.raster, store_.origin, (lo[0], lo[1], hi[0], hi[1]), with_walls=False))
-        drop = np.r_[np.zeros(n_surface, bool), in_crowns(points[n_surface:, :2], kd, radius, margin_m)]
+        walls = points[n_surface:]
+        d, j = kd.query(walls[:, :2])
+        near = d < radius[j] + margin_m
+        if keep_above_m is not None:
+            near &= walls[:, 2] < equator[j] - keep_above_m
+        drop = np.r_[np.zeros(n_surface, bool), near]
         print(f"  crown walls left out: {drop.sum()} of {len(points) - n_surface} wall points", flush=True)
         return points[~drop], dsm
 
@@ -109,16 +117,19 @@ def stage_row(store: DatasetStore, in_process: bool = False) -> dict[str, float]
     return {k: rep.get(f"map_consistent_{k}", float("nan")) for k in KEYS + EOS}
 
 
-def compare_stage(roots: list[Path], margin_m: float, car_side: bool) -> None:
+def compare_stage(roots: list[Path], margin_m: float, car_side: bool, keep_above_m: float | None) -> None:
     print("| store | variant | RMS | at degenerate | near | elsewhere | error/sigma degenerate / near / elsewhere |")
     print("|---|---|---|---|---|---|---|")
     for root in roots:
         store = DatasetStore.open(root)
-        variants = ["as it is", "no car points under crowns" if car_side else f"no walls within {margin_m} m of crowns"]
+        cut = f"no walls within {margin_m} m of crowns" + (
+            f" lower than {keep_above_m} m under their widest circle" if keep_above_m is not None else ""
+        )
+        variants = ["as it is", "no car points under crowns" if car_side else cut]
         for name in variants:
             real_submap = v2m_stage.node_submap
             if name.startswith("no walls"):
-                v2m_stage.dsm_target = without_crown_walls(store, margin_m)  # the stage's own reference
+                v2m_stage.dsm_target = without_crown_walls(store, margin_m, keep_above_m)  # the stage's reference
             elif name.startswith("no car"):
                 v2m_stage.node_submap = v2m.node_submap = without_car_points_under_crowns(store)
             try:
@@ -170,13 +181,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("stores", type=Path, nargs="+")
     ap.add_argument("--margin", type=float, default=0.5, help="m beyond a crown's footprint (default 0.5)")
+    ap.add_argument(
+        "--keep-above", type=float, default=None, help="keep crown walls down to this under the widest circle"
+    )
     ap.add_argument("--car-side", action="store_true", help="instead: the car's points under crowns left out")
     ap.add_argument("--stretch", nargs=3, metavar=("RUN", "K0", "K1"), help="truth-pose registrations of one stretch")
     args = ap.parse_args()
     if args.stretch:
         stretch(args.stores[0], args.stretch[0], int(args.stretch[1]), int(args.stretch[2]))
     else:
-        compare_stage(args.stores, args.margin, args.car_side)
+        compare_stage(args.stores, args.margin, args.car_side, args.keep_above)
 
 
 if __name__ == "__main__":
