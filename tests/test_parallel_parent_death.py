@@ -63,3 +63,49 @@ def test_workers_die_with_a_killed_driver(tmp_path: Path) -> None:
     while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(_alive(p) for p in pids), "a worker outlived its killed driver"
+
+
+HOLDER = """
+import sys, time
+from geoalign.parallel.local import ProcessPoolTaskExecutor
+ex = ProcessPoolTaskExecutor(1)
+shared = ex.share(b"x" * 1000)
+print(shared.path, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_killed_drivers_shared_inputs_are_swept_by_the_next_pool(tmp_path: Path, monkeypatch) -> None:
+    """kill -9 leaves a driver's shared-input folder in the temporary directory; the next pool
+    that shares something removes it, and leaves a live driver's alone."""
+    import signal
+    import tempfile
+
+    from geoalign.parallel.local import SHARED_PREFIX, ProcessPoolTaskExecutor
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    env = {**os.environ, "TMPDIR": str(tmp)}
+    drivers = [
+        subprocess.Popen([sys.executable, "-c", HOLDER], stdout=subprocess.PIPE, text=True, env=env) for _ in "ab"
+    ]
+    try:
+        dead, live = (Path(d.stdout.readline().strip()).parent for d in drivers)  # type: ignore[union-attr]
+        assert dead.parent == live.parent == tmp and dead.name.startswith(SHARED_PREFIX)
+        os.kill(drivers[0].pid, signal.SIGKILL)
+        drivers[0].wait()
+        old = time.time() - 60
+        for folder in (dead, live):
+            os.utime(folder, (old, old))  # past the age a just-made folder is spared for
+        ex = ProcessPoolTaskExecutor(1)
+        try:
+            mine = Path(ex.share(1).path).parent
+            assert not dead.exists(), "the killed driver's folder was not swept"
+            assert live.is_dir() and any(live.iterdir()), "a live driver's folder was swept"
+        finally:
+            ex.close()
+        assert not mine.exists()
+    finally:
+        drivers[1].kill()
+        drivers[1].wait()

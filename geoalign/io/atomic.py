@@ -97,25 +97,37 @@ def sweep_dead_partials(final: Path) -> list[Path]:
     """Remove the temporary folders ``<final>.partial-<8 hex>`` of killed writers: each live writer
     holds an flock on its folder (``atomic_dir``), which the kernel drops when the writer dies."""
     pattern = re.compile(re.escape(final.name) + re.escape(PARTIAL_MARK) + "[0-9a-f]{8}$")
-    gone = []
-    for path in final.parent.glob(final.name + PARTIAL_MARK + "*") if final.parent.is_dir() else []:
-        if not pattern.match(path.name) or not path.is_dir() or path.is_symlink():
-            continue
-        try:
-            if time.time() - path.stat().st_mtime < _SWEEP_MIN_AGE_S:
-                continue
-            fd = os.open(path, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            continue  # its writer is alive
-        finally:
-            os.close(fd)
-        _remove(path)
-        gone.append(path)
-    return gone
+    found = final.parent.glob(final.name + PARTIAL_MARK + "*") if final.parent.is_dir() else []
+    return [path for path in found if pattern.match(path.name) and remove_if_abandoned(path)]
+
+
+def hold_folder(path: Path) -> int:
+    """An flock on the folder ``path`` for as long as the returned descriptor stays open (the kernel
+    drops it when this process dies): ``remove_if_abandoned`` leaves the folder alone till then."""
+    fd = os.open(path, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
+def remove_if_abandoned(path: Path) -> bool:
+    """Remove the folder ``path`` if no live process holds its flock (``hold_folder``) and it is
+    older than a few seconds (its maker may not have locked it yet); True if it was removed."""
+    if not path.is_dir() or path.is_symlink():
+        return False
+    try:
+        if time.time() - path.stat().st_mtime < _SWEEP_MIN_AGE_S:
+            return False
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False  # its maker is alive
+    finally:
+        os.close(fd)
+    _remove(path)
+    return True
 
 
 @contextmanager
@@ -130,8 +142,7 @@ def atomic_dir(final_dir: str | os.PathLike, overwrite: bool = False) -> Iterato
     sweep_dead_partials(final)
     tmp = _partial_name(final)
     tmp.mkdir()
-    lock_fd = os.open(tmp, os.O_RDONLY)
-    fcntl.flock(lock_fd, fcntl.LOCK_EX)
+    lock_fd = hold_folder(tmp)
     try:
         yield tmp
         if final.exists():

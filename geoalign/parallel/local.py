@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from geoalign.errors import GeoalignError
+from geoalign.io.atomic import hold_folder, remove_if_abandoned
 from geoalign.parallel.base import Executor, new_token
 from geoalign.parallel.shared import FileShared, Shared
 
@@ -34,6 +35,7 @@ R = TypeVar("R")
 
 
 _PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
+SHARED_PREFIX = "geoalign-shared-"  # the folders (in the temporary directory) of the shared inputs
 
 
 def _die_with_parent(parent: int) -> None:
@@ -50,6 +52,7 @@ class ProcessPoolTaskExecutor(Executor):
         self.workers, self.restarts = workers, restarts
         self._pool: ProcessPoolExecutor | None = None
         self._folder: Path | None = None
+        self._folder_lock: int | None = None  # an flock on _folder while this executor lives
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -63,7 +66,10 @@ class ProcessPoolTaskExecutor(Executor):
 
     def share(self, value: S) -> Shared[S]:
         if self._folder is None:
-            self._folder = Path(tempfile.mkdtemp(prefix="geoalign-shared-"))
+            for old in Path(tempfile.gettempdir()).glob(SHARED_PREFIX + "*"):
+                remove_if_abandoned(old)  # a killed driver's (kill -9 leaves its inputs, tens of MB)
+            self._folder = Path(tempfile.mkdtemp(prefix=SHARED_PREFIX))
+            self._folder_lock = hold_folder(self._folder)
         token = new_token()
         path = self._folder / f"{token}.pickle"
         with open(path, "wb") as f:
@@ -118,3 +124,6 @@ class ProcessPoolTaskExecutor(Executor):
         if self._folder is not None:
             shutil.rmtree(self._folder, ignore_errors=True)
             self._folder = None
+        if self._folder_lock is not None:
+            os.close(self._folder_lock)
+            self._folder_lock = None
