@@ -19,7 +19,7 @@ from geoalign.sim.world import simulate
 # the graph of the tests that align: every 2nd spin a node, the stages' other settings their defaults
 STAGED_GRAPH = GraphConfig(node_every=2)
 
-# The slowest test files, slowest first (about 100-250 s each on 2 cores). `make test` hands files
+# The slowest test files, slowest first (from about 250 s down to 20 s). `make test` hands files
 # to its two workers in collection order (--no-loadscope-reorder): the long ones start first and
 # the many quick ones fill in behind, so that neither worker waits long on the other's last file.
 SLOW_FILES_FIRST = [
