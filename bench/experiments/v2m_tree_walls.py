@@ -51,59 +51,54 @@ KEYS = ("rms_m", "rms_m_at_degenerate", "rms_m_near_degenerate", "rms_m_elsewher
 EOS = ("error_over_sigma_at_degenerate", "error_over_sigma_near_degenerate", "error_over_sigma_elsewhere")
 
 
-def crowns(store: DatasetStore) -> tuple[cKDTree, np.ndarray]:
-    """The simulator's trees: a k-d tree of their centres (local frame) and their crown radii."""
-    kd, radius, _ = crowns_with_equator(store)
-    return kd, radius
+class Crowns:
+    """The simulator's trees (local frame): each crown is an ellipsoid of radius r and half-height
+    0.8 r whose top is the object's height."""
+
+    def __init__(self, store: DatasetStore) -> None:
+        obj = read_table(store.root / "truth" / "objects.parquet")
+        tree = obj["kind"] == KINDS.index("tree")
+        self.kd = cKDTree(np.c_[obj["x"][tree], obj["y"][tree]])
+        self.radius = obj["length"][tree] / 2
+        self.widest_z = obj["height"][tree] - 0.8 * self.radius  # the height of its widest circle
+
+    def inside(self, xyz: np.ndarray, margin_m: float, below_widest_m: float | None = None) -> np.ndarray:
+        """Which points lie within ``margin_m`` of a crown's footprint (and, with
+        ``below_widest_m``, lower than that under its widest circle)."""
+        d, j = self.kd.query(xyz[:, :2])
+        near = d < self.radius[j] + margin_m
+        return near if below_widest_m is None else near & (xyz[:, 2] < self.widest_z[j] - below_widest_m)
 
 
-def crowns_with_equator(store: DatasetStore) -> tuple[cKDTree, np.ndarray, np.ndarray]:
-    """As ``crowns``, and the height of each crown's widest circle (scene/local z: the crown is an
-    ellipsoid of half-height 0.8 r whose top is the object's height)."""
-    obj = read_table(store.root / "truth" / "objects.parquet")
-    tree = obj["kind"] == KINDS.index("tree")
-    radius = obj["length"][tree] / 2
-    return cKDTree(np.c_[obj["x"][tree], obj["y"][tree]]), radius, obj["height"][tree] - 0.8 * radius
+def in_local(pts: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """A submap's points (vehicle frame of the pose ``T``) in the local map frame."""
+    return pts[:, :3] @ T[:3, :3].T + T[:3, 3]
 
 
 def without_car_points_under_crowns(store: DatasetStore):
     """``node_submap`` without the car's points inside a crown's footprint (+0.25 m) lower than
     0.25 m under its widest circle (the underside and the trunk): the curtain stays in the target."""
-    kd, radius, equator = crowns_with_equator(store)
-    real = v2m.node_submap
+    crowns, real = Crowns(store), v2m.node_submap
 
     def submap(store_, run_, t, T, k, cfg_, max_range_m=None):
         pts = real(store_, run_, t, T, k, cfg_, max_range_m)
-        local = pts[:, :3] @ T[k][:3, :3].T + T[k][:3, 3]
-        d, j = kd.query(local[:, :2])
-        return pts[~((d < radius[j] + 0.25) & (local[:, 2] < equator[j] - 0.25))]
+        return pts[~crowns.inside(in_local(pts, T[k]), 0.25, below_widest_m=0.25)]
 
     return submap
-
-
-def in_crowns(xy: np.ndarray, kd: cKDTree, radius: np.ndarray, margin_m: float) -> np.ndarray:
-    d, j = kd.query(xy)
-    return d < radius[j] + margin_m
 
 
 def without_crown_walls(store: DatasetStore, margin_m: float, keep_above_m: float | None = None):
     """``dsm_target`` with the wall points within ``margin_m`` of a crown's footprint left out;
     with ``keep_above_m``, only those lower than that under the crown's widest circle (the
     curtain's top kept: the crown's side)."""
-    kd, radius, equator = crowns_with_equator(store)
-    real = v2m.dsm_target
+    crowns, real = Crowns(store), v2m.dsm_target
 
     def target(store_, poses, cfg):
         points, dsm = real(store_, poses, cfg)
         xy = np.vstack([T[:, :2, 3] for T in poses])
         lo, hi = xy.min(0) - cfg.target_margin_m, xy.max(0) + cfg.target_margin_m
         n_surface = len(dsm_surface_points(dsm.raster, store_.origin, (lo[0], lo[1], hi[0], hi[1]), with_walls=False))
-        walls = points[n_surface:]
-        d, j = kd.query(walls[:, :2])
-        near = d < radius[j] + margin_m
-        if keep_above_m is not None:
-            near &= walls[:, 2] < equator[j] - keep_above_m
-        drop = np.r_[np.zeros(n_surface, bool), near]
+        drop = np.r_[np.zeros(n_surface, bool), crowns.inside(points[n_surface:], margin_m, keep_above_m)]
         print(f"  crown walls left out: {drop.sum()} of {len(points) - n_surface} wall points", flush=True)
         return points[~drop], dsm
 
@@ -150,13 +145,11 @@ def stretch(root: Path, run: str, k0: int, k1: int) -> None:
     on_truth = TrajectorySet(tuple(dataclasses.replace(tr, T=truth.map_poses_at(tr.run, tr.t)) for tr in sc.poses))
     sc = dataclasses.replace(sc, poses=on_truth)
     r = [x.run for x in sc.runs].index(run)
-    kd, radius = crowns(store)
-    real = v2m.node_submap
+    crowns, real = Crowns(store), v2m.node_submap
 
     def no_crown_points(store_, run_, t, T, k, cfg_, max_range_m=None):
         pts = real(store_, run_, t, T, k, cfg_, max_range_m)
-        xy = pts[:, :3] @ T[k][:3, :3].T[:, :2] + T[k][:2, 3]
-        return pts[~in_crowns(xy, kd, radius, 0.5)]
+        return pts[~crowns.inside(in_local(pts, T[k]), 0.5)]
 
     columns = {}
     for name, submap in (("as it is", real), ("no crown points", no_crown_points)):
