@@ -255,6 +255,28 @@ def test_corridor_is_degenerate_along_x_and_box_is_not(with_features):
         assert res.sigmas[4] < 0.1 and res.sigmas[5] < 0.1  # ... not across it
 
 
+def test_remapped_result_keeps_its_start_along_the_corridor_only():
+    """Solution remapping: the weak direction (along the corridor) stays where it started and
+    carries nothing (the weak sigma), the constrained ones are solved as without it."""
+    cfg = RegistrationConfig(source_voxel_m=0.25, target_voxel_m=0.25)
+    rng = np.random.default_rng(0)
+    target = prepare(_corridor(rng, False), cfg, "target")
+    source = prepare(_corridor(rng, False), cfg)
+    start = pose(1.0, (0.3, 0.2, 0.1))
+    free = register(source, target, start, cfg)
+    kept = register(source, target, start, replace(cfg, remap_weak=True))
+    assert kept.accepted and kept.weak_axes == ("tx",)
+    # along x: at the start to the millimetre (GICP alone slides on there) ...
+    centre_start = start[:3, :3] @ kept.center + start[:3, 3]
+    centre_kept = kept.T_target_source[:3, :3] @ kept.center + kept.T_target_source[:3, 3]
+    assert abs(centre_kept[0] - centre_start[0]) < 1e-3
+    # ... across it and in height and yaw, where GICP put it
+    np.testing.assert_allclose(kept.T_target_source[1:3, 3], free.T_target_source[1:3, 3], atol=5e-3)
+    assert abs(kept.T_target_source[1, 3]) < 0.01 and errors(kept.T_target_source, pose())[1] < 0.05
+    assert math.isclose(kept.sigmas[3], cfg.weak_sigma_m, rel_tol=0.01) and free.sigmas[3] < 0.5 * cfg.weak_sigma_m
+    np.testing.assert_allclose(kept.sigmas[4:], free.sigmas[4:], rtol=0.05)
+
+
 # --- covariance model -------------------------------------------------------------------------
 
 

@@ -43,6 +43,11 @@ class RegistrationConfig:
     max_plane_rmse_m: float = 0.3  # aligned: ≈ noise + clutter; a wrong basin: ≈ 0.5-0.8 m
     max_jump_m: float = 2.0  # GNSS-vs-aerial offsets are 0.5-2 m; more is a wrong basin
     max_jump_deg: float = 5.0
+    # solution remapping: the result keeps its start along the weak directions, which then carry
+    # nothing (the weak sigma). On curved ground GICP trades a weak x or y against the tilt and
+    # slides there; on flat ground that motion holds the little a weak feature tells (off:
+    # tiny's hills 0.073 -> 0.057 m but seeds 0-10 mixed, docs/notes/vehicle-to-map.md)
+    remap_weak: bool = False
 
     def __post_init__(self) -> None:
         if self.registration_type not in ("GICP", "VGICP"):

@@ -29,7 +29,7 @@ def scaling(radius: float) -> tuple[np.ndarray, float]:
 
 
 def covariance_from_hessian(
-    H: np.ndarray, center: np.ndarray, radius: float, cfg: RegistrationConfig
+    H: np.ndarray, center: np.ndarray, radius: float, cfg: RegistrationConfig, weak_silent: bool = False
 ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """Σ = s·H⁻¹ about ``center`` with weak directions inflated and per-axis floors.
 
@@ -37,8 +37,9 @@ def covariance_from_hessian(
     about the source centroid ``center`` (a far origin would mix rotation into translation) with
     rotations scaled by the cloud's RMS ``radius``, so all six eigenvalues compare. Returns the
     covariance about ``center`` (axes unchanged; ``about_origin`` maps it back), the scaled
-    eigenvalues and the weak eigen-directions (unit 6-vectors in the scaled frame). See
-    docs/registration.md.
+    eigenvalues and the weak eigen-directions (unit 6-vectors in the scaled frame). ``weak_silent``:
+    the weak directions carry nothing (the weak sigma), as for a result remapped to its start
+    there. See docs/registration.md.
     """
     Ad = translation_adjoint(np.asarray(center, dtype=np.float64))
     S, _ = scaling(radius)
@@ -48,7 +49,8 @@ def covariance_from_hessian(
     # weak directions: trusted `weak_inflation` times less than H says (their little information is
     # the most easily biased), and a singular one carries none: capped at the weak sigma, not s/λ → ∞
     var = cfg.covariance_scale / np.maximum(lam, 1e-300)
-    var = np.where(weak_mask, np.minimum(cfg.weak_inflation * var, cfg.weak_sigma_m**2), var)
+    weak_var = cfg.weak_sigma_m**2 if weak_silent else np.minimum(cfg.weak_inflation * var, cfg.weak_sigma_m**2)
+    var = np.where(weak_mask, weak_var, var)
     cov_c = apply_floors(S @ (V * var) @ V.T @ S, cfg)
     return 0.5 * (cov_c + cov_c.T), lam, [V[:, i].copy() for i in np.flatnonzero(weak_mask)]
 

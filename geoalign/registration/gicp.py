@@ -143,6 +143,10 @@ def register(
     converged = bool(raw.converged) or (
         bool(weak) and _settled_where_constrained(source, target, T, center, radius, weak, cfg)
     )
+    if weak and cfg.remap_weak and np.all(np.isfinite(T)):
+        cov_c, eig, weak = covariance_from_hessian(H, center, radius, cfg, weak_silent=True)
+        cov = about_origin(cov_c, center)
+        T = _without_weak_motion(T0, T, center, radius, weak)
     n_in = int(raw.num_inliers)
     jump_m, jump_deg = _jump(T0, T, center)
     rmse, plane_rmse, feature_centre = _inlier_fit(
@@ -246,6 +250,30 @@ def _settled_where_constrained(
     return bool(
         np.linalg.norm(step[:3]) < cfg.rotation_epsilon_rad and np.linalg.norm(step[3:]) < cfg.translation_epsilon_m
     )
+
+
+def _centred_step(T_from: np.ndarray, T_to: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
+    """The body-frame step from ``T_from`` to ``T_to`` as u = [L·ω, d]: the rotation about
+    ``center`` (scaled by the cloud radius L) and the centre's displacement, the frame the weak
+    directions live in (to first order the tangent about the centre)."""
+    D = np.linalg.inv(T_from) @ T_to
+    _, L = scaling(radius)
+    omega = Rotation.from_matrix(D[:3, :3]).as_rotvec()
+    return np.r_[L * omega, D[:3, :3] @ center + D[:3, 3] - center]
+
+
+def _without_weak_motion(
+    T0: np.ndarray, T: np.ndarray, center: np.ndarray, radius: float, weak: list[np.ndarray]
+) -> np.ndarray:
+    """``T`` moved back towards ``T0`` along the weak directions only (solution remapping): the
+    step back is taken in ``T``'s body frame, the frame its Hessian and weak directions are in."""
+    back = _centred_step(T, T0, center, radius)
+    u = sum((v * (v @ back) for v in weak), np.zeros(6))
+    _, L = scaling(radius)
+    D = np.eye(4)
+    D[:3, :3] = Rotation.from_rotvec(u[:3] / L).as_matrix()
+    D[:3, 3] = center + u[3:] - D[:3, :3] @ center
+    return T @ D
 
 
 def _empty_result(T0: np.ndarray, reason: str, cfg: RegistrationConfig) -> RegistrationResult:
