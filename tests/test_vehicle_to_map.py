@@ -9,15 +9,15 @@ import pytest
 from conftest import STAGED_GRAPH
 
 import geoalign.align.vehicle_to_map as v2m
-from geoalign.align.coarse_start import coarse_start
 from geoalign.align.vehicle_to_map import VehicleToMapConfig
-from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
+from geoalign.align.vehicle_to_map_stage import read_first_pass, run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
 from geoalign.evaluate.truth import truth_judge
 from geoalign.evaluate.truth.vehicle_to_map import near_flagged, v2m_truth_report
 from geoalign.graph.stage import load_self_consistent, read_trajectories
 from geoalign.io.tables import read_table
 from geoalign.progress import NullProgress
+from geoalign.registration import prepare
 
 GRAPH = STAGED_GRAPH
 CFG = VehicleToMapConfig()  # the staged store's
@@ -74,6 +74,8 @@ def test_outputs_and_sigmas(aligned):
     for name in (
         "poses.parquet",
         "nodes.parquet",
+        "first_pass.parquet",
+        "coarse_start.parquet",
         "report.json",
         "meta.json",
         "config.yaml",
@@ -153,19 +155,32 @@ def test_neighbours_of_a_degenerate_stretch_are_the_nodes_driven_just_before_and
 
 
 @pytest.fixture(scope="module")
-def first_pass(aligned):
-    """The stage's inputs and its registrations before the degenerate nodes are run again."""
-    store, report = aligned
-    sc = load_self_consistent(store, GRAPH)
-    nodes = v2m.registration_nodes(sc, CFG)
-    start = coarse_start(
-        store,
-        sc,
-        nodes,
-        lambda r, k, m: v2m.node_submap(store, sc.runs[r].run, sc.runs[r].t, sc.T[r], k, CFG, m),
-        CFG.coarse,
-    )
-    return store, report, start.sc, v2m.register_all(store, start.sc, CFG)  # as the stage starts them
+def first_pass(tiny_staged, tmp_path_factory, copy_store):
+    """The stage's inputs and its registrations before the degenerate nodes are run again, as
+    the stage wrote them (a copy of its own: tests above rerun the stage in ``aligned``'s)."""
+    store = copy_store(tiny_staged, tmp_path_factory.mktemp("v2m-first-pass") / "world", stages=True)
+    report = run_vehicle_to_map_stage(store, GRAPH, CFG, NullProgress(), judge=truth_judge("vehicle-to-map", store))
+    assert report.reused
+    sc, results = read_first_pass(store, GRAPH)
+    return store, report.report, sc, results
+
+
+def test_the_first_pass_as_written_is_where_the_stage_started_and_what_it_registered(first_pass):
+    """Two registrations redone from the written start give the written results (to the last
+    bits the table's pose columns keep)."""
+    store, report, sc, results = first_pass
+    assert [(u.run, u.node) for u in results] == v2m.registration_nodes(sc, CFG)
+    fresh = load_self_consistent(store, GRAPH)
+    moved = np.concatenate([np.hypot(*(a[:, :2, 3] - b[:, :2, 3]).T) for a, b in zip(sc.T, fresh.T)])
+    assert report["coarse_offset_median_m"] == pytest.approx(np.median(moved), abs=1e-9)
+    points, dsm = v2m.dsm_target(store, sc.T, CFG)
+    tasks = v2m.node_tasks(store, sc, CFG, (points, dsm))
+    target = prepare(points, tasks.cfg.registration, role="target")
+    for u in (results[0], next(u for u in results if u.degenerate and u.accepted)):
+        again = v2m.register_node(store, sc, u.run, u.node, target, tasks.cfg)
+        np.testing.assert_allclose(again.T_map_vehicle, u.T_map_vehicle, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(again.covariance, u.covariance, rtol=1e-9, atol=1e-18)
+        assert (again.accepted, again.range_m, again.weak_axes) == (u.accepted, u.range_m, u.weak_axes)
 
 
 def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_pass):

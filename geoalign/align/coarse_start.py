@@ -108,12 +108,17 @@ def coarse_start(
             searches.append(search_node(submap(r, k, cfg.range_m), sc.T[r][k], dsm, store.origin, cfg.search))
             stage.advance()
     offsets = vote_offsets(searches, sc.T, cfg)
+    return CoarseStart(moved_graph(sc, offsets), offsets, len(searches), sum(s.accepted for s in searches))
+
+
+def moved_graph(sc: SelfConsistentGraph, offsets: list[np.ndarray]) -> SelfConsistentGraph:
+    """``sc`` with every run's poses moved by its per-node ``offsets`` (K,3) (``apply_offsets``)."""
     moved = [apply_offsets(T, d) for T, d in zip(sc.T, offsets)]
     p = sc.poses
     poses = TrajectorySet.of(
         [tr.run for tr in p], [tr.t for tr in p], moved, [tr.sigma for tr in p], [tr.spin for tr in p]
     )
-    return CoarseStart(dataclasses.replace(sc, poses=poses), offsets, len(searches), sum(s.accepted for s in searches))
+    return dataclasses.replace(sc, poses=poses)
 
 
 def search_node(

@@ -1,6 +1,6 @@
 """The vehicle-to-map stage: register nodes (resumable), solve the map-consistent graph, and write
-``aligned/vehicle_to_map/`` (poses.parquet with sigmas, nodes.parquet, corrections.png,
-overlay.png, report.json, config.yaml, meta.json).
+``aligned/vehicle_to_map/`` (poses.parquet with sigmas, nodes.parquet, first_pass.parquet,
+coarse_start.parquet, corrections.png, overlay.png, report.json, config.yaml, meta.json).
 
 The report holds what can be measured without truth; a truth ``judge`` (evaluate/truth/) adds
 errors against the simulator's truth when the caller passes one.
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from geoalign.align.coarse_start import CoarseStart, coarse_start
+from geoalign.align.coarse_start import CoarseStart, coarse_start, moved_graph
 from geoalign.align.node_result import NodeResult
 from geoalign.align.vehicle_to_map import (
     VehicleToMapConfig,
@@ -29,6 +29,7 @@ from geoalign.align.vehicle_to_map import (
 )
 from geoalign.align.vehicle_to_map_figure import draw_vehicle_to_map
 from geoalign.config import to_dict
+from geoalign.errors import GeoalignError
 from geoalign.graph.config import GraphConfig, digest_fields
 from geoalign.graph.stage import SelfConsistentGraph, load_self_consistent, read_trajectories
 from geoalign.io.checkpoint import Checkpoint
@@ -36,7 +37,7 @@ from geoalign.io.digests import digest_files
 from geoalign.io.meta import AERIAL_FILES
 from geoalign.io.stage import STAGES, Judge, Stage, StageOutcome, digest_config
 from geoalign.io.store import DatasetStore
-from geoalign.io.tables import write_table
+from geoalign.io.tables import read_table, write_table
 from geoalign.parallel import Executor, ExecutorConfig, using
 from geoalign.progress import Progress
 from geoalign.registration.dsm_target import RegistrationDsm
@@ -162,8 +163,48 @@ def align_vehicle_to_map(
 def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
     result.trajectories().write(folder / "poses.parquet")
     write_table(folder / "nodes.parquet", node_table(result))
+    write_table(folder / "first_pass.parquet", NodeResult.to_columns(result.first_pass))
+    write_table(folder / "coarse_start.parquet", coarse_start_table(result))
     draw_vehicle_to_map(store, result.sc, result.poses, result.results, result.cfg, folder)
     return v2m_report(result)
+
+
+def coarse_start_table(result: VehicleToMapResult) -> dict[str, np.ndarray]:
+    """Where the registrations started: the coarse start's offset at every node of every run."""
+    runs = result.sc.runs
+    offsets = result.coarse.offsets if result.coarse is not None else [np.zeros((len(r), 3)) for r in runs]
+    return {
+        "run": np.concatenate([np.full(len(r), r.run, dtype=object) for r in runs]),
+        "node": np.concatenate([np.arange(len(r)) for r in runs]),
+        "dx_m": np.concatenate([d[:, 0] for d in offsets]),
+        "dy_m": np.concatenate([d[:, 1] for d in offsets]),
+        "dyaw_rad": np.concatenate([d[:, 2] for d in offsets]),
+    }
+
+
+def read_first_pass(store: DatasetStore, graph_cfg: GraphConfig) -> tuple[SelfConsistentGraph, list[NodeResult]]:
+    """The stage's first pass as written: the self-consistent graph (``graph_cfg``, the stage's)
+    moved by the coarse start, where the registrations started, and the registrations before the
+    degenerate ones were run again (step 5), in node order. For scripts and tests that study a
+    pass without registering it again."""
+    folder = store.stage_dir("aligned", "vehicle_to_map")
+    if not (folder / "first_pass.parquet").is_file() or not (folder / "coarse_start.parquet").is_file():
+        raise GeoalignError(
+            f"{folder} holds no first pass: run `geoalign align {store.root} --method vehicle-to-map` "
+            "(with --force where the stage was written before it kept one)"
+        )
+    sc = load_self_consistent(store, graph_cfg)
+    table = read_table(folder / "coarse_start.parquet")
+    offsets = []
+    for run in sc.runs:
+        rows = np.flatnonzero(table["run"] == run.run)
+        rows = rows[np.argsort(table["node"][rows])]
+        if len(rows) != len(run):
+            raise GeoalignError(
+                f"{folder}/coarse_start.parquet has {len(rows)} nodes of {run.run}, the graph {len(run)}"
+            )
+        offsets.append(np.column_stack([table["dx_m"][rows], table["dy_m"][rows], table["dyaw_rad"][rows]]))
+    return moved_graph(sc, offsets), NodeResult.from_columns(read_table(folder / "first_pass.parquet"))
 
 
 def registrations_checkpoint(work: Path, inputs: dict[str, str]) -> Checkpoint[NodeResult]:
