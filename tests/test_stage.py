@@ -49,6 +49,16 @@ def test_a_current_stage_is_reused_and_a_changed_input_or_config_rebuilds(tmp_pa
     assert calls == ["compute"] * 4
 
 
+def test_a_later_setting_at_its_default_leaves_the_digest_as_stores_wrote_it() -> None:
+    """``remap_weak`` came after stores were written: at its default (at any depth) the digest is
+    the one without it, so those stores stay current; switched on, it is another config."""
+    before = {"loops": {"registration": {"max_jump_m": 4.0}}, "every": [1, {"k": 2}]}
+    at_default = {"loops": {"registration": {"max_jump_m": 4.0, "remap_weak": False}}, "every": [1, {"k": 2}]}
+    switched = {"loops": {"registration": {"max_jump_m": 4.0, "remap_weak": True}}, "every": [1, {"k": 2}]}
+    assert digest_config(at_default) == digest_config(before)
+    assert digest_config(switched) != digest_config(before)
+
+
 def test_outputs_report_config_meta_and_the_judge(tmp_path) -> None:
     config = {"graph": {"node_every": 2, "sizes": (1.0, 2.0)}}
     stage = make_stage(tmp_path, [], {"config": digest_config(config)}, config)

@@ -126,8 +126,25 @@ def _plain_tree(v: Any) -> Any:
     return _plain(v)
 
 
+# Settings added after stores were written, at any depth of a config, whose default computes what
+# those stores hold: left out of a digest while at their default, so the stores stay current.
+LATER_DEFAULTS: dict[str, Any] = {"remap_weak": False}
+
+
 def digest_config(config: Any) -> str:
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(_without_later_defaults(config), sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _without_later_defaults(config: Any) -> Any:
+    if isinstance(config, dict):
+        return {
+            k: _without_later_defaults(v)
+            for k, v in config.items()
+            if not (k in LATER_DEFAULTS and v == LATER_DEFAULTS[k])
+        }
+    if isinstance(config, list | tuple):
+        return [_without_later_defaults(v) for v in config]
+    return config
 
 
 def is_current(stage_dir: Path, inputs: dict[str, str]) -> bool:
