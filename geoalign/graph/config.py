@@ -134,17 +134,15 @@ class GraphConfig:
 # Settings that choose where and how a graph is solved, not what it is: left out of a config's
 # digest while at their defaults, so that stores built before they existed stay current (the
 # default solve is the one those stores were built with, bit for bit).
+# (Settings added later, such as `fit_yaw_rate_bias`, are left out by `digest_config` itself while
+# at their defaults: io/stage.py, LATER_DEFAULTS.)
 SOLVER_FIELDS = ("partition_above_nodes", "partition_cell_m")
-# Settings added later whose default builds the graph the stores made before them hold: left out
-# of the digest while at their defaults for the same reason.
-LATER_FIELDS = ("fit_yaw_rate_bias",)
 
 
 def digest_fields(cfg: GraphConfig) -> dict:
-    """``dataclasses.asdict(cfg)`` without the solver settings and later additions that are at
-    their defaults: what a stage that depends on a graph config digests."""
-    left_out = SOLVER_FIELDS + LATER_FIELDS
-    defaults = {f.name: f.default for f in dataclasses.fields(GraphConfig) if f.name in left_out}
+    """``dataclasses.asdict(cfg)`` without the solver settings that are at their defaults: what a
+    stage that depends on a graph config digests."""
+    defaults = {f.name: f.default for f in dataclasses.fields(GraphConfig) if f.name in SOLVER_FIELDS}
     out = dataclasses.asdict(cfg)
     for name, default in defaults.items():
         if out[name] == default:

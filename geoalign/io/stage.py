@@ -128,7 +128,7 @@ def _plain_tree(v: Any) -> Any:
 
 # Settings added after stores were written, at any depth of a config, whose default computes what
 # those stores hold: left out of a digest while at their default, so the stores stay current.
-LATER_DEFAULTS: dict[str, Any] = {"remap_weak": False}
+LATER_DEFAULTS: dict[str, Any] = {"fit_yaw_rate_bias": False, "remap_weak": False}
 
 
 def digest_config(config: Any) -> str:
