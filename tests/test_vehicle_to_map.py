@@ -183,6 +183,13 @@ def test_the_first_pass_as_written_is_where_the_stage_started_and_what_it_regist
         assert (again.accepted, again.range_m, again.weak_axes) == (u.accepted, u.range_m, u.weak_axes)
 
 
+def test_a_stage_written_without_its_first_pass_says_how_to_get_one(tiny_staged, tmp_path, copy_store):
+    store = copy_store(tiny_staged, tmp_path / "world", stages=True)
+    (store.stage_dir("aligned", "vehicle_to_map") / "first_pass.parquet").unlink()
+    with pytest.raises(GeoalignError, match="holds no first pass.*--force"):
+        read_first_pass(store, GRAPH)
+
+
 def test_the_correction_field_beats_pose_priors_on_the_same_registrations(first_pass):
     store, report, sc, results = first_pass
     truth = {}
