@@ -138,14 +138,13 @@ def register(
     H = np.asarray(raw.H, dtype=np.float64)
     if not np.all(np.isfinite(H)):
         H = np.zeros((6, 6))  # a diverged run: every direction weak, and rejected below
-    cov_c, eig, weak = covariance_from_hessian(H, center, radius, cfg)
+    # remapped (below), a weak direction keeps the start: it then carries nothing
+    cov_c, eig, weak = covariance_from_hessian(H, center, radius, cfg, weak_silent=cfg.remap_weak)
     cov = about_origin(cov_c, center)
     converged = bool(raw.converged) or (
         bool(weak) and _settled_where_constrained(source, target, T, center, radius, weak, cfg)
     )
     if weak and cfg.remap_weak and np.all(np.isfinite(T)):
-        cov_c, eig, weak = covariance_from_hessian(H, center, radius, cfg, weak_silent=True)
-        cov = about_origin(cov_c, center)
         T = _without_weak_motion(T0, T, center, radius, weak)
     n_in = int(raw.num_inliers)
     jump_m, jump_deg = _jump(T0, T, center)
