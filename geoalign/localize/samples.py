@@ -4,8 +4,9 @@ A sample is spin ``k`` of a run with its label pose. Its online raster (spins k-
 the label source's relative poses) does not depend on the perturbation, so it is built once and
 cached (in memory, or as a memory-mapped ``.npy`` keyed by run set + labels + config). The aerial
 patch depends on the perturbed prior and is cut per item. An item is addressed by the key
-``(sample, dx, dy, dyaw)``: the data order and the perturbations are a pure function of the seed
-and the step, so resuming a run reproduces it exactly, with any number of loader workers.
+``(sample, dx, dy, dyaw[, mirror])``: the data order, the perturbations and the mirroring are a
+pure function of the seed and the step, so resuming a run reproduces it exactly, with any number
+of loader workers.
 """
 
 from __future__ import annotations
@@ -160,11 +161,14 @@ def _index_digest(index: SampleIndex) -> str:
 
 
 def batch_keys(pool: np.ndarray, step: int, batch: int, cfg: LocalizerConfig, seed: int) -> np.ndarray:
-    """(batch, 4) keys [sample, dx, dy, dyaw] of training step ``step``: a function of (seed, step)."""
+    """(batch, 5) keys [sample, dx, dy, dyaw, mirror] of training step ``step``: a function of
+    (seed, step). The mirror flags are drawn last, so the samples and perturbations do not
+    depend on ``cfg.mirror_probability``."""
     rng = np.random.default_rng([seed, step])
     idx = pool[rng.integers(0, len(pool), size=batch)]
     d = se2.uniform_perturbations(rng, batch, cfg.perturb_xy_m, np.radians(cfg.perturb_yaw_deg))
-    return np.column_stack([idx, d])
+    mirror = rng.random(batch) < cfg.mirror_probability if cfg.mirror_probability > 0 else np.zeros(batch, bool)
+    return np.column_stack([idx, d, mirror])
 
 
 def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: int) -> np.ndarray:
@@ -176,8 +180,17 @@ def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: 
     return np.column_stack([idx, d])
 
 
+def mirrored_target(target: np.ndarray) -> np.ndarray:
+    """The target (x, y, yaw) of the item mirrored left-right: y -> -y is an automorphism of
+    SE(2), (x, y, yaw) -> (x, -y, -yaw), so the mirrored inputs relate by the mirrored pose."""
+    return np.asarray(target, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
+
+
 class LocalizerDataset(Dataset):
-    """Items by key (sample, dx, dy, dyaw): online raster, aerial patch at the prior, target."""
+    """Items by key (sample, dx, dy, dyaw[, mirror]): online raster, aerial patch at the prior,
+    target. A key whose mirror flag is set gives the item mirrored left-right: columns (y) of
+    both grids reversed (their pixel centres are symmetric about the frame's x axis, raster.py),
+    the target's y and yaw negated."""
 
     def __init__(self, samples: SampleSet, labels: LabelSource, modality: str, cfg: LocalizerConfig) -> None:
         self.samples, self.modality, self.cfg = samples, modality, cfg
@@ -198,11 +211,15 @@ class LocalizerDataset(Dataset):
         i = int(key[0])
         prior, target = self.prior(key)
         z = float(self.samples.index.pose[i][2, 3])
-        patch = aerial_patch(self.maps, prior, z, self.modality, self.cfg, strict=False)
+        patch = aerial_patch(self.maps, prior, z, self.modality, self.cfg, strict=False).data
+        online = np.asarray(self.samples.online[i], dtype=np.float32)
+        if len(key) > 4 and key[4] > 0.5:
+            online, patch = online[..., ::-1].copy(), patch[..., ::-1].copy()
+            target = mirrored_target(target)
         sigma = np.maximum(self.samples.index.sigma[i], self.floor)
         return {
-            "online": torch.from_numpy(np.asarray(self.samples.online[i], dtype=np.float32)),
-            "aerial": torch.from_numpy(patch.data),
+            "online": torch.from_numpy(online),
+            "aerial": torch.from_numpy(patch),
             "target": torch.from_numpy(target.astype(np.float32)),
             "sigma": torch.from_numpy(sigma.astype(np.float32)),
             "key": torch.from_numpy(key),
