@@ -14,7 +14,11 @@ from geoalign.align.coarse_start import (
     vote,
 )
 from geoalign.align.node_result import NodeResult
-from geoalign.align.vehicle_to_map import correlated_along_track, shared_stretches
+from geoalign.align.vehicle_to_map import (
+    VehicleToMapConfig,
+    shared_stretches,
+    widened_for_marginals,
+)
 
 
 def _search(x: float, y: float, d: tuple[float, float], dyaw: float = 0.0, accepted: bool = True) -> NodeSearch:
@@ -87,10 +91,38 @@ def test_a_stretchs_correlated_errors_widen_each_members_along_track_variance_by
     results = [_result(r, k, d) for r, k, d in flags]
     T_sc = [np.tile(np.eye(4), (60, 1, 1)), np.tile(np.eye(4), (1, 1, 1))]
     T_sc[0][:, 0, 3] = 3.0 * np.arange(60)  # nodes 3 m apart: the members lie 30 m apart
-    out = correlated_along_track(results, T_sc, 0.7, 120.0)
+    cfg = VehicleToMapConfig()  # rho0 0.7, reach 120 m (twice the 60 m submap range)
+    out = widened_for_marginals(results, T_sc, cfg, target_from_points=False)
+    assert out is not None and cfg.degenerate_error_correlation == 0.7 and max(cfg.submap_ranges_m) == 60
     # weights 1 - d / 120 to the others: 0.75, 0.5, 0.25 at the ends, 0.75 + 0.75 + 0.5 inside
     np.testing.assert_allclose([u.covariance[3, 3] for u in out], [1.0, 2.05, 2.4, 2.4, 2.05, 1.0, 1.0])
     for u in out:  # only the along-track variance: across the road and in yaw they stay
         np.testing.assert_array_equal(np.delete(np.diag(u.covariance), 3), np.ones(5))
         assert np.count_nonzero(u.covariance - np.diag(np.diag(u.covariance))) == 0
     assert all(np.array_equal(u.covariance, np.eye(6)) for u in results)  # the inputs are left as they were
+
+
+def test_a_points_targets_shared_error_widens_every_registration_by_its_neighbours_of_any_run():
+    """Against a target gridded from airborne points, every accepted registration's horizontal
+    variances grow by rho0 times its overlap with the others (of any run: they see the same
+    walls), added to a degenerate stretch's along-track term; against the DSM as it is only the
+    stretch's term stays, and the inputs are left as they were."""
+    flags = [(0, 0, False), (0, 1, True), (0, 2, True), (1, 0, False)]
+    results = [_result(r, k, d) for r, k, d in flags]
+    T_sc = [np.tile(np.eye(4), (3, 1, 1)), np.tile(np.eye(4), (1, 1, 1))]
+    T_sc[0][:, 0, 3] = [0.0, 10.0, 20.0]  # run 0 along x, 10 m apart
+    T_sc[1][0, :2, 3] = [0.0, 14.0]  # run 1's node 14 m from run 0's first: 30 m from its third (none)
+    cfg = VehicleToMapConfig(points_error_correlation=0.8, points_error_reach_m=20.0)
+    out = widened_for_marginals(results, T_sc, cfg, target_from_points=True)
+    # overlaps 1 - d / 20: 0-1 0.5, 0-(run 1) 0.3, 1-2 0.5, 1-(run 1) |(10, -14)| = 17.2 m -> 0.14
+    w = np.array([0.5 + 0.3, 0.5 + 0.5 + (1 - np.hypot(10, 14) / 20), 0.5, 0.3 + (1 - np.hypot(10, 14) / 20)])
+    stretch = np.array([0.0, 0.7 * (1 - 10 / 120), 0.7 * (1 - 10 / 120), 0.0])  # 1 and 2 are one stretch
+    np.testing.assert_allclose([u.covariance[3, 3] for u in out], 1 + stretch + 0.8 * w)
+    np.testing.assert_allclose([u.covariance[4, 4] for u in out], 1 + 0.8 * w)
+    for u in out:  # height, roll, pitch and yaw stay
+        np.testing.assert_array_equal(np.diag(u.covariance)[[0, 1, 2, 5]], np.ones(4))
+    dsm_as_is = widened_for_marginals(results, T_sc, cfg, target_from_points=False)
+    assert dsm_as_is is not None
+    np.testing.assert_allclose([u.covariance[3, 3] for u in dsm_as_is], 1 + stretch)
+    np.testing.assert_allclose([u.covariance[4, 4] for u in dsm_as_is], 1.0)
+    assert all(np.array_equal(u.covariance, np.eye(6)) for u in results)

@@ -23,7 +23,10 @@ from geoalign.localize.matching import localization_loss
 from geoalign.localize.model import Localizer
 from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.samples import (
+    MIRROR,
+    TURN,
     LocalizerDataset,
+    batch_keys,
     build_sample_set,
     fixed_keys,
 )
@@ -221,37 +224,49 @@ def test_sigma_target_error_trains_sigma_on_the_models_own_error(train_set, labe
         localizer_preset("tiny", sigma_target="nll")
 
 
-def test_a_mirrored_item_is_the_mirrored_problem(train_set, labels, cfg) -> None:
-    """Mirroring (y -> -y) reverses both inputs' columns and negates the target's y and yaw: the
-    NCC baseline, which knows nothing of it, must then find the mirrored answer on the mirrored
-    inputs (its cost volume mirrored in y shift and in yaw), for every item."""
+@pytest.mark.parametrize("flips", [MIRROR, TURN, MIRROR | TURN])
+def test_a_flipped_item_is_the_flipped_problem(train_set, labels, cfg, flips: int) -> None:
+    """Mirroring (y -> -y) reverses both inputs' columns and negates the target's y and yaw;
+    turning (x, y -> -x, -y) reverses rows and columns and negates x and y. The NCC baseline,
+    which knows nothing of it, must then find the flipped answer on the flipped inputs (its cost
+    volume flipped in shift and yaw alike), for every item."""
     ds = LocalizerDataset(train_set, labels, "rgb+dsm", cfg)
     ncc = NCCBaseline(cfg, "rgb+dsm")
     keys = fixed_keys(train_set.pool(), 4, cfg, seed=3)
     plain = [ds[k] for k in keys]
-    mirrored = [ds[np.append(k, 1.0)] for k in keys]
-    for a, b in zip(plain, mirrored):
-        assert torch.equal(b["online"], a["online"].flip(-1)) and torch.equal(b["aerial"], a["aerial"].flip(-1))
-        assert np.allclose(b["target"].numpy(), a["target"].numpy() * [1, -1, -1])
+    flipped = [ds[np.append(k, flips)] for k in keys]
+    sign = np.array([1.0, 1.0, 1.0])
+    grid_dims: tuple[int, ...] = ()
+    volume_dims: tuple[int, ...] = ()  # (B, K yaw, S x shift, S y shift)
+    if flips & MIRROR:
+        sign *= [1, -1, -1]
+        grid_dims, volume_dims = (-1,), (1, -1)
+    if flips & TURN:
+        sign *= [-1, -1, 1]
+        grid_dims = tuple(sorted({-2, -1} ^ set(grid_dims)))
+        volume_dims = tuple(sorted({-2, -1} ^ set(volume_dims)))
+    for a, b in zip(plain, flipped):
+        assert torch.equal(b["online"], a["online"].flip(grid_dims))
+        assert torch.equal(b["aerial"], a["aerial"].flip(grid_dims))
+        assert np.allclose(b["target"].numpy(), a["target"].numpy() * sign)
     out_a = ncc(torch.stack([a["online"] for a in plain]), torch.stack([a["aerial"] for a in plain]))
-    out_b = ncc(torch.stack([b["online"] for b in mirrored]), torch.stack([b["aerial"] for b in mirrored]))
-    assert torch.allclose(out_b["ncc"], out_a["ncc"].flip(1, -1), atol=1e-4)
-    assert np.allclose(out_b["mu"].numpy(), out_a["mu"].numpy() * [1, -1, -1], atol=1e-4)
+    out_b = ncc(torch.stack([b["online"] for b in flipped]), torch.stack([b["aerial"] for b in flipped]))
+    assert torch.allclose(out_b["ncc"], out_a["ncc"].flip(volume_dims), atol=1e-4)
+    assert np.allclose(out_b["mu"].numpy(), out_a["mu"].numpy() * sign, atol=1e-4)
     # and the answer is near the target on both (the baseline works on this easy world)
     err_a = np.abs(out_a["mu"].numpy() - np.stack([a["target"].numpy() for a in plain]))[:, :2]
-    err_b = np.abs(out_b["mu"].numpy() - np.stack([b["target"].numpy() for b in mirrored]))[:, :2]
+    err_b = np.abs(out_b["mu"].numpy() - np.stack([b["target"].numpy() for b in flipped]))[:, :2]
     assert np.allclose(err_a, err_b, atol=1e-3) and np.median(err_a) < 0.5
 
 
-def test_training_keys_mirror_with_the_configured_probability(train_set, cfg) -> None:
-    from geoalign.localize.samples import batch_keys
-
+def test_training_keys_flip_with_the_configured_probabilities(train_set, cfg) -> None:
     pool = train_set.pool()
     plain = np.concatenate([batch_keys(pool, s, 8, cfg, 0) for s in range(50)])
-    mixed_cfg = dataclasses.replace(cfg, mirror_probability=0.5)
+    mixed_cfg = dataclasses.replace(cfg, mirror_probability=0.5, turn_probability=0.25)
     mixed = np.concatenate([batch_keys(pool, s, 8, mixed_cfg, 0) for s in range(50)])
     assert (plain[:, 4] == 0).all()
     assert np.array_equal(plain[:, :4], mixed[:, :4])  # same samples and perturbations
-    assert 0.35 < mixed[:, 4].mean() < 0.65
-    with pytest.raises(GeoalignError, match="mirror_probability"):
-        dataclasses.replace(cfg, mirror_probability=1.5)
+    flips = mixed[:, 4].astype(int)
+    assert 0.4 < (flips & MIRROR > 0).mean() < 0.6 and 0.15 < (flips & TURN > 0).mean() < 0.35
+    with pytest.raises(GeoalignError, match="turn_probability"):
+        dataclasses.replace(cfg, turn_probability=1.5)

@@ -3,7 +3,7 @@ scored as the benchmark scores it: held-out region, priors around the truth, RMS
 lateral, longitudinal (m) and yaw (°).
 
 Run (one model per call, so two can train side by side on two cores):
-``python bench/experiments/mirror_augment.py STORE OUT --mirror 0.5 [--modality dsm] [--steps N]``
+``python bench/experiments/mirror_augment.py STORE OUT --mirror 0.5 [--turn 0.5] [--modality dsm] [--steps N]``
 with STORE a demo world through ``geoalign graph`` and ``geoalign align --method vehicle-to-map``;
 ``--mirror 0`` is the preset as it is. ``--baseline`` scores the NCC baseline instead (no training).
 """
@@ -35,6 +35,7 @@ def main() -> None:
     parser.add_argument("store")
     parser.add_argument("out", type=Path)
     parser.add_argument("--mirror", type=float, default=0.5)
+    parser.add_argument("--turn", type=float, default=0.0)
     parser.add_argument("--modality", default="dsm")
     parser.add_argument("--labels", default="vehicle-to-map")
     parser.add_argument("--steps", type=int, default=None, help="default: the demo preset's")
@@ -44,12 +45,13 @@ def main() -> None:
     if args.baseline:
         model, name = "baseline", "NCC baseline"
     else:
-        overrides = {"mirror_probability": args.mirror} | ({"steps": args.steps} if args.steps else {})
+        overrides = {"mirror_probability": args.mirror, "turn_probability": args.turn}
+        overrides |= {"steps": args.steps} if args.steps else {}
         cfg = localizer_preset("demo", **overrides)
         trained = api.train_localizer(
             store=args.store, labels=args.labels, modality=args.modality, out=args.out, config=cfg
         )
-        model, name = str(trained.model_path.parent), f"mirror {args.mirror}, {cfg.steps} steps"
+        model, name = str(trained.model_path.parent), f"mirror {args.mirror}, turn {args.turn}, {cfg.steps} steps"
     trained_s = time.perf_counter() - t0
     res = api.evaluate_localizer(
         store=args.store, model=model, labels="truth", modality=args.modality, out=args.out, preset="demo", seed=0

@@ -19,6 +19,7 @@ from itertools import groupby
 
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from geoalign.align.coarse_start import CoarseStartConfig
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas_of_runs, map_poses, solve_with_field
@@ -90,6 +91,15 @@ class VehicleToMapConfig:
     # against the truth (across the road it is not consistent: 0.57 and -0.1, so it is left out);
     # 0 takes them as independent (bench/experiments/v2m_stretch_sigmas.py, docs/notes)
     degenerate_error_correlation: float = 0.7
+    # a target gridded from airborne points (registration_dsm) misplaces its walls by a fraction
+    # of the points' spacing, the same error for every submap that sees those walls: the marginals
+    # take the accepted registrations' horizontal errors as correlated rho0 max(0, 1 - d / reach),
+    # d between their nodes over all runs (the variance x (1 + rho0 sum_j w_ij), added to the
+    # stretches' term); the estimate keeps the covariances as they are. Chosen on hard tiny seeds
+    # 0, 4, 7 (error / sigma of all nodes 1.68-2.38 -> 1.05-1.31), checked on 1-3 (2.16-2.83 ->
+    # 1.20-1.70; bench/experiments/v2m_points_sigmas.py). 0: independent. The DSM as it is: unused
+    points_error_correlation: float = 0.9
+    points_error_reach_m: float = 50.0
     rerun_max_jump_m: float = 0.5  # the jump gate of those reruns, from a start a few cm off
     # the odometry's scale, measured by the registrations (field unaries): one solve with the
     # odometry this loose along-track (fraction of distance: 5x the 1 % scale error), each run's scale fitted to its
@@ -116,10 +126,11 @@ class VehicleToMapConfig:
             raise GeoalignError(
                 f"scale_pass_along_track_per_m must be > 0 or null, got {self.scale_pass_along_track_per_m}"
             )
-        if not 0.0 <= self.degenerate_error_correlation <= 1.0:
-            raise GeoalignError(
-                f"degenerate_error_correlation must be in [0, 1], got {self.degenerate_error_correlation}"
-            )
+        for name in ("degenerate_error_correlation", "points_error_correlation"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise GeoalignError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.points_error_reach_m > 0:
+            raise GeoalignError(f"points_error_reach_m must be > 0, got {self.points_error_reach_m}")
         if self.unaries not in ("field", "pose"):
             raise GeoalignError(f"unaries must be 'field' or 'pose', got {self.unaries!r}")
         if not self.submap_ranges_m or min(self.submap_ranges_m) <= 2.0:
@@ -319,6 +330,7 @@ def map_consistent_graph(
     cfg: VehicleToMapConfig,
     with_sigmas: bool = True,
     executor: Executor | ExecutorConfig | None = None,
+    target_from_points: bool = False,
 ):
     """The self-consistent graph (odometry, GNSS, loops) plus the accepted DSM registrations,
     solved from the self-consistent poses: as measurements of the correction field where their
@@ -326,13 +338,17 @@ def map_consistent_graph(
     ``graph_cfg.partition_above_nodes`` by partitions, as tasks of ``executor``. Returns (poses
     per run, sigmas per run or None without ``with_sigmas``, pruned unaries as (run, node)). The
     field's sigmas take the errors of a degenerate stretch as correlated
-    (``cfg.degenerate_error_correlation``); the pose priors' as independent."""
+    (``cfg.degenerate_error_correlation``), and against a target gridded from airborne points
+    (``target_from_points``) those of every registration near another
+    (``cfg.points_error_correlation``); the pose priors' as independent."""
     keys = [[node_key(r, k) for k in range(len(T))] for r, T in enumerate(sc.T)]
     use = [u for u in unaries if u.accepted]
     solver = graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor)
     if cfg.unaries == "field":
         runs = registration_fitted_runs(sc, use, graph_cfg, cfg, executor)
-        final, values, grid, pruned = field_solution(sc, use, graph_cfg, cfg, runs, executor)
+        final, values, grid, pruned = field_solution(
+            sc, use, graph_cfg, cfg, runs, executor, target_from_points=target_from_points
+        )
         poses = [map_poses(values, grid, k) for k in keys]
         sigmas = (
             map_pose_sigmas_of_runs(final, values, grid, keys, cfg.field_marginal_every, graph_cfg.stack_mb, solver)
@@ -355,18 +371,18 @@ def field_solution(
     runs: list[RunNodes] | None = None,
     executor: Executor | ExecutorConfig | None = None,
     marginals: bool = True,
+    target_from_points: bool = False,
 ):
     """The base graph (of ``runs``, see map_consistent_base) plus the accepted registrations as
     field measurements, solved (by partitions above ``graph_cfg.partition_above_nodes``, as tasks
     of ``executor``): (final graph, values, field grid, pruned indices into the accepted). The
     final graph is for marginals; without ``marginals`` (only the values are wanted) it carries
-    the solve's own covariances, not the degenerate stretches' widened ones."""
+    the solve's own covariances, not the widened ones of ``widened_for_marginals``."""
     graph, initial = map_consistent_base(sc, graph_cfg, cfg, runs)
     use = [u for u in unaries if u.accepted]
     if cfg.degenerate_stretches_shared:
         use = shared_stretches(use)
-    rho = cfg.degenerate_error_correlation if marginals and not cfg.degenerate_stretches_shared else 0.0
-    reach_m = 2 * max(cfg.submap_ranges_m)
+    widened = widened_for_marginals(use, sc.T, cfg, target_from_points) if marginals else None
     return solve_with_field(
         graph,
         initial,
@@ -379,8 +395,34 @@ def field_solution(
         graph_cfg.stack_mb,
         max(cfg.submap_ranges_m),
         partitions=graph_solver(graph_cfg, sum(len(T) for T in sc.T), executor),
-        marginal_unaries=correlated_along_track(use, sc.T, rho, reach_m) if rho > 0 else None,
+        marginal_unaries=widened,
     )
+
+
+def widened_for_marginals(
+    use: list[NodeResult], T_sc: list[np.ndarray], cfg: VehicleToMapConfig, target_from_points: bool
+) -> list[NodeResult] | None:
+    """The accepted registrations with the covariances their marginals take (None: as they are):
+    each horizontal variance x (1 + the correlated terms): a degenerate stretch's along-track
+    (``along_track_terms``) plus, against a target gridded from airborne points, the shared error
+    of its walls (``correlated_target_terms``)."""
+    rho_stretch = 0.0 if cfg.degenerate_stretches_shared else cfg.degenerate_error_correlation
+    rho_points = cfg.points_error_correlation if target_from_points else 0.0
+    if rho_stretch <= 0 and rho_points <= 0:
+        return None
+    terms = np.zeros((len(use), 2))
+    if rho_stretch > 0:
+        terms[:, 0] += along_track_terms(use, T_sc, rho_stretch, 2 * max(cfg.submap_ranges_m))
+    if rho_points > 0:
+        terms += correlated_target_terms(use, T_sc, rho_points, cfg.points_error_reach_m)[:, None]
+    return [scaled_horizontal(u, 1.0 + t) if t.any() else u for u, t in zip(use, terms)]
+
+
+def scaled_horizontal(u: NodeResult, factors: np.ndarray) -> NodeResult:
+    """``u`` with its along-track (body x) and lateral (body y) variances times ``factors``."""
+    s = np.ones(6)
+    s[3:5] = np.sqrt(factors)  # [rx ry rz tx ty tz]
+    return dataclasses.replace(u, covariance=u.covariance * np.outer(s, s))
 
 
 def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
@@ -395,22 +437,30 @@ def shared_stretches(results: list[NodeResult]) -> list[NodeResult]:
     return out
 
 
-def correlated_along_track(
-    results: list[NodeResult], T_sc: list[np.ndarray], rho0: float, reach_m: float
-) -> list[NodeResult]:
-    """``results`` with the along-track variance (body x) of every degenerate registration
-    multiplied by 1 + ``rho0``·Σ_j max(0, 1 − d_ij / ``reach_m``) over the other members j of its
-    stretch, d_ij the distance between their nodes (``T_sc``): the variance of the mean of errors
-    correlated ``rho0`` at one place and less the less their submaps overlap, relative to
-    independent ones."""
-    out = list(results)
+def along_track_terms(results: list[NodeResult], T_sc: list[np.ndarray], rho0: float, reach_m: float) -> np.ndarray:
+    """(N,) ``rho0``·Σ_j max(0, 1 − d_ij / ``reach_m``) over the other members j of each degenerate
+    registration's stretch (0 elsewhere), d_ij the distance between their nodes (``T_sc``): the
+    variance of the mean of errors correlated ``rho0`` at one place and less the less their
+    submaps overlap, relative to independent ones, less 1."""
+    terms = np.zeros(len(results))
     for stretch in degenerate_stretches(results):
         w = overlap_weights(np.array([T_sc[results[i].run][results[i].node][:2, 3] for i in stretch]), reach_m)
-        for i, factor in zip(stretch, 1.0 + rho0 * w.sum(axis=1)):
-            s = np.ones(6)
-            s[3] = np.sqrt(factor)  # [rx ry rz tx ty tz]: tx, along the car
-            out[i] = dataclasses.replace(results[i], covariance=results[i].covariance * np.outer(s, s))
-    return out
+        terms[stretch] = rho0 * w.sum(axis=1)
+    return terms
+
+
+def correlated_target_terms(
+    results: list[NodeResult], T_sc: list[np.ndarray], rho0: float, reach_m: float
+) -> np.ndarray:
+    """(N,) ``rho0``·Σ_j max(0, 1 − d_ij / ``reach_m``) over every other registration j, of any
+    run (they see the same walls): the term of a target's own error shared by neighbours. Sparse
+    (a k-d tree within ``reach_m``), so city's thousands of registrations stay cheap."""
+    if len(results) < 2:
+        return np.zeros(len(results))
+    xy = np.array([T_sc[u.run][u.node][:2, 3] for u in results])
+    pairs = cKDTree(xy).sparse_distance_matrix(cKDTree(xy), reach_m, output_type="coo_matrix")
+    w = np.where(pairs.row != pairs.col, np.clip(1.0 - pairs.data / reach_m, 0.0, None), 0.0)
+    return rho0 * np.bincount(pairs.row, weights=w, minlength=len(results))
 
 
 def overlap_weights(xy: np.ndarray, reach_m: float) -> np.ndarray:

@@ -156,7 +156,9 @@ def align_vehicle_to_map(
         )
         results, again = with_degenerate_reregistered(store, start.sc, first_pass, graph_cfg, cfg, progress, ex, target)
         # a graph above GraphConfig.partition_above_nodes solves its partitions on the same executor
-        poses, sigmas, pruned = map_consistent_graph(start.sc, results, graph_cfg, cfg, executor=ex)
+        poses, sigmas, pruned = map_consistent_graph(
+            start.sc, results, graph_cfg, cfg, executor=ex, target_from_points=target[1].from_points
+        )
     return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start, target[1])
 
 

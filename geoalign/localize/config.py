@@ -43,9 +43,12 @@ class LocalizerConfig:
     perturb_xy_m: float = 1.0  # training/evaluation prior: uniform within +-this ...
     perturb_yaw_deg: float = 3.0  # ... and +-this
     # training items mirrored left-right (y -> -y in the vehicle and prior frames: both inputs'
-    # columns reversed, the target's y and yaw negated) with this probability: a mirrored street
-    # is another plausible street, so one world's look goes further (docs/notes/localizer.md)
+    # columns reversed, the target's y and yaw negated) with this probability, and turned by 180°
+    # (x, y -> -x, -y: rows and columns reversed, the target's x and y negated) with the other: a
+    # mirrored or turned street is another plausible street, so one world's look goes further
+    # (docs/notes/localizer.md)
     mirror_probability: float = 0.0
+    turn_probability: float = 0.0
     # --- model ---------------------------------------------------------------------------------
     widths: tuple[int, ...] = (8, 16, 32)  # U-Net widths per level (len - 1 downsamplings)
     embed_dim: int = 8  # D: channels of both embeddings
@@ -145,8 +148,9 @@ def _problems(c: LocalizerConfig) -> list[str]:
         p.append(f"perturb_xy_m ({c.perturb_xy_m}) must be inside the search window ({c.search_m})")
     if c.yaw_candidates > 1 and c.perturb_yaw_deg > c.yaw_range_deg:
         p.append(f"perturb_yaw_deg ({c.perturb_yaw_deg}) exceeds yaw_range_deg ({c.yaw_range_deg})")
-    if not 0.0 <= c.mirror_probability <= 1.0:
-        p.append(f"mirror_probability ({c.mirror_probability}) must lie in [0, 1]")
+    for name in ("mirror_probability", "turn_probability"):
+        if not 0.0 <= getattr(c, name) <= 1.0:
+            p.append(f"{name} ({getattr(c, name)}) must lie in [0, 1]")
     if c.correlation not in ("auto", "fft", "conv"):
         p.append(f"correlation must be 'auto', 'fft' or 'conv', got {c.correlation!r}")
     if c.sigma_target not in ("labels", "error"):

@@ -4,8 +4,8 @@ A sample is spin ``k`` of a run with its label pose. Its online raster (spins k-
 the label source's relative poses) does not depend on the perturbation, so it is built once and
 cached (in memory, or as a memory-mapped ``.npy`` keyed by run set + labels + config). The aerial
 patch depends on the perturbed prior and is cut per item. An item is addressed by the key
-``(sample, dx, dy, dyaw[, mirror])``: the data order, the perturbations and the mirroring are a
-pure function of the seed and the step, so resuming a run reproduces it exactly, with any number
+``(sample, dx, dy, dyaw[, flips])``: the data order, the perturbations and the flips are a pure
+function of the seed and the step, so resuming a run reproduces it exactly, with any number
 of loader workers.
 """
 
@@ -30,6 +30,7 @@ from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 
 VAL_BLOCK_SPINS = 100  # validation takes whole blocks of a run (~100 m), not interleaved spins
+MIRROR, TURN = 1, 2  # the flip bits of a key: left-right mirror (y -> -y), 180° turn (x, y -> -x, -y)
 
 
 @dataclass(frozen=True)
@@ -161,14 +162,17 @@ def _index_digest(index: SampleIndex) -> str:
 
 
 def batch_keys(pool: np.ndarray, step: int, batch: int, cfg: LocalizerConfig, seed: int) -> np.ndarray:
-    """(batch, 5) keys [sample, dx, dy, dyaw, mirror] of training step ``step``: a function of
-    (seed, step). The mirror flags are drawn last, so the samples and perturbations do not
-    depend on ``cfg.mirror_probability``."""
+    """(batch, 5) keys [sample, dx, dy, dyaw, flips] of training step ``step``: a function of
+    (seed, step). ``flips`` is MIRROR | TURN bits; they are drawn last, so the samples and
+    perturbations do not depend on the flip probabilities."""
     rng = np.random.default_rng([seed, step])
     idx = pool[rng.integers(0, len(pool), size=batch)]
     d = se2.uniform_perturbations(rng, batch, cfg.perturb_xy_m, np.radians(cfg.perturb_yaw_deg))
-    mirror = rng.random(batch) < cfg.mirror_probability if cfg.mirror_probability > 0 else np.zeros(batch, bool)
-    return np.column_stack([idx, d, mirror])
+    flips = np.zeros(batch, dtype=np.int64)
+    for bit, probability in ((MIRROR, cfg.mirror_probability), (TURN, cfg.turn_probability)):
+        if probability > 0:
+            flips |= np.where(rng.random(batch) < probability, bit, 0)
+    return np.column_stack([idx, d, flips])
 
 
 def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: int) -> np.ndarray:
@@ -180,17 +184,22 @@ def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: 
     return np.column_stack([idx, d])
 
 
-def mirrored_target(target: np.ndarray) -> np.ndarray:
-    """The target (x, y, yaw) of the item mirrored left-right: y -> -y is an automorphism of
-    SE(2), (x, y, yaw) -> (x, -y, -yaw), so the mirrored inputs relate by the mirrored pose."""
-    return np.asarray(target, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
+def flipped(grid: np.ndarray, target: np.ndarray, flips: int) -> tuple[np.ndarray, np.ndarray]:
+    """A grid (..., rows = x, cols = y) and its target (x, y, yaw) under the flips: each is an
+    automorphism of SE(2) (mirror (x, y, yaw) -> (x, -y, -yaw), turn -> (-x, -y, yaw)), and the
+    grids' pixel centres are symmetric about the frame's axes (raster.py), so reversing columns
+    and rows is exact."""
+    target = np.asarray(target, dtype=np.float64)
+    if flips & MIRROR:
+        grid, target = grid[..., ::-1], target * np.array([1.0, -1.0, -1.0])
+    if flips & TURN:
+        grid, target = grid[..., ::-1, ::-1], target * np.array([-1.0, -1.0, 1.0])
+    return np.ascontiguousarray(grid), target
 
 
 class LocalizerDataset(Dataset):
-    """Items by key (sample, dx, dy, dyaw[, mirror]): online raster, aerial patch at the prior,
-    target. A key whose mirror flag is set gives the item mirrored left-right: columns (y) of
-    both grids reversed (their pixel centres are symmetric about the frame's x axis, raster.py),
-    the target's y and yaw negated."""
+    """Items by key (sample, dx, dy, dyaw[, flips]): online raster, aerial patch at the prior,
+    target; with flip bits set, all three mirrored or turned alike (``flipped``)."""
 
     def __init__(self, samples: SampleSet, labels: LabelSource, modality: str, cfg: LocalizerConfig) -> None:
         self.samples, self.modality, self.cfg = samples, modality, cfg
@@ -213,9 +222,10 @@ class LocalizerDataset(Dataset):
         z = float(self.samples.index.pose[i][2, 3])
         patch = aerial_patch(self.maps, prior, z, self.modality, self.cfg, strict=False).data
         online = np.asarray(self.samples.online[i], dtype=np.float32)
-        if len(key) > 4 and key[4] > 0.5:
-            online, patch = online[..., ::-1].copy(), patch[..., ::-1].copy()
-            target = mirrored_target(target)
+        flips = int(key[4]) if len(key) > 4 else 0
+        if flips:
+            online, _ = flipped(online, target, flips)
+            patch, target = flipped(patch, target, flips)
         sigma = np.maximum(self.samples.index.sigma[i], self.floor)
         return {
             "online": torch.from_numpy(online),
