@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from v2m_stretch_sigmas import KINDS, stage_result  # noqa: E402
+from v2m_stretch_sigmas import KINDS, print_pooled, stage_result  # noqa: E402
 
 import geoalign.align.vehicle_to_map as v2m  # noqa: E402
 from geoalign.evaluate.truth.vehicle_to_map import v2m_truth_report  # noqa: E402
@@ -69,18 +69,8 @@ def main() -> None:
                 + f", all {rep['map_consistent_error_over_sigma']:.2f}  (RMS {rep['map_consistent_rms_m']:.4f} m)",
                 flush=True,
             )
-    for setting in settings:
-        a = np.array(table[setting])
-        pooled = [np.sqrt(np.nanmean(a[:, j] ** 2)) for j in range(a.shape[1])]
-        inside = [int(np.sum((a[:, j] >= 0.7) & (a[:, j] <= 1.5))) for j in range(a.shape[1])]
-        counts = [int(np.sum(np.isfinite(a[:, j]))) for j in range(a.shape[1])]
-        print(
-            f"rho0 {setting[0]:.2f} reach {setting[1]:3.0f} m: RMS over stores "
-            + ", ".join(
-                f"{name} {p:.2f} (in 0.7-1.5 on {i} of {c})"
-                for (name, _), p, i, c in zip(KINDS, pooled, inside, counts)
-            )
-        )
+    for rho, reach in settings:
+        print_pooled(f"rho0 {rho:.2f} reach {reach:3.0f} m", table[(rho, reach)])
 
 
 if __name__ == "__main__":

@@ -118,17 +118,22 @@ def main(roots: list[Path]) -> None:
             f"rho0 along / lateral {rho0[0]:.2f} / {rho0[1]:.2f}"
         )
     for rho in rhos:
-        a = np.array(table[rho])
-        pooled = [np.sqrt(np.nanmean(a[:, j] ** 2)) for j in range(a.shape[1])]
-        inside = [int(np.sum((a[:, j] >= 0.7) & (a[:, j] <= 1.5))) for j in range(a.shape[1])]
-        counts = [int(np.sum(np.isfinite(a[:, j]))) for j in range(a.shape[1])]
-        print(
-            f"rho0 {rho:.2f}: RMS over stores "
-            + ", ".join(
-                f"{name} {p:.2f} (in 0.7-1.5 on {i} of {c})"
-                for (name, _), p, i, c in zip(KINDS, pooled, inside, counts)
-            )
+        print_pooled(f"rho0 {rho:.2f}", table[rho])
+
+
+def print_pooled(label: str, rows: list[list[float]]) -> None:
+    """One line: per kind of node (KINDS), the RMS over stores of their error / sigma and on how
+    many stores it lies in the 0.7-1.5 band."""
+    a = np.array(rows)
+    pooled = [np.sqrt(np.nanmean(a[:, j] ** 2)) for j in range(a.shape[1])]
+    inside = [int(np.sum((a[:, j] >= 0.7) & (a[:, j] <= 1.5))) for j in range(a.shape[1])]
+    counts = [int(np.sum(np.isfinite(a[:, j]))) for j in range(a.shape[1])]
+    print(
+        f"{label}: RMS over stores "
+        + ", ".join(
+            f"{name} {p:.2f} (in 0.7-1.5 on {i} of {c})" for (name, _), p, i, c in zip(KINDS, pooled, inside, counts)
         )
+    )
 
 
 if __name__ == "__main__":
