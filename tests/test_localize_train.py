@@ -267,6 +267,6 @@ def test_training_keys_flip_with_the_configured_probabilities(train_set, cfg) ->
     assert (plain[:, 4] == 0).all()
     assert np.array_equal(plain[:, :4], mixed[:, :4])  # same samples and perturbations
     flips = mixed[:, 4].astype(int)
-    assert 0.4 < (flips & MIRROR > 0).mean() < 0.6 and 0.15 < (flips & TURN > 0).mean() < 0.35
+    assert 0.4 < ((flips & MIRROR) > 0).mean() < 0.6 and 0.15 < ((flips & TURN) > 0).mean() < 0.35
     with pytest.raises(GeoalignError, match="turn_probability"):
         dataclasses.replace(cfg, turn_probability=1.5)
