@@ -1,7 +1,7 @@
 """Seed sweep: the graph and both alignments on one simulator preset, world by world, against truth.
 
 Run: ``python bench/bench_seeds.py [--preset tiny] [--variant hard] [--seeds 0-9 | --seeds 0,1,2] [--out DIR]
-[--force] [--v2m-worst 0.06] [--v2m-median 0.04] [--m2v-worst 0.08]``. Each seed's world is
+[--force] [--v2m-worst M] [--v2m-median M] [--m2v-worst M]``. Each seed's world is
 simulated into ``DIR/<world>-seed<N>`` (world: the preset, or e.g. ``tiny-hard``; default a temporary folder, removed at the end; a store
 already there for the same preset and seed is reused, and so are its current stage outputs unless
 ``--force``), then run through the library API: ``build_graph``, ``align`` vehicle-to-map and
@@ -10,7 +10,9 @@ finishes: the self-consistent graph's error against the map-frame truth and its 
 between passes, vehicle-to-map's RMS error (all nodes, at degenerate places) and its error / sigma
 (1 for honest sigmas), map-to-vehicle's residual, and seconds per step. Then median, P90 and worst
 per column (worst: the largest, for error / sigma the farthest from 1), the targets as a pass/fail
-line, and one JSON line. A step that fails does not stop the sweep: its row carries the error and
+line, and one JSON line. The targets are the variant's (``TARGETS``: on the default worlds
+vehicle-to-map 0.06 m worst and 0.04 m median, map-to-vehicle 0.08 m worst; on the hard variant
+0.10 m worst for both alignments and no median target); a flag overrides one. A step that fails does not stop the sweep: its row carries the error and
 the seed counts as a failure against the targets.
 """
 
@@ -55,6 +57,8 @@ COLUMNS = (
 )
 WIDTH = 11
 POOL = ExecutorConfig()  # registrations side by side on every core, as the command line runs them
+# per variant: vehicle-to-map worst, vehicle-to-map median (None: not a target), map-to-vehicle worst (m)
+TARGETS: dict[str, tuple[float, float | None, float]] = {"default": (0.06, 0.04, 0.08), "hard": (0.10, None, 0.10)}
 SIGMA_KEYS = ("v2m_err_over_sigma", "v2m_eos_degenerate", "v2m_eos_near", "v2m_eos_elsewhere")
 
 
@@ -182,6 +186,8 @@ def judge_targets(
     )
     parts, ok = [], not failed
     for name, value, limit in checks:
+        if limit is None:
+            continue
         good = math.isfinite(value) and value <= limit
         ok &= good
         parts.append(f"{name} {value:.3f} <= {limit:.3f} m {'ok' if good else 'FAIL'}")
@@ -213,13 +219,17 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--seeds", type=parse_seeds, default=list(range(10)), help="0-9 or 0,1,2 (default 0-9)")
     ap.add_argument("--out", type=Path, default=None, help="keep the stores here (default: a temporary folder)")
     ap.add_argument("--force", action="store_true", help="recompute stages whose output in a reused store is current")
-    ap.add_argument("--v2m-worst", type=float, default=0.06, help="target: vehicle-to-map worst RMS (m)")
-    ap.add_argument("--v2m-median", type=float, default=0.04, help="target: vehicle-to-map median RMS (m)")
-    ap.add_argument("--m2v-worst", type=float, default=0.08, help="target: map-to-vehicle worst residual (m)")
+    ap.add_argument("--v2m-worst", type=float, default=None, help="target: vehicle-to-map worst RMS (m; TARGETS)")
+    ap.add_argument("--v2m-median", type=float, default=None, help="target: vehicle-to-map median RMS (m; TARGETS)")
+    ap.add_argument("--m2v-worst", type=float, default=None, help="target: map-to-vehicle worst residual (m; TARGETS)")
     ap.add_argument(
         "--sigma-band", type=float, nargs=2, default=(0.7, 1.5), help="target: error / sigma at every kind of node"
     )
     args = ap.parse_args(argv)
+    targets = TARGETS[args.variant]
+    for name, value in zip(("v2m_worst", "v2m_median", "m2v_worst"), targets):
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out if args.out is not None else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
