@@ -458,7 +458,8 @@ def correlated_target_terms(
     if len(results) < 2:
         return np.zeros(len(results))
     xy = np.array([T_sc[u.run][u.node][:2, 3] for u in results])
-    pairs = cKDTree(xy).sparse_distance_matrix(cKDTree(xy), reach_m, output_type="coo_matrix")
+    tree = cKDTree(xy)
+    pairs = tree.sparse_distance_matrix(tree, reach_m, output_type="coo_matrix")
     w = np.where(pairs.row != pairs.col, np.clip(1.0 - pairs.data / reach_m, 0.0, None), 0.0)
     return rho0 * np.bincount(pairs.row, weights=w, minlength=len(results))
 

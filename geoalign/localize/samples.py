@@ -184,17 +184,20 @@ def fixed_keys(pool: np.ndarray, count: int | None, cfg: LocalizerConfig, seed: 
     return np.column_stack([idx, d])
 
 
-def flipped(grid: np.ndarray, target: np.ndarray, flips: int) -> tuple[np.ndarray, np.ndarray]:
-    """A grid (..., rows = x, cols = y) and its target (x, y, yaw) under the flips: each is an
+def flipped(
+    online: np.ndarray, aerial: np.ndarray, target: np.ndarray, flips: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Both grids (..., rows = x, cols = y) and the target (x, y, yaw) under the flips: each is an
     automorphism of SE(2) (mirror (x, y, yaw) -> (x, -y, -yaw), turn -> (-x, -y, yaw)), and the
     grids' pixel centres are symmetric about the frame's axes (raster.py), so reversing columns
     and rows is exact."""
     target = np.asarray(target, dtype=np.float64)
+    axes: tuple[int, ...] = ()
     if flips & MIRROR:
-        grid, target = grid[..., ::-1], target * np.array([1.0, -1.0, -1.0])
-    if flips & TURN:
-        grid, target = grid[..., ::-1, ::-1], target * np.array([-1.0, -1.0, 1.0])
-    return np.ascontiguousarray(grid), target
+        axes, target = (-1,), target * np.array([1.0, -1.0, -1.0])
+    if flips & TURN:  # reverses the rows and the columns: with a mirror, only the rows
+        axes, target = tuple(sorted({-2, -1} ^ set(axes))), target * np.array([-1.0, -1.0, 1.0])
+    return np.ascontiguousarray(np.flip(online, axes)), np.ascontiguousarray(np.flip(aerial, axes)), target
 
 
 class LocalizerDataset(Dataset):
@@ -224,8 +227,7 @@ class LocalizerDataset(Dataset):
         online = np.asarray(self.samples.online[i], dtype=np.float32)
         flips = int(key[4]) if len(key) > 4 else 0
         if flips:
-            online, _ = flipped(online, target, flips)
-            patch, target = flipped(patch, target, flips)
+            online, patch, target = flipped(online, patch, target, flips)
         sigma = np.maximum(self.samples.index.sigma[i], self.floor)
         return {
             "online": torch.from_numpy(online),
