@@ -109,6 +109,18 @@ def test_per_axis_scale_recovers_a_known_miscalibration_despite_outliers() -> No
     assert 0.015 < 1 - inliers.mean() < 0.04
 
 
+def test_the_believed_sigma_is_floored_before_and_after_the_calibration_scale() -> None:
+    from geoalign.track.tracker import believed_sigma
+
+    floor = np.array([0.1, 0.1, 0.01])
+    raw = np.array([0.001, 0.3, 0.05])  # x collapsed onto one cell, y and yaw above the floor
+    # a scale above one multiplies the floored sigma: the collapsed axis ends above the floor
+    np.testing.assert_allclose(believed_sigma(raw, floor, np.array([2.0, 2.0, 2.0])), [0.2, 0.6, 0.1])
+    # a scale below one cannot take any axis under the floor
+    np.testing.assert_allclose(believed_sigma(raw, floor, np.array([0.25, 0.25, 0.1])), [0.1, 0.1, 0.01])
+    np.testing.assert_allclose(believed_sigma(raw, floor, np.ones(3)), [0.1, 0.3, 0.05])
+
+
 def test_a_model_without_calibration_keeps_its_sigma(tmp_path) -> None:
     assert (read_sigma_scale(tmp_path) == 1.0).all()
     (tmp_path / "calibration.json").write_text(json.dumps({"sigma_scale": [0.5, 0.5, -1]}))

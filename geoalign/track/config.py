@@ -37,8 +37,10 @@ class TrackerConfig:
     verify_probability: float = 0.95
     edge_cells: float = 1.0  # an estimate this close to the search window's edge is rejected
     # a softmax collapsed onto one cell claims a precision the grid cannot give (the NCC baseline
-    # does): the matcher's sigma is floored at this many cells (x, y) and yaw steps
-    sigma_floor_cells: float = 0.1
+    # does), and a calibration scale below one, measured where the model trained, claims more than
+    # the model does where it did not: the matcher's sigma is floored at this many cells (x, y) and
+    # yaw steps, before its calibration scale and after (docs/notes/tracking.md, the floor)
+    sigma_floor_cells: float = 0.25
     height_jump_m: float = 1.0  # a DSM ground reading this far from the carried height is ignored
     lost_after: int = 3  # consecutive rejections before the track is declared lost
     # --- cold start and re-acquisition ----------------------------------------------------------

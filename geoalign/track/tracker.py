@@ -51,6 +51,13 @@ def sigma_floor(mcfg: LocalizerConfig, cfg: TrackerConfig) -> np.ndarray:
     return cfg.sigma_floor_cells * np.array([mcfg.grid_m, mcfg.grid_m, step])
 
 
+def believed_sigma(sigma: np.ndarray, floor: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The matcher's sigma as the filter uses it: floored, scaled by its calibration, and floored
+    again. The calibration is measured where the model trained; a scale below one there must not
+    make the filter believe less than the floor where it did not (docs/tracking.md, calibration)."""
+    return np.maximum(np.maximum(sigma, floor) * scale, floor)
+
+
 @dataclass(frozen=True)
 class PendingWindow:
     """A step between ``Tracker.begin`` and ``Tracker.finish``: the inputs of its narrow inference."""
@@ -256,7 +263,7 @@ class Tracker:
         calibrated; invalid with its peak at the search window's edge (the true one may lie outside)."""
         offset = np.array(est[:3])
         valid = bool(np.all(np.abs(offset[:2]) <= self._edge_xy) and abs(offset[2]) <= self._edge_yaw)
-        sigma = np.maximum(np.array(est[3:]), self.sigma_floor) * self.sigma_scale
+        sigma = believed_sigma(np.array(est[3:]), self.sigma_floor, self.sigma_scale)
         return Measurement(se2.compose(prior, offset), sigma, valid)
 
     @torch.no_grad()
