@@ -30,8 +30,9 @@ START = (2.0, -2.0, 2.5)
 AXES = (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg"))
 
 
-def tracked(store: str, model: str | Path, out: Path, correlated: bool) -> str:
-    parts, nees = [], []
+def tracked(store: str | Path, model: str | Path, out: Path, config: TrackerConfig) -> str:
+    """Every run of ``store`` tracked with ``config``: one line of NEES, losses and pooled metrics."""
+    parts, nees, losses = [], [], 0
     for run in api.open_store(store).run_names:
         res = api.track_run(
             store=store,
@@ -40,15 +41,16 @@ def tracked(store: str, model: str | Path, out: Path, correlated: bool) -> str:
             labels="truth",
             start_offset=START,
             out=out / run,
-            config=TrackerConfig(correlated_errors=correlated),
+            config=config,
             figure=False,
         )
         parts.append(res.held_out_errors())
+        losses += res.report["losses"]
         held = res.report.get("nees_filtered_held_out")  # None: no held-out frame on this run
         nees.append(f"{run} {res.report['nees_filtered']:.2f}/{float('nan') if held is None else held:.2f}")
     m = localization_metrics(np.concatenate(parts))
     rms, p99 = (" / ".join(f"{m[a][f'{stat}_{u}']:.3f}" for a, u in AXES) for stat in ("rms", "p99"))
-    return f"NEES whole/held-out {', '.join(nees)}; held-out n {m['n']} RMS {rms} P99 {p99}"
+    return f"NEES whole/held-out {', '.join(nees)}; losses {losses}; held-out n {m['n']} RMS {rms} P99 {p99}"
 
 
 def bounded_copy(model: Path, dest: Path, bound_m: float) -> Path:
@@ -81,7 +83,7 @@ def main() -> None:
             copy = bounded_copy(Path(model), args.out / f"{tag}-bounded-model", args.bound_length_m)
             settings.append((f"bias state, lengths <= {args.bound_length_m:g} m", "bounded", copy, True))
         for name, key, folder, correlated in settings:
-            line = tracked(store, folder, args.out / f"{tag}-{key}", correlated)
+            line = tracked(store, folder, args.out / f"{tag}-{key}", TrackerConfig(correlated_errors=correlated))
             print(json.dumps({"store": store, "model": model, "setting": name}), line, flush=True)
 
 
