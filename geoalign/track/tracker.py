@@ -54,7 +54,7 @@ def sigma_floor(mcfg: LocalizerConfig, cfg: TrackerConfig) -> np.ndarray:
 def believed_sigma(sigma: np.ndarray, floor: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """The matcher's sigma as the filter uses it: floored, scaled by its calibration, and floored
     again. The calibration is measured where the model trained; a scale below one there must not
-    make the filter believe less than the floor where it did not (docs/tracking.md, calibration)."""
+    make the filter believe less than the floor where it did not (docs/notes/tracking.md, the floor)."""
     return np.maximum(np.maximum(sigma, floor) * scale, floor)
 
 
