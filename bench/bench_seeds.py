@@ -9,8 +9,8 @@ already there for the same preset and seed is reused, and so are its current sta
 finishes: the self-consistent graph's error against the map-frame truth and its consistency
 between passes, vehicle-to-map's RMS error (all nodes, at degenerate places) and its error / sigma
 (1 for honest sigmas), map-to-vehicle's residual, and seconds per step. Then median, P90 and worst
-per column (worst: the largest, for error / sigma the farthest from 1), the targets as a pass/fail
-line, and one JSON line. The targets are the variant's (``TARGETS``: on the default worlds
+per column (worst: the largest, for error / sigma the farthest from 1), error / sigma pooled over
+every seed's nodes per kind (not a target), the targets as a pass/fail line, and one JSON line. The targets are the variant's (``TARGETS``: on the default worlds
 vehicle-to-map 0.06 m worst and 0.04 m median, map-to-vehicle 0.08 m worst; on the hard variant
 0.10 m worst for both alignments and no median target); a flag overrides one. A step that fails does not stop the sweep: its row carries the error and
 the seed counts as a failure against the targets.
@@ -60,6 +60,12 @@ POOL = ExecutorConfig()  # registrations side by side on every core, as the comm
 # per variant: vehicle-to-map worst, vehicle-to-map median (None: not a target), map-to-vehicle worst (m)
 TARGETS: dict[str, tuple[float, float | None, float]] = {"default": (0.06, 0.04, 0.08), "hard": (0.10, None, 0.10)}
 SIGMA_KEYS = ("v2m_err_over_sigma", "v2m_eos_degenerate", "v2m_eos_near", "v2m_eos_elsewhere")
+# (kind, error / sigma column, the stage report's count of that kind's nodes): pooled over seeds
+POOLED = (
+    ("degenerate", "v2m_eos_degenerate", "nodes_at_degenerate"),
+    ("near", "v2m_eos_near", "nodes_near_degenerate"),
+    ("elsewhere", "v2m_eos_elsewhere", "nodes_elsewhere"),
+)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -132,6 +138,9 @@ def run_seed(preset: str, variant: str, seed: int, path: Path, force: bool) -> d
         if report_key is not None:
             value = row["reports"].get(stage, {}).get(report_key)
             row[key] = float(value) if value is not None else math.nan
+    for _, _, count_key in POOLED:
+        count = row["reports"].get("vehicle-to-map", {}).get(count_key)
+        row[count_key] = int(count) if count is not None else 0  # 0: a report from before the counts
     row["total_s"] = time.perf_counter() - t_all
     return row
 
@@ -172,6 +181,19 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             continue
         worst = v[np.argmax(np.abs(np.log(v)))] if key in SIGMA_KEYS else v.max()
         out[key] = {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "worst": float(worst)}
+    return out
+
+
+def pooled_error_over_sigma(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per kind of node, error / sigma as one RMS over every node of every seed (each seed's RMS
+    weighted by its node count). Not a target: a seed holds few independent draws of a kind, so
+    per seed even honest sigmas stray (bench/experiments/v2m_sigma_spread.py)."""
+    out = {}
+    for kind, key, count_key in POOLED:
+        pairs = [(r[count_key], r[key]) for r in rows if r.get(count_key) and math.isfinite(r.get(key, math.nan))]
+        nodes = sum(n for n, _ in pairs)
+        value = math.sqrt(sum(n * v * v for n, v in pairs) / nodes) if nodes else math.nan
+        out[kind] = {"error_over_sigma": value, "nodes": nodes, "seeds": len(pairs)}
     return out
 
 
@@ -251,6 +273,13 @@ def main(argv: list[str]) -> None:
         )
     if any(r["reused"] for r in rows):
         print("* reused: a store or current stage output already in --out (seconds are not compute time)")
+    pooled = pooled_error_over_sigma(rows)
+    print(
+        "error/sigma pooled over the seeds' nodes (not a target): "
+        + "; ".join(
+            f"{k} {p['error_over_sigma']:.2f} ({p['nodes']} nodes, {p['seeds']} seeds)" for k, p in pooled.items()
+        )
+    )
     ok, parts = judge_targets(rows, stats, args)
     print(f"targets: {'PASS' if ok else 'FAIL'}: " + "; ".join(parts))
     result = {
@@ -260,6 +289,7 @@ def main(argv: list[str]) -> None:
         "seeds": args.seeds,
         "rows": [{k: v for k, v in r.items() if k != "reports"} for r in rows],
         "summary": stats,
+        "pooled_error_over_sigma": pooled,
         "targets": {"v2m_worst_m": args.v2m_worst, "v2m_median_m": args.v2m_median, "m2v_worst_m": args.m2v_worst},
         "pass": ok,
     }

@@ -55,6 +55,11 @@ def test_degenerate_and_rejected_places_are_flagged_and_held_by_the_graph(aligne
     assert report["map_consistent_rms_m_at_degenerate"] < 3 * report["map_consistent_rms_m_elsewhere"]
     # their neighbours (100 m of driving either side) are reported beside them
     assert 0 < report["map_consistent_rms_m_near_degenerate"] < report["self_consistent_rms_m"] / 4
+    # the three kinds split the graph's nodes, and say how many each holds
+    kinds = ("nodes_at_degenerate", "nodes_near_degenerate", "nodes_elsewhere")
+    assert all(report[k] > 0 for k in kinds)
+    poses = read_table(store.stage_dir("aligned", "vehicle_to_map") / "poses.parquet", ["node"])
+    assert sum(report[k] for k in kinds) == len(poses["node"])  # one row per graph node
 
 
 def test_a_submap_degenerate_at_the_short_range_is_registered_again_at_the_long_one(aligned):

@@ -51,6 +51,10 @@ def v2m_truth_report(
         "map_consistent_rms_m_at_degenerate": rms(err[deg]),
         "map_consistent_rms_m_elsewhere": rms(err[~deg]),
         "map_consistent_rms_m_near_degenerate": rms(err[near]),
+        # how many nodes each kind holds, so that error/sigma can be pooled over seeds by node
+        "nodes_at_degenerate": int(deg.sum()),
+        "nodes_near_degenerate": int(near.sum()),
+        "nodes_elsewhere": int((~deg & ~near).sum()),
         **sigma_honesty(T_map, poses, sigmas, deg, near),
     }
 
