@@ -52,11 +52,18 @@ def v2m_truth_report(
         "map_consistent_rms_m_elsewhere": rms(err[~deg]),
         "map_consistent_rms_m_near_degenerate": rms(err[near]),
         # how many nodes each kind holds, so that error/sigma can be pooled over seeds by node
-        "nodes_at_degenerate": int(deg.sum()),
-        "nodes_near_degenerate": int(near.sum()),
-        "nodes_elsewhere": int((~deg & ~near).sum()),
+        **{f"nodes_{KIND_SUFFIX[k]}": int(m.sum()) for k, m in node_kinds(deg, near).items()},
         **sigma_honesty(T_map, poses, sigmas, deg, near),
     }
+
+
+KIND_SUFFIX = {"degenerate": "at_degenerate", "near": "near_degenerate", "elsewhere": "elsewhere"}
+
+
+def node_kinds(deg: np.ndarray, near: np.ndarray) -> dict[str, np.ndarray]:
+    """The three kinds of node error/sigma is judged at: degenerate, their neighbours (``near``)
+    and elsewhere (neither)."""
+    return {"degenerate": deg, "near": near, "elsewhere": ~deg & ~near}
 
 
 def sigma_honesty(
@@ -74,9 +81,9 @@ def sigma_honesty(
     ratio = e / np.concatenate([s[:, 3:5] for s in sigmas])
     return {
         "map_consistent_error_over_sigma": rms(ratio),
-        "map_consistent_error_over_sigma_at_degenerate": rms(ratio[deg]),
-        "map_consistent_error_over_sigma_near_degenerate": rms(ratio[near]),
-        "map_consistent_error_over_sigma_elsewhere": rms(ratio[~deg & ~near]),
+        **{
+            f"map_consistent_error_over_sigma_{KIND_SUFFIX[k]}": rms(ratio[m]) for k, m in node_kinds(deg, near).items()
+        },
     }
 
 
