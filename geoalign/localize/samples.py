@@ -191,12 +191,14 @@ def flipped(
     automorphism of SE(2) (mirror (x, y, yaw) -> (x, -y, -yaw), turn -> (-x, -y, yaw)), and the
     grids' pixel centres are symmetric about the frame's axes (raster.py), so reversing columns
     and rows is exact."""
+    mirror, turn = bool(flips & MIRROR), bool(flips & TURN)
     target = np.asarray(target, dtype=np.float64)
-    axes: tuple[int, ...] = ()
-    if flips & MIRROR:
-        axes, target = (-1,), target * np.array([1.0, -1.0, -1.0])
-    if flips & TURN:  # reverses the rows and the columns: with a mirror, only the rows
-        axes, target = tuple(sorted({-2, -1} ^ set(axes))), target * np.array([-1.0, -1.0, 1.0])
+    if mirror:
+        target = target * np.array([1.0, -1.0, -1.0])
+    if turn:
+        target = target * np.array([-1.0, -1.0, 1.0])
+    # a mirror reverses the columns, a turn the rows and the columns: both together, the rows only
+    axes = tuple(a for a, reversed_ in ((-2, turn), (-1, mirror != turn)) if reversed_)
     return np.ascontiguousarray(np.flip(online, axes)), np.ascontiguousarray(np.flip(aerial, axes)), target
 
 
