@@ -16,7 +16,9 @@ import argparse
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,8 +32,17 @@ START = (2.0, -2.0, 2.5)
 AXES = (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg"))
 
 
-def tracked(store: str | Path, model: str | Path, out: Path, config: TrackerConfig) -> str:
-    """Every run of ``store`` tracked with ``config``: one line of NEES, losses and pooled metrics."""
+def tracked(
+    store: str | Path,
+    model: str | Path,
+    out: Path,
+    config: TrackerConfig,
+    each: Callable[[Any], None] | None = None,
+    **track_options: Any,
+) -> str:
+    """Every run of ``store`` tracked with ``config``: one line of NEES, losses and pooled metrics.
+    ``each`` sees every run's ``TrackRunResult``; ``track_options`` go to ``api.track_run`` (the
+    baseline's ``modality`` and ``preset``)."""
     parts, nees, losses = [], [], 0
     for run in api.open_store(store).run_names:
         res = api.track_run(
@@ -43,7 +54,10 @@ def tracked(store: str | Path, model: str | Path, out: Path, config: TrackerConf
             out=out / run,
             config=config,
             figure=False,
+            **track_options,
         )
+        if each is not None:
+            each(res)
         parts.append(res.held_out_errors())
         losses += res.report["losses"]
         held = res.report.get("nees_filtered_held_out")  # None: no held-out frame on this run
