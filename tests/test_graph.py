@@ -282,3 +282,36 @@ def test_each_runs_odometry_scale_is_fitted_to_the_truth(clean, drawn_odometry_s
     assert len(fitted) >= 2 and all(abs(f - t) < 0.002 for f, t in zip(fitted, true))
     relative_true, relative_fitted = true[0] / true[1], fitted[0] / fitted[1]
     assert abs(relative_fitted - relative_true) < 0.0005 < abs(relative_true - 1.0)
+
+
+def test_a_large_odometry_scale_error_is_fitted_out_not_kept(tiny_store, drawn_odometry_scales, tmp_path):
+    """The tiny world's odometry stretched by a further 1.5 % (3 sigma of the simulator's draw),
+    loops off (GNSS alone decides each run's length): the three scale fits must take the runs'
+    scale to what GNSS says, i.e. to 1 / (drawn · 1.015) within the 0.2 % GNSS bias allows (as in
+    the test above). The default solves the scales with the poses (graph/scale_fit.py). Fitting
+    them to each solve instead (``scale_joint=False``) stalls more than 0.2 % off: a solve at
+    `odometry_scaled` trusts the odometry's length and moves the scale only a little towards
+    GNSS. Without loops every refinement must still be solved (it once returned the solve before
+    the refit, and both scales were then the first fit's)."""
+    from conftest import copy_of_store
+
+    from geoalign.io.store import StoreWriter
+
+    stretch = 1.015
+    store = copy_of_store(tiny_store, tmp_path / "world")
+    writer = StoreWriter(store.root)
+    for run in store.run_names:
+        odo = store.read_odometry(run)
+        T = odo.T_odom_vehicle.copy()
+        T[:, :3, 3] *= stretch  # every increment's translation, as a scale error does
+        writer.write_odometry(run, odo.t, T)
+    no_loops = dataclasses.replace(CFG, loops=dataclasses.replace(CFG.loops, enabled=False))
+    true = [1.0 / (drawn_odometry_scales[run] * stretch) for run in store.run_names]
+
+    def scale_error(cfg: GraphConfig) -> np.ndarray:
+        result = build_self_consistent_graph(store, cfg)
+        return np.abs(np.array([run.scale for run in result.runs]) - true)
+
+    fitted = scale_error(no_loops)  # the default: the scales solved with the poses
+    stalled = scale_error(dataclasses.replace(no_loops, scale_joint=False))
+    assert fitted.max() < 0.002 < stalled.min()

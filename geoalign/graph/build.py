@@ -22,7 +22,8 @@ import numpy as np
 from geoalign.graph.config import GraphConfig, LoopConfig
 from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
-from geoalign.graph.nodes import RunNodes, refined_odometry, run_nodes
+from geoalign.graph.nodes import RunNodes, refined_odometry, rescaled, run_nodes
+from geoalign.graph.scale_fit import joint_scale_step, without_odometry
 from geoalign.graph.solve import pose_matrices, robust_two_stage
 from geoalign.graph.solver import GraphSolver, graph_solver
 from geoalign.io.checkpoint import Checkpoint
@@ -129,12 +130,19 @@ def _build(store: DatasetStore, cfg: GraphConfig, progress: Progress, checkpoint
         accepted += list(range(len(loops) - len(fake), len(loops)))
     t2 = time.perf_counter()
     estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
+    joint = cfg.scale_joint and not solver.partitioned  # a partitioned graph is never linearised whole
     for _ in range(cfg.scale_refinements):
-        # the odometry's scale error is one constant per run, which a chain of
-        # independent increments can only absorb as loose along-track noise: fit it, then trust
-        # the odometry along-track as much as its random walk deserves
-        T_now = _split(estimate, runs)
-        runs = [refined_odometry(run, T, yaw_rate=cfg.fit_yaw_rate_bias) for run, T in zip(runs, T_now)]
+        # the odometry's scale error is one constant per run, which a chain of independent
+        # increments cannot represent: solve it with the poses (graph/scale_fit.py), or fit it to
+        # the last solve, then trust the odometry along-track as much as its random walk deserves
+        if joint:
+            scales = np.exp(joint_scale_step(runs, estimate, without_odometry(full, runs), cfg))
+            runs = [rescaled(run, float(s) / run.scale) for run, s in zip(runs, scales)]
+        if cfg.fit_yaw_rate_bias or not joint:
+            T_now = _split(estimate, runs)
+            runs = [
+                refined_odometry(run, T, yaw_rate=cfg.fit_yaw_rate_bias, scale=not joint) for run, T in zip(runs, T_now)
+            ]
         graph, _ = base_graph(runs, dataclasses.replace(cfg, odometry=cfg.odometry_scaled))
         estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     timings["final_solve_s"] = time.perf_counter() - t2

@@ -91,9 +91,16 @@ class GraphConfig:
     node_every: int = 1  # one node per this many spins
     estimate_odometry_scale: bool = False  # per run, from the whole GNSS track: mixed results (docs/graph.md)
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
-    # After the loop solve: fit each run's odometry scale to the solved trajectory (GNSS and every
-    # loop hold it), rescale, and solve again with odometry_scaled; repeated this many times (0: off)
-    scale_refinements: int = 3  # the fit converges in ~3 (each solve moves the scale ~1/3 less)
+    # After the loop solve: each run's odometry scale solved with the poses (``scale_joint``,
+    # graph/scale_fit.py: a Gauss-Newton step with the runs' log-scales as variables, under a
+    # prior of scale_prior_sigma), the odometry rescaled and the graph solved again with
+    # odometry_scaled; this many times (0: off). Without ``scale_joint`` the scale is fitted to
+    # the last solve instead, which stalls: a solve that trusts the odometry's length moves it
+    # only ~3 % of the way a round (tiny seed 24: 0.64 % of its 1.07 % left after 3 rounds;
+    # docs/notes/graph.md, "The scale solved with the poses")
+    scale_refinements: int = 3
+    scale_joint: bool = True
+    scale_prior_sigma: float = 0.02  # log-scale; wheel odometry is within ~1 %
     # in the same refinements, fit each run's constant yaw-rate bias (a gyro's) and take it out of
     # the odometry: its random-walk noise cannot follow a heading trend. Off until the alignments
     # and benchmarks downstream are measured with it (docs/notes/vehicle-to-map.md, the gyro's bias)
@@ -121,6 +128,8 @@ class GraphConfig:
             "stack_mb": self.stack_mb,
         }
         bad = [f"{k} = {v}" for k, v in counts.items() if not (isinstance(v, int) and v >= 1)]
+        if not self.scale_prior_sigma > 0:
+            bad.append(f"scale_prior_sigma = {self.scale_prior_sigma} (must be > 0)")
         if self.scale_refinements < 0 or not self.tilt_prior_deg > 0:
             bad.append(f"scale_refinements = {self.scale_refinements}, tilt_prior_deg = {self.tilt_prior_deg}")
         if not (isinstance(self.partition_above_nodes, int) and self.partition_above_nodes >= 1):

@@ -138,8 +138,8 @@ def robust_two_stage(
     hundreds of sigmas would make them all weightless. ``solver``: ``optimize`` or, for Python
     factors, ``optimize_python_factors``. Returns (values, pruned indices, the final graph: ``base``
     plus the kept measurements under Cauchy, for marginals)."""
-    if n == 0:
-        return initial, [], gtsam.NonlinearFactorGraph(base)
+    if n == 0:  # still solved: ``initial`` need not be ``base``'s solution (a refit odometry)
+        return solver(base, initial, max_iterations, stack_mb), [], gtsam.NonlinearFactorGraph(base)
 
     def graph_with(kept: list[int], kernel: str) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph(base)
