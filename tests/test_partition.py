@@ -160,13 +160,16 @@ def test_graph_stage_solves_by_partitions_above_the_threshold(tiny_store, count_
     from geoalign.graph.build import build_self_consistent_graph
 
     calls = count_calls(partition, "solve_partitioned")
-    cfg = GraphConfig(node_every=2, loops=dataclasses.replace(GraphConfig().loops, enabled=False), scale_refinements=1)
+    # the scale fitted to each solve: a partitioned graph is never linearised whole, so it cannot
+    # take the joint scale step (graph/scale_fit.py), and both solves must refine alike
+    loops_off = dataclasses.replace(GraphConfig().loops, enabled=False)
+    cfg = GraphConfig(node_every=2, loops=loops_off, scale_refinements=1, scale_joint=False)
     mono = build_self_consistent_graph(tiny_store, cfg)
     assert not calls  # tiny is far below the default threshold: gtsam's one-piece solve
     part = build_self_consistent_graph(
         tiny_store, dataclasses.replace(cfg, partition_above_nodes=100, partition_cell_m=100.0)
     )
-    assert len(calls) == 1  # the GNSS + odometry solve (no loops: nothing more to solve)
+    assert len(calls) == 2  # the GNSS + odometry solve, then the scale refinement's (no loops)
     for a, b in zip(mono.T, part.T):
         assert np.abs(a[:, :3, 3] - b[:, :3, 3]).max() < 1e-3
     for a, b in zip(mono.sigma, part.sigma):  # the marginals too, at two solutions within 1 mm

@@ -129,7 +129,10 @@ def _build(store: DatasetStore, cfg: GraphConfig, progress: Progress, checkpoint
         loops += fake
         accepted += list(range(len(loops) - len(fake), len(loops)))
     t2 = time.perf_counter()
-    estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
+    pruned: list[int] = []
+    full = graph
+    if accepted:  # without loops the graph is the one just solved
+        estimate, pruned, full = _solve_with_loops(graph, estimate, runs, loops, accepted, cfg, solver)
     joint = cfg.scale_joint and not solver.partitioned  # a partitioned graph is never linearised whole
     for _ in range(cfg.scale_refinements):
         # the odometry's scale error is one constant per run, which a chain of independent
