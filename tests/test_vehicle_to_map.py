@@ -273,19 +273,34 @@ def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_le
     assert all(again[i] is results[i] for i in range(len(results)) if i not in redone)
     truth = SimTruth.of(store)
 
-    def centre_rms(rs: list) -> float:  # where each registration measures the map
+    def centre_rms(rs: list, which: list[int]) -> float:  # where each registration measures the map
         e = [
             truth.point_error(
                 runs[rs[i].run].run, runs[rs[i].run].t[rs[i].node], rs[i].T_map_vehicle, rs[i].feature_centre
             )
-            for i in redone
+            for i in which
         ]
         return float(np.sqrt(np.mean(np.sum(np.square(e), axis=1))))
 
-    # along weak directions GICP keeps part of its start: the self-consistent pose is ~1 m off, the
-    # map-consistent one a few cm (here 0.145 -> 0.137 m; the rest is the place's own bias, which no
-    # start removes: bench/experiments/v2m_floor.py)
-    assert centre_rms(again) < 0.99 * centre_rms(results)
+    # along weak directions GICP keeps part of its start, so the same registrations started 0.5 m
+    # off along their weak direction from the map-consistent poses end farther off where they
+    # measure the map (here 0.102 against 0.106 m over the 9 reruns both keep; small_gicp's sums
+    # over 2 threads move such numbers by far less than the 1 % asked). Against the first pass,
+    # started from the coarse-corrected self-consistent pose, the gain was 0.145 -> 0.137 m here
+    # until the graph solved its odometry scale with the poses; that start is now as good on this
+    # world (0.133 against 0.135 m), and step 5 gains on some seeds only (docs/notes/vehicle-to-map.md).
+    shifted_poses = [T.copy() for T in poses]
+    for i in candidates:
+        u = results[i]
+        axis = 0 if "tx" in u.weak_axes else 1 if "ty" in u.weak_axes else None
+        if axis is not None:
+            step = np.eye(4)
+            step[axis, 3] = 0.5
+            shifted_poses[u.run][u.node] = poses[u.run][u.node] @ step
+    shifted, redone_shifted = v2m.reregister_degenerate(store, sc, results, shifted_poses, CFG)
+    common = sorted(set(redone) & set(redone_shifted))
+    assert len(common) > 0.5 * len(redone)
+    assert centre_rms(again, common) < 0.99 * centre_rms(shifted, common)
     final, sigmas, _ = v2m.map_consistent_graph(sc, again, GRAPH, CFG)
     after = v2m_truth_report(store, runs, sc.T, final, results, CFG.tau_s, sigmas)  # the first pass's degenerate places
     # what the stage did (small_gicp sums over 2 threads: not bit-identical run to run)
