@@ -337,10 +337,21 @@ def _translation(c: np.ndarray) -> np.ndarray:
     return T
 
 
-def solve_tile_graph(grid: TileGrid, tiles: list[TileResult], cfg: MapToVehicleConfig) -> np.ndarray:
-    """Solved transforms K_i (N,4,4) in the local frame (aerial point -> vehicle-map point)."""
+def tile_key(k: int) -> int:
+    """The gtsam key of tile k's variable ``Y_k``."""
+    return gtsam.symbol("t", k)
+
+
+def solve_tile_graph(
+    grid: TileGrid,
+    tiles: list[TileResult],
+    cfg: MapToVehicleConfig,
+    extra: gtsam.NonlinearFactorGraph | None = None,
+) -> np.ndarray:
+    """Solved transforms K_i (N,4,4) in the local frame (aerial point -> vehicle-map point);
+    ``extra``: more factors on the tiles' variables (``tile_key``), for experiments."""
     C = np.array([_translation(t.center) for t in tiles])
-    key = lambda k: gtsam.symbol("t", k)  # noqa: E731
+    key = tile_key
     graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
     weak = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[np.deg2rad(cfg.prior_sigma_deg)] * 3, [cfg.prior_sigma_m] * 3])
     smooth = gtsam.noiseModel.Diagonal.Sigmas(
@@ -356,6 +367,8 @@ def solve_tile_graph(grid: TileGrid, tiles: list[TileResult], cfg: MapToVehicleC
             graph.add(gtsam.PriorFactorPose3(key(t.index), gtsam.Pose3(C[t.index] @ t.K_center), model))
     for a, b in grid.neighbour_pairs():
         graph.add(gtsam.BetweenFactorPose3(key(a), key(b), gtsam.Pose3(invert(C[a]) @ C[b]), smooth))
+    if extra is not None:
+        graph.push_back(extra)
     values = optimize(graph, initial, cfg.max_iterations, cfg.stack_mb)
     return np.array([values.atPose3(key(t.index)).matrix() @ invert(C[t.index]) for t in tiles])
 
