@@ -284,11 +284,11 @@ def test_degenerate_nodes_registered_again_from_the_map_consistent_poses_keep_le
 
     # along weak directions GICP keeps part of its start, so the same registrations started 0.5 m
     # off along their weak direction from the map-consistent poses end farther off where they
-    # measure the map (here 0.102 against 0.106 m over the 9 reruns both keep; small_gicp's sums
-    # over 2 threads move such numbers by far less than the 1 % asked). Against the first pass,
+    # measure the map (here 0.102 against 0.106 m over the 9 reruns both keep; the 1 % is room for
+    # small_gicp's sums over 2 threads, which are not bit-identical run to run). Against the first pass,
     # started from the coarse-corrected self-consistent pose, the gain was 0.145 -> 0.137 m here
     # until the graph solved its odometry scale with the poses; that start is now as good on this
-    # world (0.133 against 0.135 m), and step 5 gains on some seeds only (docs/notes/vehicle-to-map.md).
+    # world (0.133 against 0.135 m), and step 5 gains on some seeds only (docs/notes/vehicle-to-map.md, step 5).
     shifted_poses = [T.copy() for T in poses]
     for i in candidates:
         u = results[i]
