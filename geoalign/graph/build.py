@@ -20,7 +20,14 @@ import gtsam
 import numpy as np
 
 from geoalign.graph.config import GraphConfig, LoopConfig
-from geoalign.graph.factors import between_mahalanobis2, gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.factors import (
+    between_mahalanobis2,
+    gnss_factor,
+    loop_factor,
+    node_key,
+    odometry_chain,
+    odometry_increments,
+)
 from geoalign.graph.loops import LoopClosure, SubmapCache, find_candidates, inject_false_loops, verify_candidate
 from geoalign.graph.nodes import RunNodes, refined_odometry, rescaled, run_nodes
 from geoalign.graph.scale_fit import joint_scale_step, without_odometry
@@ -59,20 +66,12 @@ def base_graph(runs: list[RunNodes], cfg: GraphConfig) -> tuple[gtsam.NonlinearF
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for r, run in enumerate(runs):
         last_gnss = -np.inf
-        for k in range(len(run)):
-            key = node_key(r, k)
+        keys = [node_key(r, k) for k in range(len(run))]
+        odometry = odometry_chain(keys, *odometry_increments(run.T_odom, run.t, cfg.odometry))
+        for k, key in enumerate(keys):
             values.insert(key, gtsam.Pose3(run.T_init[k]))
             if k > 0:
-                graph.add(
-                    odometry_factor(
-                        node_key(r, k - 1),
-                        key,
-                        run.T_odom[k - 1],
-                        run.T_odom[k],
-                        float(run.t[k] - run.t[k - 1]),
-                        cfg.odometry,
-                    )
-                )
+                graph.add(odometry[k - 1])
             if np.isfinite(run.gnss_xyz[k, 0]) and run.t[k] - last_gnss >= cfg.gnss.every_s - 1e-6:
                 graph.add(gnss_factor(key, run.gnss_xyz[k], run.gnss_sigma[k], cfg.gnss))
                 last_gnss = run.t[k]

@@ -18,12 +18,13 @@ def node_key(run_index: int, node: int) -> int:
     )
 
 
-def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise) -> np.ndarray:
-    """[rx, ry, rz, tx, ty, tz] sigmas of the increment from odometry pose a to b."""
-    dist = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
-    tilt = np.deg2rad(noise.tilt_deg)
-    yaw = np.deg2rad(noise.floor_deg + noise.yaw_deg_per_s * dt)
-    return np.array(
+def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float | np.ndarray, noise: OdometryNoise) -> np.ndarray:
+    """[rx, ry, rz, tx, ty, tz] sigmas of the increment from odometry pose a to b: (6,) for one
+    pair of (4,4) poses, (N,6) for N pairs."""
+    dist = np.linalg.norm(np.asarray(T_b)[..., :3, 3] - np.asarray(T_a)[..., :3, 3], axis=-1)
+    tilt = np.full_like(dist, np.deg2rad(noise.tilt_deg))
+    yaw = np.broadcast_to(np.deg2rad(noise.floor_deg + noise.yaw_deg_per_s * np.asarray(dt, dtype=float)), dist.shape)
+    return np.stack(
         [
             tilt,
             tilt,
@@ -31,13 +32,24 @@ def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: Odometry
             noise.floor_m + noise.translation_per_m * dist,
             noise.floor_m + noise.lateral_per_m * dist,
             noise.floor_m + noise.vertical_per_m * dist,
-        ]
+        ],
+        axis=-1,
     )
 
 
-def odometry_factor(k_a: int, k_b: int, T_a: np.ndarray, T_b: np.ndarray, dt: float, noise: OdometryNoise):
-    model = gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(T_a, T_b, dt, noise))
-    return gtsam.BetweenFactorPose3(k_a, k_b, gtsam.Pose3(invert(T_a) @ T_b), model)
+def odometry_increments(T_odom: np.ndarray, t: np.ndarray, noise: OdometryNoise) -> tuple[np.ndarray, np.ndarray]:
+    """A run's consecutive odometry increments ``Z_k = T_{k-1}⁻¹ T_k`` (N-1,4,4) and their sigmas
+    (N-1,6), computed for the whole chain at once."""
+    return invert(T_odom[:-1]) @ T_odom[1:], odometry_sigmas(T_odom[:-1], T_odom[1:], np.diff(t), noise)
+
+
+def odometry_chain(keys: list[int], Z: np.ndarray, sigmas: np.ndarray) -> list:
+    """One run's odometry chain: a between factor from each of ``keys`` to the next, with the
+    increments ``Z`` and ``sigmas`` of ``odometry_increments``."""
+    return [
+        gtsam.BetweenFactorPose3(keys[k], keys[k + 1], gtsam.Pose3(Z[k]), gtsam.noiseModel.Diagonal.Sigmas(sigmas[k]))
+        for k in range(len(Z))
+    ]
 
 
 def gnss_sigma(reported: np.ndarray, noise: GnssNoise) -> np.ndarray:

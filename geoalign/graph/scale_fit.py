@@ -16,9 +16,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from geoalign.geometry import invert
 from geoalign.graph.config import GraphConfig
-from geoalign.graph.factors import node_key, odometry_factor, odometry_sigmas
+from geoalign.graph.factors import node_key, odometry_chain, odometry_increments
 from geoalign.graph.nodes import RunNodes
 
 
@@ -35,18 +34,23 @@ def joint_scale_step(
     weak prior (``cfg.scale_prior_sigma``) on each run's total log-scale keeps a run that nothing
     else measures along-track at its odometry's own length."""
     linear = others.linearize(values)
+    unit = gtsam.noiseModel.Unit.Create(6)
     for r, run in enumerate(runs):
         s = scale_key(r)
-        for k in range(1, len(run)):
-            a, b = node_key(r, k - 1), node_key(r, k)
-            T_a, T_b = run.T_odom[k - 1], run.T_odom[k]
-            dt = float(run.t[k] - run.t[k - 1])
-            factor = odometry_factor(a, b, T_a, T_b, dt, cfg.odometry_scaled).linearize(values)
-            A, rhs = factor.jacobian()
-            Z = invert(T_a) @ T_b
-            column = -np.r_[0.0, 0.0, 0.0, Z[:3, :3].T @ Z[:3, 3]] / odometry_sigmas(T_a, T_b, dt, cfg.odometry_scaled)
+        keys = [node_key(r, k) for k in range(len(run))]
+        Z, sigmas = odometry_increments(run.T_odom, run.t, cfg.odometry_scaled)
+        chain = gtsam.NonlinearFactorGraph()
+        for factor in odometry_chain(keys, Z, sigmas):
+            chain.add(factor)
+        whitened = chain.linearize(values)  # one call for the whole chain, in chain order
+        # d(error)/d(log-scale) of each increment, whitened: -(0, Rᵀt) / sigma
+        columns = np.zeros((len(Z), 6))
+        columns[:, 3:] = -np.einsum("kji,kj->ki", Z[:, :3, :3], Z[:, :3, 3])
+        columns /= sigmas
+        for k in range(len(Z)):
+            A, rhs = whitened.at(k).jacobian()
             linear.push_back(
-                gtsam.JacobianFactor(a, A[:, :6], b, A[:, 6:], s, column[:, None], rhs, gtsam.noiseModel.Unit.Create(6))
+                gtsam.JacobianFactor(keys[k], A[:, :6], keys[k + 1], A[:, 6:], s, columns[k][:, None], rhs, unit)
             )
         x = np.log(run.scale)
         linear.push_back(

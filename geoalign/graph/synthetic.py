@@ -9,7 +9,7 @@ import numpy as np
 
 from geoalign.geometry import pose_from_xyz_rpy
 from geoalign.graph.config import GnssNoise, OdometryNoise
-from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_factor
+from geoalign.graph.factors import gnss_factor, loop_factor, node_key, odometry_chain, odometry_increments
 
 
 def circle_laps(n: int, seed: int = 0) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
@@ -30,12 +30,12 @@ def circle_laps(n: int, seed: int = 0) -> tuple[gtsam.NonlinearFactorGraph, gtsa
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     lap = int(round(2 * np.pi * 100))
     cov = np.diag([1e-4] * 3 + [0.02] * 3) ** 2
+    keys = [node_key(0, k) for k in range(n)]
+    odometry = odometry_chain(keys, *odometry_increments(T_odom, 0.1 * np.arange(n), OdometryNoise()))
     for k in range(n):
-        values.insert(node_key(0, k), gtsam.Pose3(T_odom[k]))
+        values.insert(keys[k], gtsam.Pose3(T_odom[k]))
         if k:
-            graph.add(
-                odometry_factor(node_key(0, k - 1), node_key(0, k), T_odom[k - 1], T_odom[k], 0.1, OdometryNoise())
-            )
+            graph.add(odometry[k - 1])
         if k % 10 == 0:
             graph.add(gnss_factor(node_key(0, k), T[k, :3, 3] + rng.normal(0, 0.3, 3), np.full(3, 0.05), GnssNoise()))
         if k % 20 == 0 and k >= lap:
