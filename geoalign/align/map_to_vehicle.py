@@ -351,7 +351,6 @@ def solve_tile_graph(
     """Solved transforms K_i (N,4,4) in the local frame (aerial point -> vehicle-map point);
     ``extra``: more factors on the tiles' variables (``tile_key``), for experiments."""
     C = np.array([_translation(t.center) for t in tiles])
-    key = tile_key
     graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
     weak = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[np.deg2rad(cfg.prior_sigma_deg)] * 3, [cfg.prior_sigma_m] * 3])
     smooth = gtsam.noiseModel.Diagonal.Sigmas(
@@ -360,17 +359,17 @@ def solve_tile_graph(
     huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
     for t in tiles:
         Ck = gtsam.Pose3(C[t.index])
-        initial.insert(key(t.index), Ck)
-        graph.add(gtsam.PriorFactorPose3(key(t.index), Ck, weak))
+        initial.insert(tile_key(t.index), Ck)
+        graph.add(gtsam.PriorFactorPose3(tile_key(t.index), Ck, weak))
         if t.status == "accepted":
             model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(t.covariance))
-            graph.add(gtsam.PriorFactorPose3(key(t.index), gtsam.Pose3(C[t.index] @ t.K_center), model))
+            graph.add(gtsam.PriorFactorPose3(tile_key(t.index), gtsam.Pose3(C[t.index] @ t.K_center), model))
     for a, b in grid.neighbour_pairs():
-        graph.add(gtsam.BetweenFactorPose3(key(a), key(b), gtsam.Pose3(invert(C[a]) @ C[b]), smooth))
+        graph.add(gtsam.BetweenFactorPose3(tile_key(a), tile_key(b), gtsam.Pose3(invert(C[a]) @ C[b]), smooth))
     if extra is not None:
         graph.push_back(extra)
     values = optimize(graph, initial, cfg.max_iterations, cfg.stack_mb)
-    return np.array([values.atPose3(key(t.index)).matrix() @ invert(C[t.index]) for t in tiles])
+    return np.array([values.atPose3(tile_key(t.index)).matrix() @ invert(C[t.index]) for t in tiles])
 
 
 def blended_displacement(grid: TileGrid, K: np.ndarray, xyz: np.ndarray) -> np.ndarray:
