@@ -15,6 +15,7 @@ or ``graphs/<name>/poses.parquet`` in the store).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from pathlib import Path
@@ -24,6 +25,7 @@ import numpy as np
 
 from geoalign.align.map_to_vehicle import MapToVehicleConfig
 from geoalign.align.map_to_vehicle_stage import run_map_to_vehicle_stage
+from geoalign.align.orthophoto import read_aligned_orthophoto
 from geoalign.align.vehicle_to_map import VehicleToMapConfig
 from geoalign.align.vehicle_to_map_stage import run_vehicle_to_map_stage
 from geoalign.errors import GeoalignError
@@ -31,7 +33,7 @@ from geoalign.evaluate.truth import truth_judge
 from geoalign.evaluate.truth.labels import truth_labels, world_truth_labels
 from geoalign.graph.config import GraphConfig
 from geoalign.graph.stage import read_trajectories, run_graph_stage
-from geoalign.io.raster import read_raster
+from geoalign.io.raster import Raster, read_raster
 from geoalign.io.stage import STAGES, StageOutcome
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
@@ -107,18 +109,27 @@ def align(
 # --- labels ------------------------------------------------------------------------------------
 
 
-def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource:
-    """The label source named by ``spec`` (see the module docstring)."""
+def resolve_labels(store: DatasetStore, spec: str, modality: str, orthophoto: str = "delivered") -> LabelSource:
+    """The label source named by ``spec`` (see the module docstring). ``orthophoto``: the one the
+    ``truth`` labels carry, "delivered" or "vehicle-to-map" (the stage's aligned orthophoto, with
+    the truth then in the DSM's frame for every modality): a model is judged on the orthophoto it
+    was trained on (``Localizer.orthophoto``)."""
     check_modality(modality)
     if spec == "truth":
-        return truth_labels(store, modality)
+        aligned = aligned_orthophoto(store) if orthophoto == "vehicle-to-map" and "rgb" in modality else None
+        return truth_labels(store, modality, orthophoto=aligned)
     if spec == "world":
         return world_truth_labels(store, modality)
     if spec == "map-to-vehicle":
         return warped_map_labels(store, modality)
     if spec in LABEL_SOURCES:
         stage = LABEL_SOURCES[spec]
-        return labels_from_trajectories(store, STAGES[stage].folder, read_trajectories(store, stage), modality)
+        source = labels_from_trajectories(store, STAGES[stage].folder, read_trajectories(store, stage), modality)
+        if spec == "vehicle-to-map" and "rgb" in modality:
+            aligned = read_aligned_orthophoto(store.root / STAGES[stage].relative)
+            if aligned is not None:  # the imagery in the DSM's frame, as the poses are
+                return dataclasses.replace(source, rgb=aligned, orthophoto="vehicle-to-map")
+        return source
     path = Path(spec)
     if path.suffix == ".parquet":
         if not path.is_file():
@@ -134,6 +145,17 @@ def resolve_labels(store: DatasetStore, spec: str, modality: str) -> LabelSource
     )
 
 
+def aligned_orthophoto(store: DatasetStore) -> Raster:
+    """Vehicle-to-map's orthophoto, aligned to its map-consistent poses (align/orthophoto.py)."""
+    aligned = read_aligned_orthophoto(store.root / STAGES["vehicle-to-map"].relative)
+    if aligned is None:
+        raise GeoalignError(
+            f"{store.root}: no aligned orthophoto under {STAGES['vehicle-to-map'].relative}: run "
+            "`geoalign align --method vehicle-to-map` on a store with an orthophoto (the model was trained on one)"
+        )
+    return aligned
+
+
 def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
     """Map-to-vehicle labels: the self-consistent poses with the aerial rasters warped to them."""
     warped = store.root / STAGES["map-to-vehicle"].relative
@@ -144,9 +166,10 @@ def warped_map_labels(store: DatasetStore, modality: str) -> LabelSource:
     rgb = read_raster(warped / "rgb.tif") if "rgb" in modality else None
     dsm = read_raster(warped / "dsm.tif")
     poses = read_trajectories(store, "graph")
-    return labels_from_trajectories(
+    source = labels_from_trajectories(
         store, "map-to-vehicle", poses, modality, dsm=dsm, rgb=rgb, truth_frame="self-consistent"
     )
+    return dataclasses.replace(source, orthophoto="map-to-vehicle")
 
 
 # --- the localizer -----------------------------------------------------------------------------
@@ -227,6 +250,11 @@ def load_model(model: str | os.PathLike, *, modality: str | None = None, preset:
     return loaded, loaded.cfg, loaded.modality
 
 
+def model_orthophoto(model: Any) -> str:
+    """The orthophoto a model was trained on ("delivered" for the NCC baseline)."""
+    return getattr(model, "orthophoto", "delivered")
+
+
 def evaluate_localizer(
     *,
     store: StoreLike,
@@ -248,7 +276,7 @@ def evaluate_localizer(
 
     s = open_store(store)
     net, cfg, modality = load_model(model, modality=modality, preset=preset)
-    source = resolve_labels(s, labels, modality)
+    source = resolve_labels(s, labels, modality, orthophoto=model_orthophoto(net))
     result = evaluate(
         s,
         net,
@@ -286,7 +314,7 @@ def localize_spin(
 
     s = open_store(store)
     net, cfg, modality = load_model(model, modality=modality, preset=preset)
-    source = resolve_labels(s, labels, modality)
+    source = resolve_labels(s, labels, modality, orthophoto=model_orthophoto(net))
     t_spin = s.spins(run).timestamps
     if not 0 <= spin < len(t_spin):
         raise GeoalignError(f"spin {spin} out of range: run {run} has {len(t_spin)} spins")
@@ -334,7 +362,7 @@ def track_run(
     if run not in s.run_names:
         raise GeoalignError(f"unknown run {run!r}; the store has {', '.join(s.run_names)}")
     net, _, modality = load_model(model, modality=modality, preset=preset)
-    source = resolve_labels(s, labels, modality)
+    source = resolve_labels(s, labels, modality, orthophoto=model_orthophoto(net))
     model_dir = None if str(model) == "baseline" else Path(model)
     name = safe_name(f"track-{run}-{Path(model).name}")
     return run_track(

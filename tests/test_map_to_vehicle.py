@@ -159,7 +159,9 @@ def test_the_warped_map_agrees_with_the_vehicle_frame(staged):
     assert report["tiles_with_data"] >= 20 and report["tiles"] > report["tiles_with_data"]
     assert report["residual_rms_m"] < 0.15, report
     assert report["residual_rms_m"] < 0.3 * report["unaligned_rms_m"]
-    assert report["residual_rgb_rms_m"] < report["unaligned_rgb_rms_m"]
+    # the orthophoto by its own warp (align/orthophoto.py), not the DSM's alone: tiny seed 3 0.736 -> 0.118 m
+    assert report["orthophoto_aligned"]
+    assert report["residual_rgb_rms_m"] < min(0.25, 0.4 * report["unaligned_rgb_rms_m"])
     # no seams: the warp changes by far less than the DSM's 0.1 m noise from one pixel to the next,
     # where warping each tile on its own would step
     assert report["max_border_step_m"] < 0.05

@@ -24,6 +24,7 @@ import gtsam
 import numpy as np
 
 from geoalign.align.coarse_start import CoarseStartConfig
+from geoalign.align.orthophoto import OrthophotoConfig
 from geoalign.align.vehicle_map import VehicleMapConfig
 from geoalign.displacement import DisplacementField
 from geoalign.errors import GeoalignError
@@ -52,6 +53,9 @@ class MapToVehicleConfig:
     # a wide coarse search first (align/coarse_start.py): tiles start from the voted offset, so
     # a vehicle map 2-5 m off the DSM is still inside GICP's basin
     coarse: CoarseStartConfig = field(default_factory=lambda: CoarseStartConfig(every=1))
+    # the orthophoto's own misregistration is not the DSM's: it is aligned to the drives' frame by
+    # the road markings the LiDAR sees (align/orthophoto.py), not warped by the DSM's field
+    orthophoto: OrthophotoConfig = field(default_factory=OrthophotoConfig)
     # each tile is registered over a window this many tiles wide around its centre (DSM and vehicle
     # points), not over the tile alone: a 32 m tile is often bare road or one wall, its yaw poorly
     # held (0.2-0.5 deg against a truth-placed vehicle map) and its xy errors 0.1-0.2 m; a 64 m

@@ -1,6 +1,7 @@
 """The map-to-vehicle stage: vehicle map -> tiles -> GICP -> tile graph -> warped aerial map, and
 ``aligned/map_to_vehicle/`` (dsm.tif, rgb.tif, dsm.laz, warp_field.tif, tiles.parquet,
-correction_field.png, overlay.png, report.json, config.yaml, meta.json).
+correction_field.png, overlay.png, report.json, config.yaml, meta.json; with an orthophoto also
+orthophoto_shift.tif, orthophoto_windows.parquet and orthophoto.png: its own warp).
 
 The labels this alignment gives the localizer are the *self-consistent* poses together with the
 warped rasters. The report holds what can be measured without truth; a truth ``judge``
@@ -15,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rasterio.transform import Affine
 
 from geoalign.align.coarse_start import tile_starts
 from geoalign.align.map_to_vehicle import (
@@ -30,8 +30,9 @@ from geoalign.align.map_to_vehicle import (
     warp_field,
 )
 from geoalign.align.map_to_vehicle_figure import draw_map_to_vehicle
+from geoalign.align.orthophoto import OrthophotoAlignment, align_orthophoto, write_orthophoto_alignment
 from geoalign.align.vehicle_map import build_vehicle_map
-from geoalign.align.warp import warp_points, warp_raster
+from geoalign.align.warp import field_raster, warp_points, warp_raster
 from geoalign.config import to_dict
 from geoalign.displacement import DisplacementField, field_from_raster
 from geoalign.graph.stage import read_trajectories
@@ -62,6 +63,7 @@ class MapToVehicleResult:
     K: np.ndarray  # (tiles, 4,4) solved tile corrections
     field: DisplacementField  # the per-pixel warp, aerial -> vehicle frame
     cfg: MapToVehicleConfig
+    orthophoto: OrthophotoAlignment | None = None  # the orthophoto's own warp (align/orthophoto.py)
 
 
 def run_map_to_vehicle_stage(
@@ -126,27 +128,44 @@ def align_map_to_vehicle(
     tiles = register_tiles(source, origin, vehicle, grid, cfg, progress, executor, starts)
     K = solve_tile_graph(grid, tiles, cfg)
     field = warp_field(grid, K, dsm, origin, cfg.field_spacing_m)
-    return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg)
+    orthophoto = None
+    if cfg.orthophoto.enabled and "rgb" in store.meta.aerial:
+        # from the DSM's warp: the orthophoto shares much of the DSM's misregistration, and the
+        # tiles follow the drives' frame closer than the orthophoto's windows can
+        orthophoto = align_orthophoto(store, poses, cfg.orthophoto, progress, start=field)
+    return MapToVehicleResult(sc, vehicle, dsm, grid, tiles, K, field, cfg, orthophoto)
 
 
 def write_map_to_vehicle(
     store: DatasetStore, result: MapToVehicleResult, folder: Path, progress: Progress
 ) -> dict[str, Any]:
-    _write_warped(store, result.dsm, result.field, folder, progress)
-    write_raster(folder / "warp_field.tif", _field_raster(result.field, store.origin, result.dsm.crs))
+    _write_warped(store, result.dsm, result.field, folder, progress, result.orthophoto)
+    write_raster(folder / "warp_field.tif", field_raster(result.field, store.origin, result.dsm.crs))
     write_table(folder / "tiles.parquet", tile_table(result.grid, result.tiles, result.K))
     draw_map_to_vehicle(store, result.grid, result.tiles, result.K, result.field, result.vehicle, result.dsm, folder)
     return m2v_report(result)
 
 
-def _write_warped(store: DatasetStore, dsm: Raster, field: DisplacementField, out: Path, progress: Progress) -> None:
+def _write_warped(
+    store: DatasetStore,
+    dsm: Raster,
+    field: DisplacementField,
+    out: Path,
+    progress: Progress,
+    orthophoto: OrthophotoAlignment | None,
+) -> None:
+    """The DSM and its points warped by the tile field; the orthophoto by its own warp where one
+    was found (``orthophoto``), else by the DSM's."""
     origin = store.origin
     names = ["dsm"] + [k for k in ("rgb", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()]
     with progress.stage("warp aerial map", len(names)) as stage:
         write_raster(out / "dsm.tif", warp_raster(dsm, field, origin, add_dz=True))
         stage.advance()
         if "rgb" in names:
-            write_raster(out / "rgb.tif", warp_raster(store.read_rgb(), field, origin, add_dz=False))
+            if orthophoto is not None:
+                write_orthophoto_alignment(store, orthophoto, out)
+            if orthophoto is None or orthophoto.field is None:
+                write_raster(out / "rgb.tif", warp_raster(store.read_rgb(), field, origin, add_dz=False))
             stage.advance()
         if "dsm_points" in names:
             xyz, crs, extra = read_laz(store.root / AERIAL_FILES["dsm_points"])
@@ -155,12 +174,6 @@ def _write_warped(store: DatasetStore, dsm: Raster, field: DisplacementField, ou
                 out / "dsm.laz", store.to_map(moved), crs or store.meta.crs, classification=extra.get("classification")
             )
             stage.advance()
-
-
-def _field_raster(field: DisplacementField, origin: np.ndarray, crs: str) -> Raster:
-    bands, (west, north, size) = field.north_up()
-    transform = Affine(size, 0.0, west + origin[0], 0.0, -size, north + origin[1])
-    return Raster(bands.astype(np.float32), transform, crs, None, ("dx", "dy", "dz"))
 
 
 def read_warp_field(store: DatasetStore) -> DisplacementField:
@@ -214,4 +227,5 @@ def m2v_report(result: MapToVehicleResult) -> dict[str, Any]:
         "tiles_degenerate": sum(1 for t in tiles if t.status == "accepted" and t.degenerate),
         "max_border_step_m": blended,
         "per_tile_warp_border_step_m": seam,
+        **(result.orthophoto.report() if result.orthophoto is not None else {}),
     }

@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from geoalign.align.coarse_start import CoarseStartConfig
 from geoalign.align.correction_field import FieldConfig, map_pose_sigmas_of_runs, map_poses, solve_with_field
 from geoalign.align.node_result import NodeResult
+from geoalign.align.orthophoto import OrthophotoConfig
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses, invert, wrap_angle, yaw_of
 from geoalign.graph.build import base_graph
@@ -58,6 +59,9 @@ class VehicleToMapConfig:
     # a wide coarse search first, so that a graph 2-5 m off the map still starts GICP inside its
     # basin (align/coarse_start.py)
     coarse: CoarseStartConfig = field(default_factory=CoarseStartConfig)
+    # the orthophoto has its own misregistration: aligned to the map-consistent poses by the road
+    # markings the LiDAR sees (align/orthophoto.py), so that imagery and DSM agree in the labels
+    orthophoto: OrthophotoConfig = field(default_factory=OrthophotoConfig)
     huber_k: float = 3.0
     cauchy_k: float = 2.0
     prune_chi2: float = 30.0

@@ -1,6 +1,8 @@
 """The vehicle-to-map stage: register nodes (resumable), solve the map-consistent graph, and write
 ``aligned/vehicle_to_map/`` (poses.parquet with sigmas, nodes.parquet, first_pass.parquet,
-coarse_start.parquet, corrections.png, overlay.png, report.json, config.yaml, meta.json).
+coarse_start.parquet, corrections.png, overlay.png, report.json, config.yaml, meta.json; where the
+store has an orthophoto: rgb.tif, that orthophoto aligned to the map-consistent poses, with
+orthophoto_shift.tif, orthophoto_windows.parquet and orthophoto.png).
 
 The report holds what can be measured without truth; a truth ``judge`` (evaluate/truth/) adds
 errors against the simulator's truth when the caller passes one.
@@ -17,6 +19,7 @@ import numpy as np
 
 from geoalign.align.coarse_start import CoarseStart, coarse_start, moved_graph
 from geoalign.align.node_result import NodeResult
+from geoalign.align.orthophoto import OrthophotoAlignment, align_orthophoto, write_orthophoto_alignment
 from geoalign.align.vehicle_to_map import (
     VehicleToMapConfig,
     correction,
@@ -61,6 +64,7 @@ class VehicleToMapResult:
     cfg: VehicleToMapConfig
     coarse: CoarseStart | None = None  # where the registrations started (align/coarse_start.py)
     target: RegistrationDsm | None = None  # the DSM registered against (registration/dsm_target.py)
+    orthophoto: OrthophotoAlignment | None = None  # the orthophoto moved onto the poses (align/orthophoto.py)
 
     def trajectories(self) -> TrajectorySet:
         runs = self.sc.runs
@@ -109,7 +113,11 @@ def vehicle_to_map_inputs(store: DatasetStore, cfg: VehicleToMapConfig, graph_cf
             [sc_dir / "poses.parquet", sc_dir / "loop_closures.parquet"], store_root=store.root
         ),
         "aerial": digest_files(
-            [store.root / AERIAL_FILES[k] for k in ("dsm", "dsm_points") if (store.root / AERIAL_FILES[k]).is_file()],
+            [
+                store.root / AERIAL_FILES[k]
+                for k in ("dsm", "dsm_points", "rgb")
+                if (store.root / AERIAL_FILES[k]).is_file()
+            ],
             store_root=store.root,
         ),
         "config": digest_config(dataclasses.asdict(cfg)),
@@ -159,7 +167,12 @@ def align_vehicle_to_map(
         poses, sigmas, pruned = map_consistent_graph(
             start.sc, results, graph_cfg, cfg, executor=ex, target_from_points=target[1].from_points
         )
-    return VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start, target[1])
+    result = VehicleToMapResult(sc, poses, sigmas, results, first_pass, pruned, again, cfg, start, target[1])
+    if cfg.orthophoto.enabled and "rgb" in store.meta.aerial:
+        trajectories = result.trajectories()
+        moved = align_orthophoto(store, {tr.run: (tr.t, tr.T) for tr in trajectories}, cfg.orthophoto, progress)
+        result = dataclasses.replace(result, orthophoto=moved)
+    return result
 
 
 def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
@@ -168,6 +181,8 @@ def write_vehicle_to_map(store: DatasetStore, result: VehicleToMapResult, folder
     write_table(folder / "first_pass.parquet", NodeResult.to_columns(result.first_pass))
     write_table(folder / "coarse_start.parquet", coarse_start_table(result))
     draw_vehicle_to_map(store, result.sc, result.poses, result.results, result.cfg, folder)
+    if result.orthophoto is not None:
+        write_orthophoto_alignment(store, result.orthophoto, folder)
     return v2m_report(result)
 
 
@@ -263,6 +278,7 @@ def v2m_report(result: VehicleToMapResult) -> dict[str, Any]:
         "degenerate": sum(1 for u in first if u.degenerate),
         **(result.coarse.report() if result.coarse is not None else {}),
         **(target_report(result.target) if result.target is not None else {}),
+        **(result.orthophoto.report() if result.orthophoto is not None else {}),
     }
 
 

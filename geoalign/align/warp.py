@@ -9,6 +9,7 @@ raster never needs several full-size float64 copies at once.
 from __future__ import annotations
 
 import numpy as np
+from rasterio.transform import Affine
 
 from geoalign.displacement import DisplacementField
 from geoalign.io.raster import Raster
@@ -55,3 +56,11 @@ def _cast(values: np.ndarray, like: Raster) -> np.ndarray:
 def warp_points(xyz_local: np.ndarray, field: DisplacementField) -> np.ndarray:
     """Points (N,3) moved by the field: a -> a + d(a)."""
     return field.apply(np.asarray(xyz_local, dtype=np.float64))
+
+
+def field_raster(field: DisplacementField, origin: np.ndarray, crs: str) -> Raster:
+    """The field as a north-up GeoTIFF-ready raster (bands dx, dy, dz at the grid nodes, map
+    coordinates); ``displacement.field_from_raster`` reads it back."""
+    bands, (west, north, size) = field.north_up()
+    transform = Affine(size, 0.0, west + origin[0], 0.0, -size, north + origin[1])
+    return Raster(bands.astype(np.float32), transform, crs, None, ("dx", "dy", "dz"))

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from geoalign.api import resolve_labels
 from geoalign.evaluate.benchmark_plan import BenchmarkResult, ModelOutcome, model_name
 from geoalign.evaluate.metrics import vehicle_frame_errors
-from geoalign.evaluate.truth.labels import truth_labels
 from geoalign.evaluate.truth.places import failure_places
 from geoalign.figures import pyplot, save_png
 from geoalign.io.atomic import atomic_write_text
@@ -262,7 +262,7 @@ def example_localizations(store: DatasetStore, result: BenchmarkResult, folder: 
         return
     best = min(learned, key=lambda m: m.metrics["horizontal"]["rms_m"])
     model = load_localizer(result.out / "models" / model_name(best.method, best.modality))
-    labels = truth_labels(store, best.modality)
+    labels = resolve_labels(store, "truth", best.modality, orthophoto=model.orthophoto)
     builder = OnlineRasterBuilder(store, labels, model.cfg)
     maps = AerialMaps(labels.dsm, labels.rgb, labels.origin)
     keys, T = _candidate_spins(store, labels)

@@ -48,6 +48,8 @@ def load_localizer(path: str | os.PathLike, device: str = "cpu") -> Localizer:
         blob = torch.load(path, map_location=device, weights_only=False)
         model = Localizer(LocalizerConfig.from_dict(blob["config"]), blob["modality"])
         model.load_state_dict(blob["model"])
+        # the orthophoto it was trained on, which it is judged on too (api.resolve_labels)
+        model.orthophoto = blob.get("orthophoto") or "delivered"
     except (KeyError, RuntimeError, EOFError, OSError) as exc:
         raise GeoalignError(f"{path}: not a geoalign localizer ({exc})") from exc
     return model.eval()

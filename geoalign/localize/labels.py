@@ -69,6 +69,9 @@ class LabelSource:
     truth_frame: str = "map"
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # map coordinates of the local frame
     note: str = field(default="")
+    # which orthophoto ``rgb`` is: "delivered" (the store's), "vehicle-to-map" (aligned to the
+    # map-consistent poses, in the DSM's frame) or "map-to-vehicle" (warped to the drives' frame)
+    orthophoto: str = "delivered"
 
     def run(self, name: str) -> RunLabels:
         if name not in self.runs:

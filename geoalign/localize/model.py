@@ -69,6 +69,7 @@ class Localizer(nn.Module):
     def __init__(self, cfg: LocalizerConfig, modality: str) -> None:
         super().__init__()
         self.cfg, self.modality = cfg, check_modality(modality)
+        self.orthophoto = "delivered"  # which orthophoto it was trained on (LabelSource.orthophoto)
         self.online_encoder = UNet(len(ONLINE_CHANNELS), cfg.widths, cfg.embed_dim)
         self.aerial_encoder = UNet(len(aerial_channels(modality)), cfg.widths, cfg.embed_dim)
         # learned temperature of the softmax over the cost volume

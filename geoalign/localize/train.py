@@ -312,6 +312,7 @@ def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int
             "modality": run.model.modality,
             "labels": labels.name,
             "labels_digest": labels.digest(),
+            "orthophoto": labels.orthophoto if "rgb" in run.model.modality else None,
             "steps": run.step,
         },
     )
@@ -323,6 +324,7 @@ def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int
         "labels": labels.name,
         "labels_digest": labels.digest(),
         "labels_note": labels.note,
+        "orthophoto": labels.orthophoto if "rgb" in run.model.modality else None,
         "samples": counts,
         "seconds": seconds,
         "device": str(run.device),

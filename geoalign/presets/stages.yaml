@@ -10,6 +10,8 @@ vehicle_to_map:     # VehicleToMapConfig, geoalign/align/vehicle_to_map.py
   every: 10         # a DSM registration at every n-th graph node
   unaries: field    # field | pose
   tau_s: 1.0        # submap: spins in [t_k, t_k + tau]
+  orthophoto:       # OrthophotoConfig, geoalign/align/orthophoto.py (map_to_vehicle has one too)
+    enabled: true   # false: the labels keep the orthophoto as delivered
 map_to_vehicle:     # MapToVehicleConfig, geoalign/align/map_to_vehicle.py
   tile_m: 32.0
   smoothness_sigma_m: 0.15

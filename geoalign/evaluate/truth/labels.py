@@ -9,6 +9,7 @@ import numpy as np
 
 from geoalign.errors import GeoalignError
 from geoalign.geometry import interpolate_poses
+from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import check_modality
@@ -19,20 +20,31 @@ from geoalign.sim.truth import SimTruth
 TRUTH_SIGMA = (0.05, 0.05, math.radians(0.1))
 
 
-def truth_modality(modality: str) -> str:
-    """Which misregistration field the truth of ``modality`` follows (rgb+dsm: the DSM's)."""
-    return "rgb" if check_modality(modality) == "rgb" else "dsm"
+def truth_modality(modality: str, orthophoto: str = "delivered") -> str:
+    """Which misregistration field the truth of ``modality`` follows (rgb+dsm: the DSM's; any
+    modality on vehicle-to-map's aligned orthophoto, which is in the DSM's frame: the DSM's)."""
+    return "rgb" if check_modality(modality) == "rgb" and orthophoto != "vehicle-to-map" else "dsm"
 
 
-def truth_labels(store: DatasetStore, modality: str, sigma: tuple[float, float, float] = TRUTH_SIGMA) -> LabelSource:
-    """The simulator's truth in the map frame (``SimTruth.map_poses``) with a small fixed sigma."""
+def truth_labels(
+    store: DatasetStore,
+    modality: str,
+    sigma: tuple[float, float, float] = TRUTH_SIGMA,
+    orthophoto: Raster | None = None,
+) -> LabelSource:
+    """The simulator's truth in the map frame (``SimTruth.map_poses``) with a small fixed sigma.
+    ``orthophoto``: one already in the DSM's frame (vehicle-to-map's aligned one) in place of the
+    store's; the truth then follows the DSM for every modality."""
+    frame = truth_modality(modality, "vehicle-to-map" if orthophoto is not None else "delivered")
     truth = SimTruth.of(store)
     runs = {}
     for run in store.run_names:
-        t, T = truth.map_poses(run, truth_modality(modality))
+        t, T = truth.map_poses(run, frame)
         runs[run] = RunLabels(t, T, np.tile(np.asarray(sigma, dtype=np.float64), (len(t), 1)))
     dsm, rgb = store_rasters(store, modality)
-    return LabelSource(f"truth-{truth_modality(modality)}", runs, dsm, rgb, "map", tuple(store.origin))
+    if orthophoto is None or rgb is None:
+        return LabelSource(f"truth-{frame}", runs, dsm, rgb, "map", tuple(store.origin))
+    return LabelSource(f"truth-{frame}", runs, dsm, orthophoto, "map", tuple(store.origin), orthophoto="vehicle-to-map")
 
 
 def world_truth_labels(
@@ -63,7 +75,9 @@ def truth_se2(store: DatasetStore, labels: LabelSource, modality: str, runs: np.
     for run in np.unique(runs):
         m = runs == run
         tt, T = (
-            truth.world_poses(run) if labels.truth_frame == "world" else truth.map_poses(run, truth_modality(modality))
+            truth.world_poses(run)
+            if labels.truth_frame == "world"
+            else truth.map_poses(run, truth_modality(modality, labels.orthophoto))
         )
         out[m] = se2.from_se3(interpolate_poses(t[m], tt, T))
     return out

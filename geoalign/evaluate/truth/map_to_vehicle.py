@@ -59,7 +59,8 @@ def judge_map_to_vehicle(store: DatasetStore) -> Judge:
         residual = per_tile_residual(result.grid, result.K, truth["dsm"])
         write_table(folder / "tile_residuals.parquet", {"tile": np.arange(len(residual)), "residual_rms_m": residual})
         draw_truth_field(result, truth, folder / "truth_field.png")
-        report: dict[str, Any] = truth_errors(result.field, truth)
+        rgb_field = result.orthophoto.field if result.orthophoto is not None else None
+        report: dict[str, Any] = truth_errors(result.field, truth, rgb_field)
         report["smoothness_sweep"] = smoothness_sweep(
             result.grid, result.tiles, result.dsm, store.origin, truth, result.cfg
         )
@@ -110,11 +111,15 @@ def truth_panels(grid: TileGrid, K: np.ndarray, centers: np.ndarray, pairs, ax_t
     frame(ax_res, grid, "residual after the warp, per tile")
 
 
-def truth_errors(field: DisplacementField, truth: TruthPairs) -> dict[str, float]:
+def truth_errors(
+    field: DisplacementField, truth: TruthPairs, rgb_field: DisplacementField | None = None
+) -> dict[str, float]:
+    """Label errors with the DSM's warp ``field``; the orthophoto's with ``rgb_field`` where it has
+    its own (align/orthophoto.py), else with the DSM's."""
     out = {}
     for modality, suffix in (("dsm", ""), ("rgb", "_rgb")):
-        pairs = truth[modality]
-        aligned = [absolute_errors(T_sc, field.transform_poses(T_map)) for T_sc, T_map in pairs]
+        pairs, warp = truth[modality], (rgb_field or field) if modality == "rgb" else field
+        aligned = [absolute_errors(T_sc, warp.transform_poses(T_map)) for T_sc, T_map in pairs]
         unaligned = [absolute_errors(T_sc, T_map) for T_sc, T_map in pairs]
         out[f"residual{suffix}_rms_m"] = rms(np.concatenate([e for e, _ in aligned]))
         out[f"residual{suffix}_rms_deg"] = rms(np.concatenate([y for _, y in aligned]))

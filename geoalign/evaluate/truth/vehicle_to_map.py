@@ -11,6 +11,7 @@ import numpy as np
 from geoalign.align.node_result import NodeResult
 from geoalign.align.vehicle_to_map import degenerate_nodes
 from geoalign.align.vehicle_to_map_stage import VehicleToMapResult
+from geoalign.displacement import DisplacementField
 from geoalign.evaluate.metrics import vehicle_frame_errors
 from geoalign.evaluate.trajectory_metrics import absolute_errors, rms
 from geoalign.figures import pyplot, save_png
@@ -101,11 +102,33 @@ def near_flagged(xyz: np.ndarray, flagged: np.ndarray, within_m: float) -> np.nd
 def judge_vehicle_to_map(store: DatasetStore) -> Judge:
     def judge(result: VehicleToMapResult, folder: Path) -> dict[str, Any]:
         draw_error_vs_truth(store, result, folder / "error_vs_truth.png")
-        return v2m_truth_report(
+        report = v2m_truth_report(
             store, result.sc.runs, result.sc.T, result.poses, result.first_pass, result.cfg.tau_s, result.sigmas
         )
+        if result.orthophoto is not None:
+            report.update(orthophoto_truth_report(store, result.sc.runs, result.orthophoto.field))
+        return report
 
     return judge
+
+
+def orthophoto_truth_report(
+    store: DatasetStore, runs: list[RunNodes], field: DisplacementField | None
+) -> dict[str, float]:
+    """How far the orthophoto is off the DSM at the graph nodes, as delivered and once warped by
+    ``field`` (the true pose as the orthophoto shows it against the true pose as the DSM shows it)."""
+    truth = SimTruth.of(store)
+    delivered, aligned = [], []
+    for run in runs:
+        world = truth.world_poses_at(run.run, run.t)
+        in_dsm, in_rgb = truth.field_dsm.transform_poses(world), truth.field_rgb.transform_poses(world)
+        delivered.append(absolute_errors(in_dsm, in_rgb)[0])
+        if field is not None:
+            aligned.append(absolute_errors(in_dsm, field.transform_poses(in_rgb))[0])
+    out = {"orthophoto_unaligned_rms_m": rms(np.concatenate(delivered))}
+    if field is not None:
+        out["orthophoto_residual_rms_m"] = rms(np.concatenate(aligned))
+    return out
 
 
 def draw_error_vs_truth(store: DatasetStore, result: VehicleToMapResult, out: Path) -> None:
