@@ -137,3 +137,17 @@ def test_an_orthophoto_with_nothing_to_match_is_left_as_delivered(tiny_staged, t
     result = align_orthophoto(store, poses)
     assert result.field is None and "no orthophoto window" in result.reason
     assert result.report()["orthophoto_aligned"] is False
+
+
+def test_a_warp_composed_onto_a_start_moves_a_point_by_both_in_turn():
+    from geoalign.align.orthophoto import composed
+    from geoalign.displacement import DisplacementField
+
+    xs = np.arange(0.0, 101.0, 4.0)
+    gx, gy = np.meshgrid(xs, xs)
+    first = DisplacementField(0.0, 0.0, 4.0, np.stack([0.01 * gy, 0.3 + 0 * gx, 0 * gx]))  # a shear
+    then = DisplacementField(0.0, 0.0, 4.0, np.stack([0 * gx, 0.02 * gx, 0 * gx]))
+    a = np.array([[20.0, 40.0], [64.0, 12.0]])
+    moved = a + first.displacement(a)[:, :2]
+    expected = moved + then.displacement(moved)[:, :2]
+    np.testing.assert_allclose(a + composed(first, then).displacement(a)[:, :2], expected, atol=1e-9)
