@@ -84,6 +84,12 @@ def test_a_window_its_neighbours_contradict_is_dropped_and_the_field_follows_the
     assert not marked[20].accepted and "contradicted" in marked[20].reason
     assert sum(t.accepted for t in marked) == len(tiles) - 1
     np.testing.assert_allclose(field.displacement(tiles[20].centre[None])[0, :2], (-0.5, 0.2), atol=1e-6)
+    # windows that all measure only y (roads one way) still give a regular field
+    ridge = [dataclasses.replace(t, information=np.diag([0.0, 1.0])) for t in tiles]
+    field, _ = shift_field(ridge, (0.0, 0.0, 200.0, 200.0), OrthophotoConfig())
+    assert np.isfinite(field.d).all()
+    with pytest.raises(GeoalignError, match="invalid OrthophotoConfig"):
+        OrthophotoConfig(search_m=30.0)
     with pytest.raises(GeoalignError, match="no orthophoto window"):
         shift_field(
             [dataclasses.replace(t, accepted=False) for t in tiles], (0.0, 0.0, 200.0, 200.0), OrthophotoConfig()

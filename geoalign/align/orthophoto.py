@@ -2,7 +2,7 @@
 
 The DSM alignments (vehicle-to-map, map-to-vehicle) bring the DSM and the drives into one frame.
 An orthophoto is a separate product with its own misregistration: on the simulated worlds it is
-0.4-0.7 m off the DSM, and on real data it often comes from another provider. A model fed the
+0.1-1.1 m off the DSM (0.6 m on demo), and on real data it often comes from another provider. A model fed the
 orthophoto beside labels that agree only with the DSM learns imagery cues that are off by that
 much, and where the DSM shows nothing (an open road) it follows them.
 
@@ -272,7 +272,10 @@ def shift_field(
 def _weighted_field(
     C: np.ndarray, S: np.ndarray, W: np.ndarray, extent: tuple[float, float, float, float], cfg: OrthophotoConfig
 ) -> DisplacementField:
+    # a direction no window measures (every road one way) gets a trace's thousandth, so that the
+    # solves stay regular and the field there is the weighted mean of the others
     total_W = W.sum(axis=0)
+    total_W = total_W + 1e-3 * np.trace(total_W) * np.eye(2)
     global_d = np.linalg.solve(total_W, np.einsum("kij,kj->i", W, S))
     prior = 1e-3 * total_W / len(C)  # a thousandth of one average tile
     x0, y0, x1, y1 = extent
