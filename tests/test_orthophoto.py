@@ -115,6 +115,8 @@ def test_labels_and_truth_carry_the_aligned_orthophoto(tiny_staged, tmp_path):
     assert labels.orthophoto == "vehicle-to-map" and labels.rgb is not None
     assert labels.rgb.shape == delivered.shape and not np.array_equal(labels.rgb.data, delivered.data)
     assert api.resolve_labels(tiny_staged, "vehicle-to-map", "dsm").rgb is None
+    # the same poses with the delivered orthophoto are another training's inputs
+    assert labels.digest() != dataclasses.replace(labels, orthophoto="delivered").digest()
     assert api.resolve_labels(tiny_staged, "none", "rgb").orthophoto == "delivered"
     # the truth on the aligned orthophoto follows the DSM, whatever the modality
     truth = api.resolve_labels(tiny_staged, "truth", "rgb", orthophoto="vehicle-to-map")

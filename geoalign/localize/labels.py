@@ -79,8 +79,12 @@ class LabelSource:
         return self.runs[name]
 
     def digest(self) -> str:
-        """A short digest of the poses (cache key: relative poses shape the online raster)."""
+        """A short digest of the poses (cache key: relative poses shape the online raster) and of
+        the orthophoto where it is not the delivered one (a checkpoint trained on one orthophoto
+        does not resume on another)."""
         h = hashlib.sha256(self.name.encode())
+        if self.orthophoto != "delivered":
+            h.update(self.orthophoto.encode())
         for run in sorted(self.runs):
             lab = self.runs[run]
             h.update(run.encode())
