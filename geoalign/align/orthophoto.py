@@ -104,10 +104,11 @@ def ground_intensity(
     rows, cols = grid.shape
     total = np.zeros(rows * cols)
     count = np.zeros(rows * cols)
-    plan = {}
+    plan: dict[str, np.ndarray] = {}
     for run, (t, _) in poses.items():
         ts = store.spins(run).timestamps
-        plan[run] = np.flatnonzero((ts >= t[0]) & (ts <= t[-1]))[:: cfg.spin_stride] if len(t) else []
+        inside = (ts >= t[0]) & (ts <= t[-1]) if len(t) else np.zeros(len(ts), dtype=bool)
+        plan[run] = np.flatnonzero(inside)[:: cfg.spin_stride]
     T_vl = np.asarray(store.meta.T_vehicle_lidar, dtype=np.float64)
     with progress.stage("orthophoto: ground intensity", sum(len(p) for p in plan.values())) as bar:
         for run, idx in plan.items():
