@@ -5,7 +5,9 @@ per (label source, modality) -> evaluation on the held-out region -> tables and 
 
 Every model is evaluated the same way: from priors perturbed around the *truth in the map frame*
 on the aerial map *as delivered* (``--labels truth``), which is what a localizer meets at test
-time. Only the labels it was trained on differ. The classical NCC baseline is scored alike.
+time; a model trained on vehicle-to-map's aligned orthophoto meets that orthophoto, with the truth
+in the DSM's frame (``api.resolve_labels``). Only the labels it was trained on differ. The
+classical NCC baseline is scored alike.
 
 Resumable at every level: a finished stage is skipped by its input digests, a model resumes from
 its checkpoint, and a finished evaluation is a file (``results/<model>.json`` + ``.npz``) tied to
@@ -171,7 +173,8 @@ def evaluate_into(
     progress: Progress,
 ) -> None:
     """``results/<name>.json|.md|.npz``: the model (or ``baseline``) judged from priors around the
-    truth on the aerial map as delivered, as every row of the table is."""
+    truth on the aerial map as delivered (the aligned orthophoto for a model trained on it), as
+    every row of the table is."""
     result = api.evaluate_localizer(
         store=store,
         model=model,
