@@ -38,6 +38,7 @@ from geoalign.io.tables import write_table
 from geoalign.progress import NullProgress, Progress
 from geoalign.registration.submaps import poses_at
 
+_FOLD_SPINS = 64  # spins whose ground returns are binned together
 ALIGNED_RGB, SHIFT, WINDOWS, FIGURE = "rgb.tif", "orthophoto_shift.tif", "orthophoto_windows.parquet", "orthophoto.png"
 
 
@@ -110,6 +111,17 @@ def ground_intensity(
         inside = (ts >= t[0]) & (ts <= t[-1]) if len(t) else np.zeros(len(ts), dtype=bool)
         plan[run] = np.flatnonzero(inside)[:: cfg.spin_stride]
     T_vl = np.asarray(store.meta.T_vehicle_lidar, dtype=np.float64)
+    cells: list[np.ndarray] = []
+    values: list[np.ndarray] = []
+
+    def fold() -> None:  # one pass over the grid per chunk of spins, not per spin
+        nonlocal total, count
+        flat, w = np.concatenate(cells), np.concatenate(values)
+        total += np.bincount(flat, weights=w, minlength=total.size)
+        count += np.bincount(flat, minlength=count.size)
+        cells.clear()
+        values.clear()
+
     with progress.stage("orthophoto: ground intensity", sum(len(p) for p in plan.values())) as bar:
         for run, idx in plan.items():
             reader = store.spins(run)
@@ -123,10 +135,13 @@ def ground_intensity(
                 p = xyz[ground] @ T_lv[:3, :3].T + T_lv[:3, 3]
                 i, j = cell_index(grid, p)
                 inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
-                flat = i[inside] * cols + j[inside]
-                total += np.bincount(flat, weights=spin.intensity[ground][inside], minlength=total.size)
-                count += np.bincount(flat, minlength=count.size)
+                cells.append(i[inside] * cols + j[inside])
+                values.append(spin.intensity[ground][inside].astype(np.float64))
+                if len(cells) == _FOLD_SPINS:
+                    fold()
                 bar.advance()
+    if cells:
+        fold()
     mean = np.divide(total, count, out=np.full_like(total, np.nan), where=count > 0)
     return mean.reshape(rows, cols), count.reshape(rows, cols)
 
