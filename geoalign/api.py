@@ -38,7 +38,13 @@ from geoalign.io.stage import STAGES, StageOutcome
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig, check_modality, localizer_preset
-from geoalign.localize.labels import LabelSource, labels_from_poses_parquet, labels_from_trajectories
+from geoalign.localize.labels import (
+    ALIGNED,
+    DELIVERED,
+    LabelSource,
+    labels_from_poses_parquet,
+    labels_from_trajectories,
+)
 from geoalign.parallel import Executor, ExecutorConfig
 from geoalign.progress import NullProgress, Progress
 
@@ -109,14 +115,14 @@ def align(
 # --- labels ------------------------------------------------------------------------------------
 
 
-def resolve_labels(store: DatasetStore, spec: str, modality: str, orthophoto: str = "delivered") -> LabelSource:
+def resolve_labels(store: DatasetStore, spec: str, modality: str, orthophoto: str = DELIVERED) -> LabelSource:
     """The label source named by ``spec`` (see the module docstring). ``orthophoto``: the one the
     ``truth`` labels carry, "delivered" or "vehicle-to-map" (the stage's aligned orthophoto, with
     the truth then in the DSM's frame for every modality): a model is judged on the orthophoto it
     was trained on (``Localizer.orthophoto``)."""
     check_modality(modality)
     if spec == "truth":
-        aligned = aligned_orthophoto(store) if orthophoto == "vehicle-to-map" and "rgb" in modality else None
+        aligned = aligned_orthophoto(store) if orthophoto == ALIGNED and "rgb" in modality else None
         return truth_labels(store, modality, orthophoto=aligned)
     if spec == "world":
         return world_truth_labels(store, modality)
@@ -128,7 +134,7 @@ def resolve_labels(store: DatasetStore, spec: str, modality: str, orthophoto: st
         if spec == "vehicle-to-map" and "rgb" in modality:
             aligned = read_aligned_orthophoto(store.root / STAGES[stage].relative)
             if aligned is not None:  # the imagery in the DSM's frame, as the poses are
-                return dataclasses.replace(source, rgb=aligned, orthophoto="vehicle-to-map")
+                return dataclasses.replace(source, rgb=aligned, orthophoto=ALIGNED)
         return source
     path = Path(spec)
     if path.suffix == ".parquet":
@@ -252,7 +258,7 @@ def load_model(model: str | os.PathLike, *, modality: str | None = None, preset:
 
 def model_orthophoto(model: Any) -> str:
     """The orthophoto a model was trained on ("delivered" for the NCC baseline)."""
-    return getattr(model, "orthophoto", "delivered")
+    return getattr(model, "orthophoto", DELIVERED)
 
 
 def evaluate_localizer(

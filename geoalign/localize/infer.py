@@ -20,6 +20,7 @@ from geoalign.errors import GeoalignError
 from geoalign.figures import pyplot, save_png
 from geoalign.localize import se2
 from geoalign.localize.config import LocalizerConfig
+from geoalign.localize.labels import DELIVERED
 from geoalign.localize.model import Localizer
 from geoalign.localize.online import OnlineRasterBuilder
 from geoalign.localize.raster import ONLINE_CHANNELS, AerialMaps, AerialPatch, aerial_channels, aerial_patch
@@ -49,7 +50,7 @@ def load_localizer(path: str | os.PathLike, device: str = "cpu") -> Localizer:
         model = Localizer(LocalizerConfig.from_dict(blob["config"]), blob["modality"])
         model.load_state_dict(blob["model"])
         # the orthophoto it was trained on, which it is judged on too (api.resolve_labels)
-        model.orthophoto = blob.get("orthophoto") or "delivered"
+        model.orthophoto = blob.get("orthophoto") or DELIVERED
     except (KeyError, RuntimeError, EOFError, OSError) as exc:
         raise GeoalignError(f"{path}: not a geoalign localizer ({exc})") from exc
     return model.eval()

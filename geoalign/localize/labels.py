@@ -55,6 +55,10 @@ class RunLabels:
         return T, self.sigma[idx], inside
 
 
+# LabelSource.orthophoto: the store's orthophoto, or vehicle-to-map's aligned to its poses (DSM frame)
+DELIVERED, ALIGNED = "delivered", "vehicle-to-map"
+
+
 @dataclass(frozen=True, eq=False)
 class LabelSource:
     """Per-run labels plus the aerial rasters they are consistent with."""
@@ -71,7 +75,7 @@ class LabelSource:
     note: str = field(default="")
     # which orthophoto ``rgb`` is: "delivered" (the store's), "vehicle-to-map" (aligned to the
     # map-consistent poses, in the DSM's frame) or "map-to-vehicle" (warped to the drives' frame)
-    orthophoto: str = "delivered"
+    orthophoto: str = DELIVERED
 
     def run(self, name: str) -> RunLabels:
         if name not in self.runs:
@@ -83,7 +87,7 @@ class LabelSource:
         the orthophoto where it is not the delivered one (a checkpoint trained on one orthophoto
         does not resume on another)."""
         h = hashlib.sha256(self.name.encode())
-        if self.orthophoto != "delivered":
+        if self.orthophoto != DELIVERED:
             h.update(self.orthophoto.encode())
         for run in sorted(self.runs):
             lab = self.runs[run]

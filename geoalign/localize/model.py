@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geoalign.localize.config import LocalizerConfig, check_modality
+from geoalign.localize.labels import DELIVERED
 from geoalign.localize.matching import cost_volume, fit_gaussian
 from geoalign.localize.polar import polar_cost_volume
 from geoalign.localize.raster import ONLINE_CHANNELS, aerial_channels
@@ -69,7 +70,7 @@ class Localizer(nn.Module):
     def __init__(self, cfg: LocalizerConfig, modality: str) -> None:
         super().__init__()
         self.cfg, self.modality = cfg, check_modality(modality)
-        self.orthophoto = "delivered"  # which orthophoto it was trained on (LabelSource.orthophoto)
+        self.orthophoto = DELIVERED  # which orthophoto it was trained on (LabelSource.orthophoto)
         self.online_encoder = UNet(len(ONLINE_CHANNELS), cfg.widths, cfg.embed_dim)
         self.aerial_encoder = UNet(len(aerial_channels(modality)), cfg.widths, cfg.embed_dim)
         # learned temperature of the softmax over the cost volume

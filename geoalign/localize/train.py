@@ -304,6 +304,7 @@ def _maybe_resume(run: _Run, path: Path, cfg: LocalizerConfig, modality: str, di
 
 def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int], seconds: float) -> None:
     """model.pt (weights + config), curve.json and meta.json, each written atomically."""
+    orthophoto = labels.orthophoto if "rgb" in run.model.modality else None  # what it will be judged on
     _save(
         out_dir / MODEL,
         {
@@ -312,7 +313,7 @@ def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int
             "modality": run.model.modality,
             "labels": labels.name,
             "labels_digest": labels.digest(),
-            "orthophoto": labels.orthophoto if "rgb" in run.model.modality else None,
+            "orthophoto": orthophoto,
             "steps": run.step,
         },
     )
@@ -324,7 +325,7 @@ def _finish(run: _Run, out_dir: Path, labels: LabelSource, counts: dict[str, int
         "labels": labels.name,
         "labels_digest": labels.digest(),
         "labels_note": labels.note,
-        "orthophoto": labels.orthophoto if "rgb" in run.model.modality else None,
+        "orthophoto": orthophoto,
         "samples": counts,
         "seconds": seconds,
         "device": str(run.device),

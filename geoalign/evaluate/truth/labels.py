@@ -13,17 +13,17 @@ from geoalign.io.raster import Raster
 from geoalign.io.store import DatasetStore
 from geoalign.localize import se2
 from geoalign.localize.config import check_modality
-from geoalign.localize.labels import LabelSource, RunLabels, store_rasters
+from geoalign.localize.labels import ALIGNED, DELIVERED, LabelSource, RunLabels, store_rasters
 from geoalign.sim.truth import SimTruth
 
 # Truth labels are exact; this small sigma only feeds the sigma target (which is floored anyway).
 TRUTH_SIGMA = (0.05, 0.05, math.radians(0.1))
 
 
-def truth_modality(modality: str, orthophoto: str = "delivered") -> str:
+def truth_modality(modality: str, orthophoto: str = DELIVERED) -> str:
     """Which misregistration field the truth of ``modality`` follows (rgb+dsm: the DSM's; any
     modality on vehicle-to-map's aligned orthophoto, which is in the DSM's frame: the DSM's)."""
-    return "rgb" if check_modality(modality) == "rgb" and orthophoto != "vehicle-to-map" else "dsm"
+    return "rgb" if check_modality(modality) == "rgb" and orthophoto != ALIGNED else "dsm"
 
 
 def truth_labels(
@@ -35,16 +35,16 @@ def truth_labels(
     """The simulator's truth in the map frame (``SimTruth.map_poses``) with a small fixed sigma.
     ``orthophoto``: one already in the DSM's frame (vehicle-to-map's aligned one) in place of the
     store's; the truth then follows the DSM for every modality."""
-    frame = truth_modality(modality, "vehicle-to-map" if orthophoto is not None else "delivered")
+    dsm, rgb = store_rasters(store, modality)
+    which = ALIGNED if orthophoto is not None and rgb is not None else DELIVERED
+    frame = truth_modality(modality, which)
     truth = SimTruth.of(store)
     runs = {}
     for run in store.run_names:
         t, T = truth.map_poses(run, frame)
         runs[run] = RunLabels(t, T, np.tile(np.asarray(sigma, dtype=np.float64), (len(t), 1)))
-    dsm, rgb = store_rasters(store, modality)
-    if orthophoto is None or rgb is None:
-        return LabelSource(f"truth-{frame}", runs, dsm, rgb, "map", tuple(store.origin))
-    return LabelSource(f"truth-{frame}", runs, dsm, orthophoto, "map", tuple(store.origin), orthophoto="vehicle-to-map")
+    rgb = orthophoto if which == ALIGNED else rgb
+    return LabelSource(f"truth-{frame}", runs, dsm, rgb, "map", tuple(store.origin), orthophoto=which)
 
 
 def world_truth_labels(
